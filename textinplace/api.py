@@ -1,0 +1,260 @@
+"""The Python API: extract, build a map, localise, evaluate. The CLI and the service call only this.
+
+One image's way through the system::
+
+    image -> load -> shared backbone M1 (once) -> VPR branch -> descriptor
+                                               -> STS branch -> texts
+          -> map: exact k-NN (faiss) -> top-K with their stored texts
+          -> filter -> score -> re-ranked answer
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from textinplace.backbones import Backbone, build_backbone
+from textinplace.config import ModelConfig, RerankConfig
+from textinplace.datasets.layout import Pose, list_images, parse_pose
+from textinplace.images import ImageLoadError, load_image
+from textinplace.mapstore import MapRecord, MapStore
+from textinplace.rerank import rerank
+from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
+from textinplace.text.normalize import normalize_text
+from textinplace.text.scores import get_score
+from textinplace.text.spotter import PPOCRDetector, TextBox, TextSpotter
+
+FLUSH_EVERY = 32
+
+
+@dataclass
+class Extraction:
+    """What the two branches make of one image: its descriptor (D,), its texts, seconds per stage."""
+
+    descriptor: np.ndarray
+    texts: list[TextBox]
+    seconds: dict[str, float]
+
+
+class Extractor:
+    """The local-parameter-sharing network: M1 once, then the VPR and text-spotting branches."""
+
+    def __init__(self, model: ModelConfig | None = None):
+        self.model = model or ModelConfig()
+        detector = PPOCRDetector(
+            self.model.det_side, self.model.det_thresh, self.model.det_box_thresh, self.model.det_unclip_ratio
+        )
+        self.backbone: Backbone = build_backbone(self.model, detector)
+        self.spotter = TextSpotter(detector, self.model.rec_min_score)
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.backbone.descriptor_dim
+
+    def __call__(self, image: np.ndarray) -> Extraction:
+        """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` and ``sts``."""
+        start = time.perf_counter()
+        shared = self.backbone.shared(image)
+        descriptor = self.backbone.describe(shared)
+        middle = time.perf_counter()
+        texts = self.spotter.spot(image, self.backbone.text_probability(shared))
+        end = time.perf_counter()
+        return Extraction(descriptor, texts, {"extraction": middle - start, "sts": end - middle})
+
+
+def index_images(
+    store: MapStore,
+    extractor: Extractor,
+    images: Sequence[Path],
+    root: Path,
+    skip_bad: bool = False,
+    progress: bool = True,
+    desc: str = "indexing",
+) -> list[str]:
+    """Add the images not yet in ``store`` (keyed by path relative to ``root``); returns skipped files.
+
+    Every name is checked for coordinates before any work starts. Records are written in batches,
+    so an interrupted run keeps what it finished and resumes there.
+
+    Raises:
+        LayoutError: a file name without coordinates.
+        ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
+    """
+    todo = [(p, p.relative_to(root).as_posix()) for p in images]
+    poses = {key: parse_pose(p) for p, key in todo}
+    todo = [(p, key) for p, key in todo if key not in store]
+    skipped: list[str] = []
+    records: list[MapRecord] = []
+    descriptors: list[np.ndarray] = []
+    try:
+        for path, key in tqdm(todo, desc=desc, unit="img", disable=not progress):
+            try:
+                image = load_image(path)
+            except ImageLoadError as error:
+                if not skip_bad:
+                    raise
+                warnings.warn(str(error), stacklevel=2)
+                skipped.append(str(path))
+                continue
+            extraction = extractor(image)
+            records.append(MapRecord(key, str(path.resolve()), poses[key], extraction.texts, extraction.seconds))
+            descriptors.append(extraction.descriptor)
+            if len(records) >= FLUSH_EVERY:
+                store.add(records, np.stack(descriptors))
+                records, descriptors = [], []
+    finally:
+        if records:
+            store.add(records, np.stack(descriptors))
+    return skipped
+
+
+def build_map(
+    images_dir: str | Path,
+    map_dir: str | Path,
+    model: ModelConfig | None = None,
+    skip_bad: bool = False,
+    progress: bool = True,
+) -> MapStore:
+    """Index every image under ``images_dir`` (named ``@x@y@floor@heading@name@.jpg``) into ``map_dir``.
+
+    Images already in the map are skipped; a map of another configuration is refused (MapError).
+    """
+    images_dir = Path(images_dir)
+    images = list_images(images_dir)
+    extractor = Extractor(model)
+    store = MapStore.create(map_dir, extractor.model, extractor.descriptor_dim)
+    index_images(store, extractor, images, images_dir, skip_bad=skip_bad, progress=progress)
+    return store
+
+
+@dataclass
+class Candidate:
+    """One retrieved database image."""
+
+    rank: int
+    vpr_rank: int
+    key: str
+    path: str
+    pose: Pose
+    distance: float
+    text_score: float
+    matched_texts: list[str]
+    texts: list[str]
+
+    def to_dict(self) -> dict:
+        return {
+            "rank": self.rank, "vpr_rank": self.vpr_rank, "image": self.key, "path": self.path,
+            "x": self.pose.x, "y": self.pose.y, "floor": self.pose.floor, "heading": self.pose.heading,
+            "distance": round(self.distance, 6), "text_score": round(self.text_score, 4),
+            "matched_texts": self.matched_texts, "texts": self.texts,
+        }
+
+
+@dataclass
+class Localization:
+    """The answer for one query: candidates best first, the query's texts, seconds per stage."""
+
+    query: str
+    query_texts: list[str]
+    candidates: list[Candidate]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "query": self.query, "query_texts": self.query_texts,
+            "seconds": {k: round(v, 5) for k, v in self.seconds.items()},
+            "candidates": [c.to_dict() for c in self.candidates],
+        }
+
+
+def place_key(pose: Pose, cell_m: float = 10.0) -> tuple[int, int, int]:
+    """A coarse place: the floor and a ``cell_m`` grid cell."""
+    return pose.floor, int(np.floor(pose.x / cell_m)), int(np.floor(pose.y / cell_m))
+
+
+class Reranker:
+    """Filters and the score of a :class:`RerankConfig`, with the map's texts normalised once.
+
+    The query side goes through every filter; the database side through the cheap ones (``llm``
+    is asked about queries only, as in the authors' code; its answers still pass the digit rule).
+    """
+
+    def __init__(self, config: RerankConfig, records: Sequence[MapRecord], cache_dir: Path | None = None):
+        self.config = config
+        self.score = get_score(config.score, config.fuzzy_min_ratio)
+        normalised = [self.normalise(r.texts) for r in records]
+        query_filters: list[TextFilter] = []
+        database_filters: list[TextFilter] = []
+        for name in config.filters:
+            if name == "digits":
+                query_filters.append(digit_filter)
+                database_filters.append(digit_filter)
+            elif name == "idf":
+                idf = IdfFilter(((place_key(r.pose), set(t)) for r, t in zip(records, normalised)), config.idf_max_places)
+                query_filters.append(idf)
+                database_filters.append(idf)
+            elif name == "llm":
+                cache = cache_dir / "llm_cache.json" if cache_dir else None
+                query_filters.append(LLMFilter(config.llm, cache))
+                database_filters.append(digit_filter)
+            else:
+                raise ValueError(f"unknown filter '{name}'; choose digits, idf or llm")
+        self.query_filter = compose(query_filters)
+        self.database_texts = [compose(database_filters)(t) for t in normalised]
+
+    def normalise(self, texts: Iterable[TextBox]) -> list[str]:
+        kept = (normalize_text(t.text, self.config.fix_confusions) for t in texts)
+        return [t for t in kept if t]
+
+    def __call__(self, query_texts: Sequence[TextBox], candidates: Sequence[int]):
+        """(filtered query texts, :class:`~textinplace.rerank.Reranked`) for database indices ``candidates``."""
+        query = self.query_filter(self.normalise(query_texts))
+        return query, rerank(query, [self.database_texts[i] for i in candidates], self.score)
+
+
+class Localizer:
+    """Answer "where am I?" against a map, with the map's own model configuration.
+
+    Args:
+        map_dir: a map built by :func:`build_map`.
+        rerank: filters, score and K (the map does not depend on them).
+    """
+
+    def __init__(self, map_dir: str | Path, rerank: RerankConfig | None = None):
+        self.store = MapStore.open(map_dir)
+        self.extractor = Extractor(self.store.model)
+        self.records = self.store.records()
+        self.reranker = Reranker(rerank or RerankConfig(), self.records, Path(map_dir))
+
+    def localize_extraction(self, name: str, extraction: Extraction, top: int | None = None) -> Localization:
+        """Retrieve and re-rank for an already extracted query."""
+        start = time.perf_counter()
+        indices, distances = self.store.search(extraction.descriptor[None], self.reranker.config.top_k)
+        retrieved = time.perf_counter()
+        query_texts, reranked = self.reranker(extraction.texts, indices[0])
+        done = time.perf_counter()
+        seconds = dict(extraction.seconds, retrieval=retrieved - start, rerank=done - retrieved)
+        candidates = []
+        for rank, (position, score, matched) in enumerate(zip(reranked.order, reranked.scores, reranked.matched)):
+            if top is not None and rank >= top:
+                break
+            index = int(indices[0][position])
+            record = self.records[index]
+            candidates.append(Candidate(
+                rank, int(position), record.key, record.path, record.pose, float(distances[0][position]),
+                float(score), matched, self.reranker.database_texts[index],
+            ))
+        return Localization(name, query_texts, candidates, seconds)
+
+    def localize(self, image: str | Path | np.ndarray, top: int | None = 10) -> Localization:
+        """Localise one photo (a path or an RGB uint8 array)."""
+        name = "<array>" if isinstance(image, np.ndarray) else str(image)
+        array = image if isinstance(image, np.ndarray) else load_image(image)
+        return self.localize_extraction(name, self.extractor(array), top)
+

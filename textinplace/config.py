@@ -1,0 +1,128 @@
+"""One typed configuration for the whole pipeline, and the fingerprint a map is tied to."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+BackboneName = Literal["ppocr", "effnet", "resnet50"]
+AggregatorName = Literal["gem", "boq"]
+FilterName = Literal["digits", "idf", "llm"]
+ScoreName = Literal["paper", "chars", "fuzzy"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """What turns an image into a descriptor and texts. Changing any field invalidates a map.
+
+    Attributes:
+        backbone: ``ppocr`` (PP-OCRv6 detector backbone shared by both branches), ``effnet``
+            (EfficientNet-Lite0 for VPR + the separate PP-OCR spotter) or ``resnet50`` (the authors'
+            layout, needs ``checkpoint``).
+        aggregator: ``gem`` (training-free) or ``boq`` (Bag-of-Queries, needs trained weights).
+        checkpoint: a VPR-branch checkpoint file (a TextInPlace/BoQ state dict), or None.
+        vpr_side: the longer image side the VPR branch sees (``effnet``, ``resnet50``); the shared
+            ``ppocr`` backbone sees ``det_side`` for both branches.
+        det_side: the longer image side the text detector sees (rounded to a multiple of 32).
+        det_thresh, det_box_thresh, det_unclip_ratio: DB post-processing of the detector.
+        rec_min_score: recognitions below this confidence are dropped.
+    """
+
+    backbone: BackboneName = "effnet"
+    aggregator: AggregatorName = "gem"
+    checkpoint: str | None = None
+    vpr_side: int = 640
+    det_side: int = 960
+    det_thresh: float = 0.3
+    det_box_thresh: float = 0.5
+    det_unclip_ratio: float = 1.6
+    rec_min_score: float = 0.5
+
+    def fingerprint(self) -> str:
+        """A short hash of every field and of the checkpoint's bytes."""
+        payload = asdict(self)
+        if self.checkpoint:
+            payload["checkpoint"] = _file_digest(Path(self.checkpoint))
+        blob = json.dumps(payload, sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class LLMConfig:
+    """An OpenAI-compatible chat-completions endpoint (OpenAI, Ollama, vLLM, llama.cpp server).
+
+    Unset fields are read from ``TEXTINPLACE_LLM_BASE_URL``, ``TEXTINPLACE_LLM_MODEL`` and
+    ``TEXTINPLACE_LLM_API_KEY`` (then ``OPENAI_API_KEY``).
+    """
+
+    base_url: str | None = None
+    model: str | None = None
+    api_key: str | None = None
+    timeout_s: float = 20.0
+
+    def resolved(self) -> LLMConfig:
+        return replace(
+            self,
+            base_url=self.base_url or os.environ.get("TEXTINPLACE_LLM_BASE_URL", "https://api.openai.com/v1"),
+            model=self.model or os.environ.get("TEXTINPLACE_LLM_MODEL", "gpt-4o-mini"),
+            api_key=self.api_key or os.environ.get("TEXTINPLACE_LLM_API_KEY") or os.environ.get("OPENAI_API_KEY"),
+        )
+
+
+@dataclass(frozen=True)
+class RerankConfig:
+    """How the top-K are re-ranked by text; query-time only, a map does not depend on it.
+
+    Attributes:
+        top_k: candidates retrieved by the VPR branch and re-ranked (the paper's K = 100).
+        filters: applied in order to both sides' texts; ``digits`` is the paper's rule.
+        score: ``paper`` (|Tq & Tdb| / |Tq|), ``chars`` (the authors' length-weighted code) or
+            ``fuzzy`` (rapidfuzz similarity, tolerant of OCR errors).
+        fix_confusions: map O/I/l/S/B to 0/1/1/5/8 inside number-like strings before matching.
+        idf_max_places: with the ``idf`` filter, a text seen at more than this many distinct places
+            of the map is dropped.
+        fuzzy_min_ratio: with ``fuzzy``, string pairs below this similarity (0-100) count as no match.
+    """
+
+    top_k: int = 100
+    filters: tuple[FilterName, ...] = ("digits",)
+    score: ScoreName = "chars"
+    fix_confusions: bool = True
+    idf_max_places: int = 8
+    fuzzy_min_ratio: float = 80.0
+    llm: LLMConfig = field(default_factory=LLMConfig)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole pipeline: the model (fixed for a map) and the re-ranking (chosen per query)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    rerank: RerankConfig = field(default_factory=RerankConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        rerank = dict(data.get("rerank", {}))
+        if "llm" in rerank:
+            rerank["llm"] = LLMConfig(**rerank["llm"])
+        if "filters" in rerank:
+            rerank["filters"] = tuple(rerank["filters"])
+        model = {k: tuple(v) if isinstance(v, list) else v for k, v in data.get("model", {}).items()}
+        return cls(model=ModelConfig(**model), rerank=RerankConfig(**rerank))
+
+
+def _file_digest(path: Path) -> str:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint file not found; pass the path of a saved state dict")
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()[:16]

@@ -1,0 +1,63 @@
+"""Recall@K with same-floor, within-threshold positives (pure functions over arrays)."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from textinplace.datasets.layout import LayoutError, Pose
+
+
+def positives(database: Sequence[Pose], queries: Sequence[Pose], threshold_m: float = 10.0) -> list[np.ndarray]:
+    """For each query, the database indices on its floor within ``threshold_m`` metres."""
+    db_xy = np.array([(p.x, p.y) for p in database], dtype=np.float64).reshape(-1, 2)
+    db_floor = np.array([p.floor for p in database])
+    result = []
+    for query in queries:
+        distance = np.hypot(db_xy[:, 0] - query.x, db_xy[:, 1] - query.y)
+        result.append(np.flatnonzero((db_floor == query.floor) & (distance <= threshold_m)))
+    return result
+
+
+def recall_at(rankings: Sequence[np.ndarray], positive_sets: Sequence[np.ndarray], ks: Sequence[int]) -> dict[str, float]:
+    """Percent of queries with a positive among their first k retrieved, for each k.
+
+    Args:
+        rankings: per query, database indices best first.
+        positive_sets: per query, the positive database indices (queries with none count as misses).
+    """
+    if len(rankings) != len(positive_sets):
+        raise ValueError(f"{len(rankings)} rankings for {len(positive_sets)} queries")
+    if not rankings:
+        return {f"R@{k}": 0.0 for k in ks}
+    first_hit = []
+    for ranking, positive in zip(rankings, positive_sets):
+        hits = np.flatnonzero(np.isin(ranking, positive))
+        first_hit.append(hits[0] if hits.size else np.inf)
+    first = np.array(first_hit)
+    return {f"R@{k}": round(float(np.mean(first < k) * 100.0), 2) for k in ks}
+
+
+def read_exclusions(path: str | Path, query_names: Sequence[str], database_names: Sequence[str]) -> list[set[int]]:
+    """Read a CSV of (query name, database name) pairs to ignore: per query, the database indices.
+
+    Raises:
+        LayoutError: a missing file or a row naming an image the dataset does not have.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise LayoutError(f"{path}: exclusion file not found")
+    query_index = {name: i for i, name in enumerate(query_names)}
+    db_index = {name: i for i, name in enumerate(database_names)}
+    excluded: list[set[int]] = [set() for _ in query_names]
+    with path.open(newline="") as handle:
+        for line, row in enumerate(csv.reader(handle), start=1):
+            if not row or row[0] in ("query", "query_name"):
+                continue
+            if len(row) < 2 or row[0] not in query_index or row[1] not in db_index:
+                raise LayoutError(f"{path}:{line}: {row} does not name a query and a database image of this dataset")
+            excluded[query_index[row[0]]].add(db_index[row[1]])
+    return excluded

@@ -1,0 +1,91 @@
+"""Robust image loading: any common format, EXIF rotation, bit depth and colour mode, clear errors."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+MIN_SIDE = 32
+MAX_SIDE = 4096
+
+
+class ImageLoadError(ValueError):
+    """An image that cannot be used; the message names the file and what to do."""
+
+
+def load_image(path: str | Path) -> np.ndarray:
+    """Load an image as RGB uint8, upright by its EXIF orientation.
+
+    Grayscale, palette, RGBA (composited on white), CMYK and 16-bit images are converted; images
+    with a side over ``MAX_SIDE`` are downscaled with a warning.
+
+    Returns:
+        (H, W, 3) uint8 array.
+
+    Raises:
+        ImageLoadError: missing, unreadable, truncated or non-image files, and images smaller
+            than ``MIN_SIDE`` pixels on a side.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageLoadError(f"{path}: no such file")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as image:
+                image.load()
+                image = ImageOps.exif_transpose(image)
+    except (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
+        raise ImageLoadError(f"{path}: not a readable image ({error}); remove it or convert it to JPEG/PNG") from error
+    except (OSError, SyntaxError, ValueError) as error:
+        raise ImageLoadError(f"{path}: the image is damaged or truncated ({error}); re-export or remove it") from error
+    return _to_rgb8(image, path)
+
+
+def _to_rgb8(image: Image.Image, path: Path) -> np.ndarray:
+    if image.mode in ("I;16", "I;16B", "I;16L", "I"):
+        array = np.asarray(image, dtype=np.float64)
+        top = 65535.0 if array.max() > 255 else 255.0
+        image = Image.fromarray(np.clip(array / top * 255.0 + 0.5, 0, 255).astype(np.uint8), mode="L")
+    elif image.mode == "F":
+        array = np.asarray(image, dtype=np.float64)
+        image = Image.fromarray(np.clip(array * (255.0 if array.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8))
+    if image.mode in ("RGBA", "LA", "PA") or (image.mode == "P" and "transparency" in image.info):
+        rgba = image.convert("RGBA")
+        background = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
+        image = Image.alpha_composite(background, rgba)
+    image = image.convert("RGB")
+    width, height = image.size
+    if min(width, height) < MIN_SIDE:
+        raise ImageLoadError(
+            f"{path}: {width}x{height} pixels is too small (the shorter side needs at least {MIN_SIDE} px)"
+        )
+    if max(width, height) > MAX_SIDE:
+        scale = MAX_SIDE / max(width, height)
+        size = (max(MIN_SIDE, round(width * scale)), max(MIN_SIDE, round(height * scale)))
+        warnings.warn(f"{path}: {width}x{height} downscaled to {size[0]}x{size[1]}", stacklevel=3)
+        image = image.resize(size, Image.Resampling.LANCZOS)
+    return np.ascontiguousarray(np.asarray(image, dtype=np.uint8))
+
+
+def fit_long_side(width: int, height: int, long_side: int, multiple: int = 1) -> tuple[int, int]:
+    """(width, height) scaled so the longer side is ``long_side``, each rounded to a multiple of ``multiple``."""
+    scale = long_side / max(width, height)
+    return (
+        max(multiple, round(width * scale / multiple) * multiple),
+        max(multiple, round(height * scale / multiple) * multiple),
+    )
+
+
+def resize_long_side(image: np.ndarray, long_side: int, multiple: int = 1) -> np.ndarray:
+    """Resize an (H, W, 3) image with :func:`fit_long_side` (area interpolation when shrinking)."""
+    import cv2
+
+    width, height = fit_long_side(image.shape[1], image.shape[0], long_side, multiple)
+    if (width, height) == (image.shape[1], image.shape[0]):
+        return image
+    shrinking = width < image.shape[1]
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)

@@ -1,0 +1,123 @@
+"""Discriminative-text filters: keep the texts that say where you are.
+
+- ``digits``: the paper's rule, a text is kept when it holds a digit.
+- ``idf``: a text seen at many distinct places of the map tells nothing about where you are
+  ("EXIT", a hotline number); learned from the map itself.
+- ``llm``: the authors' prompt to any OpenAI-compatible chat endpoint; the digit rule still applies
+  afterwards, and any failure falls back to the digit rule with a warning.
+
+Filters are composed in order; each maps a list of normalised strings to the kept ones.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+
+import httpx
+
+from textinplace.config import LLMConfig
+from textinplace.text.normalize import normalize_text
+
+TextFilter = Callable[[Sequence[str]], list[str]]
+
+LLM_SYSTEM_PROMPT = (
+    "Text is extracted from a scene image for place recognition, such as door numbers. Please note that some "
+    'texts do not have the localization capabilities and may not be distinctive, such as "Fire Hydrant" "12345" '
+    'or "Emergency Exit". If the numbers in the text imply floor information, please make sure they belong to the '
+    "same floor. Your task is to filter the discriminative and meaningful text within the query text and respond "
+    'following the example format. For example: Query text: "4F 401 Hydrant FUNE Fire K 12345 12561112 1 4". '
+    "Answer the distinctive texts only. (If there is no distinctive texts, please reply None.) Your output: 4F, 401, 4"
+)
+
+
+def digit_filter(texts: Sequence[str]) -> list[str]:
+    """Keep the texts that contain a digit."""
+    return [t for t in texts if any(c.isdigit() for c in t)]
+
+
+class IdfFilter:
+    """Drop texts seen at more than ``max_places`` distinct places of the map.
+
+    Args:
+        place_texts: for each database image, its place key (any hashable, e.g. a floor and a
+            10 m cell) and its normalised texts.
+        max_places: the most places a text may appear at and still be kept.
+    """
+
+    def __init__(self, place_texts: Iterable[tuple[object, Sequence[str]]], max_places: int = 3):
+        places: dict[str, set] = {}
+        for place, texts in place_texts:
+            for text in texts:
+                places.setdefault(text, set()).add(place)
+        self.place_counts = {text: len(p) for text, p in places.items()}
+        self.max_places = max_places
+
+    def __call__(self, texts: Sequence[str]) -> list[str]:
+        return [t for t in texts if self.place_counts.get(t, 0) <= self.max_places]
+
+
+class LLMFilter:
+    """Ask a chat-completions endpoint which texts are distinctive (the authors' prompt).
+
+    Answers are cached per set of texts, in memory and, with ``cache_file``, in a JSON file.
+    """
+
+    def __init__(self, config: LLMConfig, cache_file: Path | None = None):
+        self.config = config.resolved()
+        self.cache_file = cache_file
+        self.cache: dict[str, list[str]] = {}
+        if cache_file is not None and cache_file.is_file():
+            self.cache = json.loads(cache_file.read_text())
+
+    def _ask(self, joined: str) -> list[str]:
+        headers = {"Authorization": f"Bearer {self.config.api_key}"} if self.config.api_key else {}
+        body = {
+            "model": self.config.model,
+            "temperature": 0,
+            "messages": [
+                {"role": "system", "content": LLM_SYSTEM_PROMPT},
+                {"role": "user", "content": f'Query text: "{joined}". Answer the distinctive texts only.'},
+            ],
+        }
+        url = self.config.base_url.rstrip("/") + "/chat/completions"
+        response = httpx.post(url, json=body, headers=headers, timeout=self.config.timeout_s)
+        response.raise_for_status()
+        answer = str(response.json()["choices"][0]["message"]["content"]).strip()
+        if answer.strip(" .").lower() == "none":
+            return []
+        return [part.strip().strip('"') for part in answer.split(",") if part.strip()]
+
+    def __call__(self, texts: Sequence[str]) -> list[str]:
+        if not texts:
+            return []
+        key = " ".join(sorted(set(texts)))
+        if key not in self.cache:
+            try:
+                kept = {normalize_text(answer) for answer in self._ask(" ".join(texts))}
+            except (httpx.HTTPError, KeyError, IndexError, TypeError, ValueError) as error:
+                warnings.warn(f"LLM filter failed ({error}); using the digit rule for this query", stacklevel=2)
+                return digit_filter(texts)
+            self.cache[key] = [t for t in texts if t in kept]
+            if self.cache_file is not None:
+                self._save()
+        return digit_filter(self.cache[key])
+
+    def _save(self) -> None:
+        tmp = self.cache_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.cache, indent=0, sort_keys=True))
+        tmp.replace(self.cache_file)
+
+
+def compose(filters: Sequence[TextFilter]) -> TextFilter:
+    """Apply ``filters`` in order."""
+
+    def apply(texts: Sequence[str]) -> list[str]:
+        kept = list(texts)
+        for text_filter in filters:
+            kept = text_filter(kept)
+        return kept
+
+    return apply

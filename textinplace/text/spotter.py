@@ -1,0 +1,157 @@
+"""The scene-text-spotting branch: the PP-OCRv6 DB detector cut into backbone + head, and its recogniser.
+
+The detector ONNX file shipped by rapidocr is cut with ``onnx`` into the backbone (input -> four stage
+outputs, strides 4/8/16/32) and the head (stages -> text probability map). The backbone is the shared
+part M1 of the ``ppocr`` configuration; the head, the DB post-processing and the recogniser form the
+rest of the branch. Nothing is downloaded: every weight comes inside the rapidocr package.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+
+from textinplace.images import resize_long_side
+
+STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
+STAGE_CHANNELS = (48, 96, 192, 384)
+DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
+
+
+@dataclass(frozen=True)
+class TextBox:
+    """One read text: the string, the recogniser's confidence and the quadrilateral (4 x [x, y])."""
+
+    text: str
+    score: float
+    quad: tuple[tuple[float, float], ...]
+
+    def to_dict(self) -> dict:
+        return {"text": self.text, "score": round(float(self.score), 4), "quad": [list(p) for p in self.quad]}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TextBox:
+        return cls(str(data["text"]), float(data["score"]), tuple(tuple(map(float, p)) for p in data["quad"]))
+
+
+def rapidocr_models_dir() -> Path:
+    import rapidocr
+
+    return Path(rapidocr.__file__).resolve().parent / "models"
+
+
+def _session(model: onnx.ModelProto | str) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = os.cpu_count() or 1
+    options.log_severity_level = 3
+    payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
+    return ort.InferenceSession(payload, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+@cache
+def _detector_parts() -> tuple[ort.InferenceSession, ort.InferenceSession]:
+    """The detector cut in two, in memory: (backbone session, head session)."""
+    model = onnx.load(str(rapidocr_models_dir() / DETECTOR_FILE))
+    extractor = onnx.utils.Extractor(model)
+    input_name = model.graph.input[0].name
+    output_name = model.graph.output[0].name
+    backbone = extractor.extract_model([input_name], list(STAGE_OUTPUTS))
+    head = extractor.extract_model(list(STAGE_OUTPUTS), [output_name])
+    return _session(backbone), _session(head)
+
+
+class PPOCRDetector:
+    """The PP-OCRv6 DB text detector as two calls: :meth:`backbone` (M1) and :meth:`boxes`.
+
+    Args:
+        long_side: the network input's longer side (pixels, rounded to a multiple of 32).
+        thresh, box_thresh, unclip_ratio: DB post-processing (rapidocr's defaults 0.3, 0.5, 1.6).
+    """
+
+    def __init__(self, long_side: int = 960, thresh: float = 0.3, box_thresh: float = 0.5, unclip_ratio: float = 1.6):
+        from rapidocr.ch_ppocr_det.utils import DBPostProcess
+
+        self.long_side = long_side
+        self._backbone, self._head = _detector_parts()
+        self._post = DBPostProcess(
+            thresh=thresh, box_thresh=box_thresh, max_candidates=1000, unclip_ratio=unclip_ratio,
+            score_mode="fast", use_dilation=True,
+        )
+
+    def prepare(self, image: np.ndarray) -> np.ndarray:
+        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, (v/255 - 0.5)/0.5."""
+        bgr = resize_long_side(image, self.long_side, multiple=32)[:, :, ::-1].astype(np.float32)
+        return np.ascontiguousarray(((bgr / 255.0 - 0.5) / 0.5).transpose(2, 0, 1)[None])
+
+    def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
+        """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
+        return self._backbone.run(None, {self._backbone.get_inputs()[0].name: network_input})
+
+    def probability(self, stages: list[np.ndarray]) -> np.ndarray:
+        """Four stage maps -> the text probability map (1, 1, H, W) at the network input's size."""
+        return self._head.run(None, dict(zip(STAGE_OUTPUTS, stages)))[0]
+
+    def boxes(self, probability: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, list[float]]:
+        """Quadrilaterals (N, 4, 2) in the original image's pixels (``image_size`` = (width, height))."""
+        boxes, scores = self._post(probability, (image_size[1], image_size[0]))
+        if len(boxes) == 0:
+            return np.zeros((0, 4, 2), np.float32), []
+        return np.asarray(boxes, np.float32), list(scores)
+
+
+@cache
+def _recognizer():
+    from rapidocr import RapidOCR
+
+    logging.getLogger("RapidOCR").setLevel(logging.ERROR)
+    engine = RapidOCR(params={"Global.log_level": "error"})
+    return engine._load_rec_model()  # the PP-OCRv6 recogniser; rapidocr is pinned to 3.10.0
+
+
+def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """The rectified crop of a quadrilateral (4, 2) from an (H, W, 3) image; tall crops turned upright."""
+    from rapidocr.utils.process_img import get_rotate_crop_image
+
+    return get_rotate_crop_image(image, np.asarray(quad, np.float32))
+
+
+def recognise(crops: list[np.ndarray]) -> list[tuple[str, float]]:
+    """Read each BGR crop with the PP-OCRv6 recogniser: [(text, confidence)]."""
+    if not crops:
+        return []
+    from rapidocr.ch_ppocr_rec import TextRecInput
+
+    output = _recognizer()(TextRecInput(img=crops))
+    return [(str(t), float(s)) for t, s in zip(output.txts, output.scores)]
+
+
+class TextSpotter:
+    """Detector boxes -> rectified crops -> recognised strings.
+
+    Call :meth:`spot` with an image, and with the detector's probability map when the shared backbone
+    has already produced it (the ``ppocr`` configuration); otherwise the detector runs on its own.
+    """
+
+    def __init__(self, detector: PPOCRDetector, min_score: float = 0.5):
+        self.detector = detector
+        self.min_score = min_score
+
+    def spot(self, image: np.ndarray, probability: np.ndarray | None = None) -> list[TextBox]:
+        """Read the texts of an RGB uint8 (H, W, 3) image."""
+        if probability is None:
+            probability = self.detector.probability(self.detector.backbone(self.detector.prepare(image)))
+        quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
+        bgr = np.ascontiguousarray(image[:, :, ::-1])
+        reads = recognise([crop_quad(bgr, q) for q in quads])
+        return [
+            TextBox(text.strip(), score, tuple((float(x), float(y)) for x, y in quad))
+            for quad, (text, score) in zip(quads, reads)
+            if score >= self.min_score and text.strip()
+        ]
