@@ -26,9 +26,11 @@ def draw_place(place: int, floor: int, jitter: int = 0, size: tuple[int, int] = 
     door = tuple(int(v) for v in rng.integers(20, 120, 3))
     image = Image.new("RGB", size, wall)
     draw = ImageDraw.Draw(image)
-    for i in range(6):  # a few place-specific posters
+    for _i in range(6):  # a few place-specific posters
         x0, y0 = (int(v) for v in rng.integers(0, [width - 80, height - 120]))
-        draw.rectangle([x0 + jitter, y0, x0 + 60 + jitter, y0 + 90], fill=tuple(int(v) for v in rng.integers(0, 255, 3)))
+        draw.rectangle(
+            [x0 + jitter, y0, x0 + 60 + jitter, y0 + 90], fill=tuple(int(v) for v in rng.integers(0, 255, 3))
+        )
     draw.rectangle([220 + jitter, 120, 420 + jitter, 470], fill=door)
     draw.rectangle([250 + jitter, 40, 390 + jitter, 105], fill=(245, 245, 245))
     font = ImageFont.truetype(FONT, 44)

@@ -13,11 +13,11 @@ from textinplace.datasets.importers import (
     floor_from_label,
     import_ie_tower,
     import_vpr_bench,
-    read_exclusions,
     safe_token,
     video_and_frame,
 )
 from textinplace.datasets.layout import LayoutError, load_eval_dataset, parse_pose
+from textinplace.evaluation.recall import read_exclusion_pairs
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 IE_TOWER = DATA / "ie-tower-dev"
@@ -81,7 +81,7 @@ def test_fake_ie_tower(tmp_path: Path) -> None:
     assert query.resolve() == (src / "processed_frames/floor3/f03_hallway_main_frame_000006.jpg").resolve()
 
     # +-2 frames of its own video: hallway 6 -> 4, 5, 7, 8; hallway 11 -> 9, 10, 12; lift 6 -> 4, 5, 7.
-    pairs = read_exclusions(out / "exclude_window2.csv")
+    pairs = set(read_exclusion_pairs(out / "exclude_window2.csv"))
     assert counts["excluded_pairs"] == len(pairs) == 10
     hallway_11 = {db for q, db in pairs if "f03_hallway_main_frame_000011" in q}
     assert {parse_pose(db).floor for db in hallway_11} == {3}

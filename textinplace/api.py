@@ -68,42 +68,58 @@ class Extractor:
         return Extraction(descriptor, texts, {"extraction": middle - start, "sts": end - middle})
 
 
+@dataclass(frozen=True)
+class ImageEntry:
+    """An image to index: its file, its key in the map (the path relative to the folder), its pose."""
+
+    path: Path
+    key: str
+    pose: Pose
+
+
+def image_entries(folder: str | Path) -> list[ImageEntry]:
+    """Every image under ``folder`` with its key and pose, all names checked before any work starts.
+
+    Raises:
+        LayoutError: an empty folder, or a file name without coordinates.
+    """
+    folder = Path(folder)
+    return [ImageEntry(p, p.relative_to(folder).as_posix(), parse_pose(p)) for p in list_images(folder)]
+
+
 def index_images(
     store: MapStore,
     extractor: Extractor,
-    images: Sequence[Path],
-    root: Path,
+    entries: Sequence[ImageEntry],
     skip_bad: bool = False,
     progress: bool = True,
     desc: str = "indexing",
 ) -> list[str]:
-    """Add the images not yet in ``store`` (keyed by path relative to ``root``); returns skipped files.
+    """Add the entries not yet in ``store``; returns the files skipped as unreadable.
 
-    Every name is checked for coordinates before any work starts. Records are written in batches,
-    so an interrupted run keeps what it finished and resumes there.
+    Records are written in batches, so an interrupted run keeps what it finished and resumes there.
 
     Raises:
-        LayoutError: a file name without coordinates.
         ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
     """
-    todo = [(p, p.relative_to(root).as_posix()) for p in images]
-    poses = {key: parse_pose(p) for p, key in todo}
-    todo = [(p, key) for p, key in todo if key not in store]
+    todo = [e for e in entries if e.key not in store]
     skipped: list[str] = []
     records: list[MapRecord] = []
     descriptors: list[np.ndarray] = []
     try:
-        for path, key in tqdm(todo, desc=desc, unit="img", disable=not progress):
+        for entry in tqdm(todo, desc=desc, unit="img", disable=not progress or not todo):
             try:
-                image = load_image(path)
+                image = load_image(entry.path)
             except ImageLoadError as error:
                 if not skip_bad:
                     raise
                 warnings.warn(str(error), stacklevel=2)
-                skipped.append(str(path))
+                skipped.append(str(entry.path))
                 continue
             extraction = extractor(image)
-            records.append(MapRecord(key, str(path.resolve()), poses[key], extraction.texts, extraction.seconds))
+            records.append(
+                MapRecord(entry.key, str(entry.path.resolve()), entry.pose, extraction.texts, extraction.seconds)
+            )
             descriptors.append(extraction.descriptor)
             if len(records) >= FLUSH_EVERY:
                 store.add(records, np.stack(descriptors))
@@ -125,11 +141,10 @@ def build_map(
 
     Images already in the map are skipped; a map of another configuration is refused (MapError).
     """
-    images_dir = Path(images_dir)
-    images = list_images(images_dir)
+    entries = image_entries(images_dir)
     extractor = Extractor(model)
     store = MapStore.create(map_dir, extractor.model, extractor.descriptor_dim)
-    index_images(store, extractor, images, images_dir, skip_bad=skip_bad, progress=progress)
+    index_images(store, extractor, entries, skip_bad=skip_bad, progress=progress)
     return store
 
 
@@ -149,10 +164,18 @@ class Candidate:
 
     def to_dict(self) -> dict:
         return {
-            "rank": self.rank, "vpr_rank": self.vpr_rank, "image": self.key, "path": self.path,
-            "x": self.pose.x, "y": self.pose.y, "floor": self.pose.floor, "heading": self.pose.heading,
-            "distance": round(self.distance, 6), "text_score": round(self.text_score, 4),
-            "matched_texts": self.matched_texts, "texts": self.texts,
+            "rank": self.rank,
+            "vpr_rank": self.vpr_rank,
+            "image": self.key,
+            "path": self.path,
+            "x": self.pose.x,
+            "y": self.pose.y,
+            "floor": self.pose.floor,
+            "heading": self.pose.heading,
+            "distance": round(self.distance, 6),
+            "text_score": round(self.text_score, 4),
+            "matched_texts": self.matched_texts,
+            "texts": self.texts,
         }
 
 
@@ -167,7 +190,8 @@ class Localization:
 
     def to_dict(self) -> dict:
         return {
-            "query": self.query, "query_texts": self.query_texts,
+            "query": self.query,
+            "query_texts": self.query_texts,
             "seconds": {k: round(v, 5) for k, v in self.seconds.items()},
             "candidates": [c.to_dict() for c in self.candidates],
         }
@@ -196,7 +220,9 @@ class Reranker:
                 query_filters.append(digit_filter)
                 database_filters.append(digit_filter)
             elif name == "idf":
-                idf = IdfFilter(((place_key(r.pose), set(t)) for r, t in zip(records, normalised)), config.idf_max_places)
+                idf = IdfFilter(
+                    ((place_key(r.pose), set(t)) for r, t in zip(records, normalised)), config.idf_max_places
+                )
                 query_filters.append(idf)
                 database_filters.append(idf)
             elif name == "llm":
@@ -246,10 +272,19 @@ class Localizer:
                 break
             index = int(indices[0][position])
             record = self.records[index]
-            candidates.append(Candidate(
-                rank, int(position), record.key, record.path, record.pose, float(distances[0][position]),
-                float(score), matched, self.reranker.database_texts[index],
-            ))
+            candidates.append(
+                Candidate(
+                    rank,
+                    int(position),
+                    record.key,
+                    record.path,
+                    record.pose,
+                    float(distances[0][position]),
+                    float(score),
+                    matched,
+                    self.reranker.database_texts[index],
+                )
+            )
         return Localization(name, query_texts, candidates, seconds)
 
     def localize(self, image: str | Path | np.ndarray, top: int | None = 10) -> Localization:
@@ -257,4 +292,3 @@ class Localizer:
         name = "<array>" if isinstance(image, np.ndarray) else str(image)
         array = image if isinstance(image, np.ndarray) else load_image(image)
         return self.localize_extraction(name, self.extractor(array), top)
-

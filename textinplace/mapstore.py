@@ -59,8 +59,9 @@ CREATE TABLE IF NOT EXISTS images (
 class MapStore:
     """Open with :meth:`create` (new or matching map) or :meth:`open` (an existing map as it is)."""
 
-    def __init__(self, root: Path, connection: sqlite3.Connection, index: faiss.Index, model: ModelConfig,
-                 fingerprint: str):
+    def __init__(
+        self, root: Path, connection: sqlite3.Connection, index: faiss.Index, model: ModelConfig, fingerprint: str
+    ):
         self.root = root
         self.fingerprint = fingerprint
         self._db = connection
@@ -148,8 +149,17 @@ class MapStore:
         self._db.executemany(
             "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             [
-                (start + i, r.key, r.path, r.pose.x, r.pose.y, r.pose.floor, r.pose.heading,
-                 json.dumps([t.to_dict() for t in r.texts]), json.dumps(r.seconds))
+                (
+                    start + i,
+                    r.key,
+                    r.path,
+                    r.pose.x,
+                    r.pose.y,
+                    r.pose.floor,
+                    r.pose.heading,
+                    json.dumps([t.to_dict() for t in r.texts]),
+                    json.dumps(r.seconds),
+                )
                 for i, r in enumerate(records)
             ],
         )
@@ -184,8 +194,9 @@ class MapStore:
 
 def _record(row: tuple) -> MapRecord:
     idx, key, path, x, y, floor, heading, texts, seconds = row
-    return MapRecord(key, path, Pose(x, y, floor, heading), [TextBox.from_dict(t) for t in json.loads(texts)],
-                     json.loads(seconds))
+    return MapRecord(
+        key, path, Pose(x, y, floor, heading), [TextBox.from_dict(t) for t in json.loads(texts)], json.loads(seconds)
+    )
 
 
 def _write_index(index: faiss.Index, path: Path) -> None:
@@ -199,5 +210,7 @@ def _write_index(index: faiss.Index, path: Path) -> None:
 
 
 def _describe(model: ModelConfig, fingerprint: str) -> str:
-    return f"backbone={model.backbone}, aggregator={model.aggregator}, checkpoint={model.checkpoint}, " \
+    return (
+        f"backbone={model.backbone}, aggregator={model.aggregator}, checkpoint={model.checkpoint}, "
         f"fingerprint {fingerprint}"
+    )

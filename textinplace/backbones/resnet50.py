@@ -89,7 +89,7 @@ def boq_key_map(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     for key, value in state_dict.items():
         for old, new in BOQ_PREFIXES.items():
             if key.startswith(old):
-                renamed[new + key[len(old):]] = value
+                renamed[new + key[len(old) :]] = value
                 break
         else:
             renamed[key] = value

@@ -95,15 +95,6 @@ def window_exclusions(
     ]
 
 
-def read_exclusions(path: str | Path) -> set[tuple[str, str]]:
-    """The (query file name, database file name) pairs of an ``exclude_*.csv`` written by an importer."""
-    with open(path, newline="", encoding="utf-8") as f:
-        rows = list(csv.reader(f))
-    if not rows or tuple(rows[0]) != EXCLUSION_HEADER:
-        raise LayoutError(f"{path}: an exclusion file starts with the header '{','.join(EXCLUSION_HEADER)}'")
-    return {(row[0], row[1]) for row in rows[1:] if row}
-
-
 def _read_csv(csv_path: Path) -> list[dict[str, str]]:
     if not csv_path.is_file():
         raise LayoutError(f"{csv_path}: no such file; an IE Tower folder holds dataset.csv and processed_frames/")

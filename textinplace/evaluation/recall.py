@@ -22,7 +22,9 @@ def positives(database: Sequence[Pose], queries: Sequence[Pose], threshold_m: fl
     return result
 
 
-def recall_at(rankings: Sequence[np.ndarray], positive_sets: Sequence[np.ndarray], ks: Sequence[int]) -> dict[str, float]:
+def recall_at(
+    rankings: Sequence[np.ndarray], positive_sets: Sequence[np.ndarray], ks: Sequence[int]
+) -> dict[str, float]:
     """Percent of queries with a positive among their first k retrieved, for each k.
 
     Args:
@@ -41,23 +43,37 @@ def recall_at(rankings: Sequence[np.ndarray], positive_sets: Sequence[np.ndarray
     return {f"R@{k}": round(float(np.mean(first < k) * 100.0), 2) for k in ks}
 
 
-def read_exclusions(path: str | Path, query_names: Sequence[str], database_names: Sequence[str]) -> list[set[int]]:
-    """Read a CSV of (query name, database name) pairs to ignore: per query, the database indices.
+def read_exclusion_pairs(path: str | Path) -> list[tuple[str, str]]:
+    """The (query file name, database file name) rows of an exclusion CSV; a header row is skipped.
 
     Raises:
-        LayoutError: a missing file or a row naming an image the dataset does not have.
+        LayoutError: a missing file or a row without two names.
     """
     path = Path(path)
     if not path.is_file():
         raise LayoutError(f"{path}: exclusion file not found")
+    pairs = []
+    with path.open(newline="", encoding="utf-8-sig") as handle:
+        for line, row in enumerate(csv.reader(handle), start=1):
+            if not row or (line == 1 and row[0] in ("query", "query_name")):
+                continue
+            if len(row) < 2:
+                raise LayoutError(f"{path}:{line}: expected 'query name,database name', got {row}")
+            pairs.append((row[0].strip(), row[1].strip()))
+    return pairs
+
+
+def read_exclusions(path: str | Path, query_names: Sequence[str], database_names: Sequence[str]) -> list[set[int]]:
+    """Per query, the database indices an exclusion CSV tells to ignore.
+
+    Raises:
+        LayoutError: as :func:`read_exclusion_pairs`, or a row naming an image the dataset does not have.
+    """
     query_index = {name: i for i, name in enumerate(query_names)}
     db_index = {name: i for i, name in enumerate(database_names)}
     excluded: list[set[int]] = [set() for _ in query_names]
-    with path.open(newline="") as handle:
-        for line, row in enumerate(csv.reader(handle), start=1):
-            if not row or row[0] in ("query", "query_name"):
-                continue
-            if len(row) < 2 or row[0] not in query_index or row[1] not in db_index:
-                raise LayoutError(f"{path}:{line}: {row} does not name a query and a database image of this dataset")
-            excluded[query_index[row[0]]].add(db_index[row[1]])
+    for query, database in read_exclusion_pairs(path):
+        if query not in query_index or database not in db_index:
+            raise LayoutError(f"{path}: ({query}, {database}) does not name a query and a database image here")
+        excluded[query_index[query]].add(db_index[database])
     return excluded

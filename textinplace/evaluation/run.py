@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from textinplace.api import Extractor, Reranker, index_images
+from textinplace.api import Extractor, Reranker, image_entries, index_images
 from textinplace.config import Config
 from textinplace.datasets.layout import load_eval_dataset
 from textinplace.evaluation.recall import positives, read_exclusions, recall_at
@@ -47,26 +47,28 @@ def evaluate(
     config = config or Config()
     dataset_dir = Path(dataset_dir)
     dataset = load_eval_dataset(dataset_dir)
+    entries = {side: image_entries(dataset_dir / side) for side in ("database", "queries")}
     cache = Path(cache_dir) if cache_dir else default_cache_dir(dataset_dir)
     extractor = Extractor(config.model)
     fingerprint = config.model.fingerprint()
     stores = {}
-    for side, images in (("database", dataset.database), ("queries", dataset.queries)):
+    for side, side_entries in entries.items():
         store = MapStore.create(cache / f"{side}-{fingerprint}", extractor.model, extractor.descriptor_dim)
-        index_images(store, extractor, images, dataset_dir / side, progress=progress, desc=f"indexing {side}")
+        index_images(store, extractor, side_entries, progress=progress, desc=f"indexing {side}")
         stores[side] = store
     db_records = stores["database"].records()
     query_records = stores["queries"].records()
     db_position = {r.key: i for i, r in enumerate(db_records)}
     query_position = {r.key: i for i, r in enumerate(query_records)}
-    db_keys = [p.relative_to(dataset_dir / "database").as_posix() for p in dataset.database]
-    query_keys = [p.relative_to(dataset_dir / "queries").as_posix() for p in dataset.queries]
+    db_keys = [e.key for e in entries["database"]]
+    query_keys = [e.key for e in entries["queries"]]
     # map positions of this dataset's images (a cache may hold more, from an earlier, larger folder)
     db_rows = np.array([db_position[k] for k in db_keys])
     row_to_db = {row: i for i, row in enumerate(db_rows)}
     excluded = (
         read_exclusions(exclude, [Path(k).name for k in query_keys], [Path(k).name for k in db_keys])
-        if exclude else [set() for _ in query_keys]
+        if exclude
+        else [set() for _ in query_keys]
     )
     positive_sets = positives(dataset.database_poses, dataset.query_poses, threshold_m)
     reranker = Reranker(config.rerank, [db_records[r] for r in db_rows], cache)
@@ -89,15 +91,20 @@ def evaluate(
         new_ranking = ranking[reranked.order]
         vpr_rankings.append(ranking)
         rerank_rankings.append(new_ranking)
-        per_query.append({
-            "query": key, "floor": dataset.query_poses[q].floor, "query_texts": query_texts,
-            "vpr_top1": db_keys[ranking[0]], "rerank_top1": db_keys[new_ranking[0]],
-            "vpr_correct": bool(np.isin(ranking[:1], positive_sets[q]).any()),
-            "rerank_correct": bool(np.isin(new_ranking[:1], positive_sets[q]).any()),
-            "matched_texts": reranked.matched[0] if len(reranked.matched) else [],
-            "vpr_top1_texts": reranker.database_texts[ranking[0]],
-            "rerank_top1_texts": reranker.database_texts[new_ranking[0]],
-        })
+        per_query.append(
+            {
+                "query": key,
+                "floor": dataset.query_poses[q].floor,
+                "query_texts": query_texts,
+                "vpr_top1": db_keys[ranking[0]],
+                "rerank_top1": db_keys[new_ranking[0]],
+                "vpr_correct": bool(np.isin(ranking[:1], positive_sets[q]).any()),
+                "rerank_correct": bool(np.isin(new_ranking[:1], positive_sets[q]).any()),
+                "matched_texts": reranked.matched[0] if len(reranked.matched) else [],
+                "vpr_top1_texts": reranker.database_texts[ranking[0]],
+                "rerank_top1_texts": reranker.database_texts[new_ranking[0]],
+            }
+        )
 
     results = {}
     floors = sorted({p.floor for p in dataset.query_poses})
@@ -107,7 +114,9 @@ def evaluate(
         results[name] = {
             "num_queries": int(len(members)),
             "vpr": recall_at([vpr_rankings[i] for i in members], [positive_sets[i] for i in members], recall_values),
-            "rerank": recall_at([rerank_rankings[i] for i in members], [positive_sets[i] for i in members], recall_values),
+            "rerank": recall_at(
+                [rerank_rankings[i] for i in members], [positive_sets[i] for i in members], recall_values
+            ),
         }
     stage_ms = {
         stage: 1000.0 * float(np.mean([query_records[query_position[k]].seconds.get(stage, 0.0) for k in query_keys]))

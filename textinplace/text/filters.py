@@ -100,10 +100,11 @@ class LLMFilter:
             except (httpx.HTTPError, KeyError, IndexError, TypeError, ValueError) as error:
                 warnings.warn(f"LLM filter failed ({error}); using the digit rule for this query", stacklevel=2)
                 return digit_filter(texts)
-            self.cache[key] = [t for t in texts if t in kept]
+            self.cache[key] = sorted(kept & set(texts))
             if self.cache_file is not None:
                 self._save()
-        return digit_filter(self.cache[key])
+        kept = set(self.cache[key])
+        return digit_filter([t for t in texts if t in kept])
 
     def _save(self) -> None:
         tmp = self.cache_file.with_suffix(".tmp")

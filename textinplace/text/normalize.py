@@ -4,8 +4,23 @@ from __future__ import annotations
 
 import re
 
-_CONFUSIONS = str.maketrans({"O": "0", "o": "0", "D": "0", "Q": "0", "I": "1", "l": "1", "i": "1", "|": "1",
-                             "S": "5", "s": "5", "B": "8", "Z": "2", "z": "2"})
+_CONFUSIONS = str.maketrans(
+    {
+        "O": "0",
+        "o": "0",
+        "D": "0",
+        "Q": "0",
+        "I": "1",
+        "l": "1",
+        "i": "1",
+        "|": "1",
+        "S": "5",
+        "s": "5",
+        "B": "8",
+        "Z": "2",
+        "z": "2",
+    }
+)
 _PUNCTUATION = re.compile(r"[^\w]+", re.UNICODE)
 _NUMBER_LIKE = re.compile(r"^(?=.*\d)[\w]+$")
 

@@ -41,13 +41,16 @@ def string_similarity(a: str, b: str) -> float:
     """Similarity in [0, 1] that forgives misread letters but never a different number.
 
     The digit sequences (after the O/I/S/B confusion fix) must agree, so "4O1" ~ "401" and
-    "ROOM401" ~ "401" match while "401" and "402" do not; beyond that, rapidfuzz's ratio, or its
-    partial ratio (one string inside the other) weighted by 0.9.
+    "ROOM401" ~ "401" match while "401" and "402" do not. Strings equal after the confusion fix
+    score 0.95; others rapidfuzz's ratio, or its partial ratio (one string inside the other)
+    weighted by 0.9.
     """
     if a == b:
         return 1.0
     if not a or not b or _digits(a) != _digits(b):
         return 0.0
+    if fix_digit_confusions(a) == fix_digit_confusions(b):
+        return 0.95
     return max(fuzz.ratio(a, b), 0.9 * fuzz.partial_ratio(a, b)) / 100.0
 
 

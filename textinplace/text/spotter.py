@@ -81,8 +81,12 @@ class PPOCRDetector:
         self.long_side = long_side
         self._backbone, self._head = _detector_parts()
         self._post = DBPostProcess(
-            thresh=thresh, box_thresh=box_thresh, max_candidates=1000, unclip_ratio=unclip_ratio,
-            score_mode="fast", use_dilation=True,
+            thresh=thresh,
+            box_thresh=box_thresh,
+            max_candidates=1000,
+            unclip_ratio=unclip_ratio,
+            score_mode="fast",
+            use_dilation=True,
         )
 
     def prepare(self, image: np.ndarray) -> np.ndarray:
@@ -155,3 +159,9 @@ class TextSpotter:
             for quad, (text, score) in zip(quads, reads)
             if score >= self.min_score and text.strip()
         ]
+
+
+def finds_text(detector: PPOCRDetector, image: np.ndarray) -> bool:
+    """The paper's query rule: does the detector find any text box in the RGB (H, W, 3) image?"""
+    probability = detector.probability(detector.backbone(detector.prepare(image)))
+    return len(detector.boxes(probability, (image.shape[1], image.shape[0]))[0]) > 0

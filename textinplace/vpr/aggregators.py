@@ -101,9 +101,7 @@ class BoQ(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if features.ndim != 4 or features.shape[1] != self.in_channels:
-            raise ValueError(
-                f"BoQ expects (B, {self.in_channels}, H, W) features, got shape {tuple(features.shape)}"
-            )
+            raise ValueError(f"BoQ expects (B, {self.in_channels}, H, W) features, got shape {tuple(features.shape)}")
         tokens = self.norm_input(self.proj_c(features).flatten(2).transpose(1, 2))
         outs = []
         for block in self.boqs:

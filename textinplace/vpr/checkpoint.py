@@ -105,5 +105,5 @@ def load_checkpoint(path: str | Path, backbone: Backbone, aggregator: str) -> di
         )
     for name, part in parts.items():
         prefix = f"{name}."
-        part.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+        part.load_state_dict({k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)})
     return dict(meta.get("card") or {})

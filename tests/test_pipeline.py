@@ -1,0 +1,135 @@
+"""End to end on drawn scenes: places on two floors that differ only by their door numbers."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+from scenes import draw_place, write_two_floor_dataset
+from typer.testing import CliRunner
+
+from textinplace.api import Extractor, Localizer, build_map
+from textinplace.cli import app
+from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.datasets.layout import Pose, format_name
+from textinplace.evaluation.run import evaluate
+from textinplace.images import ImageLoadError
+from textinplace.mapstore import MapError, MapStore
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_two_floor_dataset(tmp_path_factory.mktemp("two_floors"))
+
+
+@pytest.fixture(scope="module")
+def effnet_result(dataset):
+    return evaluate(dataset, Config(ModelConfig(backbone="effnet")), recall_values=(1, 5), progress=False)
+
+
+def test_vpr_alone_confuses_floors_and_reranking_fixes_it(effnet_result):
+    overall = effnet_result["results"]["all"]
+    assert overall["vpr"]["R@1"] <= 70.0  # the twin place on the other floor looks the same
+    assert overall["rerank"]["R@1"] == 100.0
+    assert effnet_result["queries_with_text"] == 6
+    assert set(effnet_result["latency_ms"]) == {"extraction", "retrieval", "sts", "rerank"}
+    assert set(effnet_result["results"]) == {"all", "floor 1", "floor 2"}
+
+
+def test_second_evaluation_reuses_both_maps(dataset, effnet_result, monkeypatch):
+    def fail(*args):
+        raise AssertionError("an image was extracted again")
+
+    monkeypatch.setattr(Extractor, "__call__", fail)
+    again = evaluate(dataset, Config(ModelConfig(backbone="effnet"), RerankConfig(score="fuzzy")), progress=False)
+    assert again["results"]["all"]["rerank"]["R@1"] == 100.0
+
+
+def test_shared_backbone_feeds_both_branches():
+    extractor = Extractor(ModelConfig(backbone="ppocr"))
+    image = draw_place(1, 4)
+    extraction = extractor(image)
+    assert extraction.descriptor.shape == (384,) and abs(np.linalg.norm(extraction.descriptor) - 1) < 1e-5
+    assert [t.text for t in extraction.texts] == ["402"]
+    assert [t.text for t in extractor.spotter.spot(image)] == ["402"]  # same as the detector run on its own
+
+
+def test_index_localize_and_eval_commands(dataset, tmp_path):
+    map_dir = tmp_path / "map"
+    result = runner.invoke(app, ["index", str(dataset / "database"), str(map_dir), "--backbone", "effnet"])
+    assert result.exit_code == 0, result.output
+    query = next((dataset / "queries").glob("@30.00@0.00@2@*"))
+    result = runner.invoke(app, ["localize", str(map_dir), str(query), "--json", "--top", "3"])
+    assert result.exit_code == 0, result.output
+    answer = json.loads(result.output)[0]
+    assert answer["query_texts"] == ["202"]
+    best = answer["candidates"][0]
+    assert (best["floor"], best["x"], best["matched_texts"]) == (2, 30.0, ["202"])
+    report = tmp_path / "r.json"
+    result = runner.invoke(
+        app,
+        [
+            "eval",
+            str(dataset),
+            "--backbone",
+            "effnet",
+            "--recall",
+            "1,5",
+            "--json",
+            str(report),
+            "--cache",
+            str(tmp_path / "cache"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    written = json.loads(report.read_text())
+    assert {"num_queries", "num_database", "config", "results", "latency_ms"} <= set(written)
+    assert written["results"]["all"]["rerank"] == {"R@1": 100.0, "R@5": 100.0}
+    assert "floor 2" in result.output and "latency per query" in result.output
+
+
+def test_map_of_another_configuration_is_refused(dataset, tmp_path):
+    build_map(dataset / "database", tmp_path / "map", ModelConfig(backbone="effnet"), progress=False)
+    result = runner.invoke(app, ["index", str(dataset / "database"), str(tmp_path / "map"), "--backbone", "ppocr"])
+    assert result.exit_code == 2 and "another configuration" in result.output
+    with pytest.raises(MapError):
+        build_map(dataset / "database", tmp_path / "map", ModelConfig(backbone="ppocr"), progress=False)
+
+
+def test_indexing_resumes_and_bad_images_leave_a_consistent_map(dataset, tmp_path):
+    images = tmp_path / "images"
+    shutil.copytree(dataset / "database", images)
+    broken = images / format_name(Pose(90.0, 0.0, 1, 0.0), "broken")
+    broken.write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    model = ModelConfig(backbone="effnet")
+    with pytest.raises(ImageLoadError, match="broken"):
+        build_map(images, tmp_path / "map", model, progress=False)
+    kept = len(MapStore.open(tmp_path / "map"))  # what was done before the bad file is kept
+    with pytest.warns(UserWarning, match="broken"):
+        store = build_map(images, tmp_path / "map", model, skip_bad=True, progress=False)
+    assert len(store) == 6 >= kept
+    Image.fromarray(draw_place(0, 3)).save(images / format_name(Pose(0.0, 0.0, 3, 0.0), "f3p0"))
+    broken.unlink()
+    assert len(build_map(images, tmp_path / "map", model, progress=False)) == 7
+    localizer = Localizer(tmp_path / "map", RerankConfig(top_k=10))
+    assert localizer.localize(draw_place(0, 3), top=1).candidates[0].pose.floor == 3
+
+
+def test_bad_folders_and_names_get_clear_messages(dataset, tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = runner.invoke(app, ["index", str(tmp_path / "empty"), str(tmp_path / "map")])
+    assert result.exit_code == 2 and "no images found" in result.output
+    (tmp_path / "unnamed").mkdir()
+    Image.fromarray(draw_place(0, 1)).save(tmp_path / "unnamed" / "frame_0001.jpg")
+    result = runner.invoke(app, ["index", str(tmp_path / "unnamed"), str(tmp_path / "map")])
+    assert result.exit_code == 2 and "frame_0001.jpg" in result.output and "no coordinates" in result.output
+    assert not (tmp_path / "map").exists()
+    result = runner.invoke(app, ["eval", str(tmp_path / "unnamed")])
+    assert result.exit_code == 2 and "database/" in result.output
+    result = runner.invoke(app, ["index", str(dataset / "database"), str(tmp_path / "m2"), "--backbone", "resnet50"])
+    assert result.exit_code == 2 and "checkpoint" in result.output

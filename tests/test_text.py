@@ -1,0 +1,110 @@
+"""Normalisation, filters (digits, idf, llm over a loopback server), scores and re-ranking."""
+
+from __future__ import annotations
+
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import numpy as np
+import pytest
+
+from textinplace.config import LLMConfig
+from textinplace.rerank import rerank
+from textinplace.text.filters import LLM_SYSTEM_PROMPT, IdfFilter, LLMFilter, compose, digit_filter
+from textinplace.text.normalize import fix_digit_confusions, normalize_text
+from textinplace.text.scores import chars_score, fuzzy_score, get_score, paper_score, string_similarity
+
+
+def test_normalize_and_digit_confusions():
+    assert normalize_text("Room 4O1.") == "ROOM4O1"
+    assert normalize_text("Room 4O1.", fix_confusions=True) == "ROOM401"
+    assert normalize_text("fire-hydrant") == "FIREHYDRANT"
+    assert [fix_digit_confusions(t) for t in ("4O1", "5l2", "B2", "EXIT", "4F")] == ["401", "512", "B2", "EXIT", "4F"]
+
+
+def test_digit_filter_and_composition():
+    assert digit_filter(["EXIT", "401", "4F", "FIREHYDRANT"]) == ["401", "4F"]
+    idf = IdfFilter([((f, 0, 0), ["EXIT", f"{f}01", "12345"]) for f in range(1, 6)], max_places=2)
+    assert idf(["EXIT", "301", "12345", "UNSEEN"]) == ["301", "UNSEEN"]
+    assert compose([digit_filter, idf])(["EXIT", "301", "12345", "CAFE"]) == ["301"]
+
+
+def test_scores():
+    assert paper_score(["401", "4F"], ["401", "EXIT"]) == (0.5, ["401"])
+    assert chars_score(["401", "4F"], ["401"]) == (3 / 5, ["401"])
+    assert paper_score([], ["401"]) == (0.0, [])
+    assert string_similarity("4O1", "401") == 0.95
+    assert string_similarity("ROOM401", "401") >= 0.8
+    assert string_similarity("401", "402") == 0.0
+    assert string_similarity("ROOM401", "ROOM402") == 0.0
+    assert fuzzy_score(["4O1"], ["401"]) == (pytest.approx(0.95), ["4O1"]) and fuzzy_score(["4O1"], ["402"])[0] == 0.0
+    assert chars_score(["4O1"], ["401"])[0] == 0.0  # exact matching misses the OCR error
+    with pytest.raises(ValueError, match="unknown score"):
+        get_score("cosine")
+
+
+def test_rerank_is_stable_and_keeps_vpr_order_without_text():
+    candidates = [["EXIT"], ["401"], ["402"], ["401", "4F"], []]
+    result = rerank(["401"], candidates, paper_score)
+    assert result.order.tolist() == [1, 3, 0, 2, 4]  # ties keep the VPR order
+    assert result.matched[0] == ["401"]
+    unchanged = rerank([], candidates, paper_score)
+    assert unchanged.order.tolist() == [0, 1, 2, 3, 4] and not unchanged.scores.any()
+
+
+class ChatHandler(BaseHTTPRequestHandler):
+    requests: list[dict] = []
+    reply = "4F, 401"
+
+    def do_POST(self):  # noqa: N802 - the http.server API
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        ChatHandler.requests.append({"path": self.path, "body": body, "auth": self.headers.get("Authorization")})
+        payload = json.dumps({"choices": [{"message": {"role": "assistant", "content": ChatHandler.reply}}]}).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(payload)))
+        self.end_headers()
+        self.wfile.write(payload)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture()
+def chat_server():
+    server = HTTPServer(("127.0.0.1", 0), ChatHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    ChatHandler.requests.clear()
+    yield f"http://127.0.0.1:{server.server_address[1]}/v1"
+    server.shutdown()
+
+
+def test_llm_filter_uses_the_authors_prompt_caches_and_applies_the_digit_rule(chat_server, tmp_path):
+    ChatHandler.reply = "4F, 401, EXIT"
+    llm = LLMFilter(LLMConfig(base_url=chat_server, model="tiny", api_key="k"), cache_file=tmp_path / "cache.json")
+    assert llm(["4F", "401", "EXIT", "12345"]) == ["4F", "401"]  # EXIT kept by the LLM, dropped by digits
+    assert llm(["401", "4F", "EXIT", "12345"]) == ["401", "4F"]  # same set: answered from the cache
+    assert len(ChatHandler.requests) == 1
+    request = ChatHandler.requests[0]
+    assert request["path"] == "/v1/chat/completions" and request["auth"] == "Bearer k"
+    assert request["body"]["messages"][0]["content"] == LLM_SYSTEM_PROMPT
+    assert (
+        request["body"]["messages"][1]["content"]
+        == 'Query text: "4F 401 EXIT 12345". Answer the distinctive texts only.'
+    )
+    assert LLMFilter(LLMConfig(base_url=chat_server), cache_file=tmp_path / "cache.json").cache  # persisted
+    ChatHandler.reply = "None"
+    assert llm(["EXIT"]) == []
+
+
+def test_llm_filter_falls_back_to_digits_with_a_warning():
+    llm = LLMFilter(LLMConfig(base_url="http://127.0.0.1:9/v1", model="m", timeout_s=0.5))
+    with pytest.warns(UserWarning, match="LLM filter failed"):
+        assert llm(["EXIT", "401"]) == ["401"]
+
+
+def test_rerank_arrays_are_numpy():
+    result = rerank(["1"], [["1"]], chars_score)
+    assert isinstance(result.order, np.ndarray) and result.scores.tolist() == [1.0]

@@ -1,0 +1,78 @@
+"""BoQ and GeM shapes, the ResNet-50 layout, and checkpoint loading on state dicts built here."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from textinplace.backbones.resnet50 import BOQ_PREFIXES, ResNet50Backbone
+from textinplace.vpr.aggregators import BoQ, gem
+from textinplace.vpr.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+
+def test_gem_is_unit_norm_and_checks_its_input():
+    out = gem(torch.rand(2, 16, 5, 7))
+    assert out.shape == (2, 16) and torch.allclose(out.norm(dim=1), torch.ones(2))
+    with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
+        gem(torch.rand(16, 5))
+
+
+def test_boq_resnet50_layout_gives_16384_unit_descriptors():
+    boq = BoQ(in_channels=1024, proj_channels=512, num_queries=64, num_layers=2, row_dim=32).eval()
+    with torch.no_grad():
+        out = boq(torch.rand(2, 1024, 8, 10))
+    assert out.shape == (2, 16384) and boq.output_dim == 16384
+    assert torch.allclose(out.norm(dim=1), torch.ones(2), atol=1e-5)
+    with pytest.raises(ValueError, match="1024"):
+        boq(torch.rand(1, 512, 4, 4))
+
+
+def test_resnet50_backbone_shapes():
+    backbone = ResNet50Backbone(long_side=128)
+    shared = backbone.shared(torch.randint(0, 255, (96, 128, 3), dtype=torch.uint8).numpy())
+    assert shared[0].shape == (1, 256, 24, 32)  # stride 4, 256 channels
+    assert backbone.describe(shared).shape == (16384,)
+
+
+def boq_release_state_dict(backbone: ResNet50Backbone) -> dict[str, torch.Tensor]:
+    """Our weights under the key names of the Bag-of-Queries resnet50_16384.pth file."""
+    inverse = {new: old for old, new in BOQ_PREFIXES.items()}
+    state = {}
+    for name, part in backbone.parts().items():
+        for key, value in part.state_dict().items():
+            full = f"{name}.{key}"
+            prefix = next(p for p in inverse if full.startswith(p))
+            state[inverse[prefix] + full[len(prefix) :]] = value.clone()
+    return state
+
+
+def test_boq_release_and_dataparallel_checkpoints_load(tmp_path):
+    source = ResNet50Backbone()
+    torch.nn.init.normal_(source.vpr_branch.aggregator.fc.weight)
+    released = tmp_path / "resnet50_16384.pth"
+    torch.save(boq_release_state_dict(source), released)
+    target = ResNet50Backbone()
+    load_checkpoint(released, target, "boq")
+    assert torch.equal(target.vpr_branch.aggregator.fc.weight, source.vpr_branch.aggregator.fc.weight)
+    assert torch.equal(target.m1.conv1.weight, source.m1.conv1.weight)
+    wrapped = tmp_path / "textinplace.pth"
+    torch.save({"model_state_dict": {f"module.{k}": v for k, v in boq_release_state_dict(source).items()}}, wrapped)
+    load_checkpoint(wrapped, ResNet50Backbone(), "boq")
+
+
+def test_own_format_round_trip_and_refusals(tmp_path):
+    source = ResNet50Backbone()
+    path = save_checkpoint(tmp_path / "head.pt", source, "boq", {"data": "test"})
+    assert load_checkpoint(path, ResNet50Backbone(), "boq") == {"data": "test"}
+    with pytest.raises(CheckpointError, match="aggregator 'boq'"):
+        load_checkpoint(path, ResNet50Backbone(aggregator="gem"), "gem")
+    partial = tmp_path / "partial.pth"
+    torch.save({k: v for k, v in boq_release_state_dict(source).items() if "aggregator" not in k}, partial)
+    with pytest.raises(CheckpointError, match="does not fit"):
+        load_checkpoint(partial, ResNet50Backbone(), "boq")
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        load_checkpoint(junk, ResNet50Backbone(), "boq")
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt", ResNet50Backbone(), "boq")

@@ -1,0 +1,260 @@
+"""The ``textinplace`` command: a thin layer over :mod:`textinplace.api` and friends."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from textinplace.config import Config, ModelConfig, RerankConfig
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
+import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
+app.add_typer(import_app, name="import")
+console = Console()
+errors = Console(stderr=True)
+
+Backbone = Annotated[str, typer.Option(help="ppocr (shared), effnet (separate models) or resnet50")]
+Aggregator = Annotated[str, typer.Option(help="gem (training-free) or boq (needs a checkpoint)")]
+Checkpoint = Annotated[str | None, typer.Option(help="VPR-branch checkpoint: a file or a shipped name")]
+DetSide = Annotated[int, typer.Option(help="longer image side the text detector sees (px)")]
+VprSide = Annotated[int, typer.Option(help="longer image side the VPR branch sees (effnet, resnet50)")]
+TopK = Annotated[int, typer.Option("--k", help="VPR candidates re-ranked by text")]
+Filters = Annotated[str, typer.Option(help="comma-separated text filters, in order: digits, idf, llm")]
+ScoreOpt = Annotated[str, typer.Option(help="text score: paper, chars or fuzzy")]
+Confusions = Annotated[bool, typer.Option(help="read O/I/S/B as 0/1/5/8 inside number-like texts")]
+
+DEFAULTS = ModelConfig()
+RERANK = RerankConfig()
+DEFAULT_FILTERS = ",".join(RERANK.filters)
+
+
+def _model(backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int) -> ModelConfig:
+    return ModelConfig(
+        backbone=backbone, aggregator=aggregator, checkpoint=checkpoint, det_side=det_side, vpr_side=vpr_side
+    )
+
+
+def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankConfig:
+    names = tuple(f.strip() for f in filters.split(",") if f.strip())
+    return RerankConfig(top_k=k, filters=names, score=score, fix_confusions=fix_confusions)
+
+
+def _fail(error: Exception) -> None:
+    errors.print(f"[red]error:[/red] {error}", markup=True, highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def _run(call, *args, **kwargs):
+    """Call ``call``; a user error (bad input, missing file) becomes a one-line message and exit code 2."""
+    try:
+        return call(*args, **kwargs)
+    except (ValueError, FileNotFoundError, NotADirectoryError) as error:
+        _fail(error)
+
+
+@app.command()
+def index(
+    images_dir: Path,
+    map_dir: Path,
+    backbone: Backbone = DEFAULTS.backbone,
+    aggregator: Aggregator = DEFAULTS.aggregator,
+    checkpoint: Checkpoint = None,
+    det_side: DetSide = DEFAULTS.det_side,
+    vpr_side: VprSide = DEFAULTS.vpr_side,
+    skip_bad: Annotated[bool, typer.Option(help="skip unreadable images with a warning")] = False,
+) -> None:
+    """Index IMAGES_DIR (files named @x@y@floor@heading@name@.jpg) into the map MAP_DIR; resumes."""
+    from textinplace.api import build_map
+
+    store = _run(
+        build_map, images_dir, map_dir, _model(backbone, aggregator, checkpoint, det_side, vpr_side), skip_bad=skip_bad
+    )
+    console.print(f"{map_dir}: {len(store)} images, fingerprint {store.fingerprint}")
+
+
+@app.command()
+def localize(
+    map_dir: Path,
+    images: list[Path],
+    top: Annotated[int, typer.Option(help="answers shown per image")] = 5,
+    k: TopK = RERANK.top_k,
+    filters: Filters = DEFAULT_FILTERS,
+    score: ScoreOpt = RERANK.score,
+    fix_confusions: Confusions = RERANK.fix_confusions,
+    as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] = False,
+) -> None:
+    """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts."""
+    from textinplace.api import Localizer
+
+    localizer = _run(Localizer, map_dir, _rerank(k, filters, score, fix_confusions))
+    answers = [_run(localizer.localize, image, top) for image in images]
+    if as_json:
+        print(json.dumps([a.to_dict() for a in answers], indent=2))
+        return
+    for answer in answers:
+        table = Table(title=f"{answer.query}  texts: {', '.join(answer.query_texts) or '-'}")
+        for column in ("rank", "vpr rank", "floor", "x", "y", "heading", "text score", "matched", "image"):
+            table.add_column(column)
+        for c in answer.candidates:
+            heading = "-" if c.pose.heading is None else f"{c.pose.heading:.0f}"
+            table.add_row(
+                str(c.rank + 1),
+                str(c.vpr_rank + 1),
+                str(c.pose.floor),
+                f"{c.pose.x:.1f}",
+                f"{c.pose.y:.1f}",
+                heading,
+                f"{c.text_score:.2f}",
+                ", ".join(c.matched_texts),
+                c.key,
+            )
+        console.print(table)
+
+
+def print_results(result: dict) -> None:
+    """Table II (recall per floor, VPR alone and re-ranked) and Table V (latency per stage)."""
+    names = list(next(iter(result["results"].values()))["vpr"])
+    table = Table(title=f"{result['dataset']}: {result['num_queries']} queries, {result['num_database']} database")
+    table.add_column("floor")
+    table.add_column("queries", justify="right")
+    for method in ("VPR", "re-ranked"):
+        for name in names:
+            table.add_column(f"{method} {name}", justify="right")
+    for group, values in result["results"].items():
+        row = [group, str(values["num_queries"])]
+        row += [f"{values['vpr'][n]:.1f}" for n in names] + [f"{values['rerank'][n]:.1f}" for n in names]
+        table.add_row(*row)
+    console.print(table)
+    latency = result["latency_ms"]
+    console.print(
+        "latency per query (ms): "
+        + ", ".join(f"{k} {v:.1f}" for k, v in latency.items())
+        + f"; total {sum(latency.values()):.1f}"
+    )
+
+
+@app.command("eval")
+def evaluate_command(
+    dataset_dir: Path,
+    backbone: Backbone = DEFAULTS.backbone,
+    aggregator: Aggregator = DEFAULTS.aggregator,
+    checkpoint: Checkpoint = None,
+    det_side: DetSide = DEFAULTS.det_side,
+    vpr_side: VprSide = DEFAULTS.vpr_side,
+    k: TopK = RERANK.top_k,
+    filters: Filters = DEFAULT_FILTERS,
+    score: ScoreOpt = RERANK.score,
+    fix_confusions: Confusions = RERANK.fix_confusions,
+    threshold: Annotated[float, typer.Option(help="positive: same floor and within this many metres")] = 10.0,
+    recall: Annotated[str, typer.Option(help="comma-separated K of Recall@K")] = "1,5,10",
+    exclude: Annotated[Path | None, typer.Option(help="CSV of (query, database) names to ignore")] = None,
+    cache: Annotated[Path | None, typer.Option(help="where the maps of both sides are kept")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the results as JSON")] = None,
+    report: Annotated[Path | None, typer.Option(help="write an HTML report with figures")] = None,
+) -> None:
+    """Recall@K per floor, VPR alone and re-ranked, and latency per stage, on DATASET_DIR/{database,queries}."""
+    from textinplace.evaluation.run import evaluate
+
+    config = Config(
+        _model(backbone, aggregator, checkpoint, det_side, vpr_side), _rerank(k, filters, score, fix_confusions)
+    )
+    ks = _run(lambda: [int(v) for v in recall.split(",") if v.strip()])
+    result = _run(evaluate, dataset_dir, config, threshold, ks, exclude, cache)
+    print_results(result)
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=1))
+        console.print(f"wrote {json_path}")
+    if report:
+        from textinplace.evaluation.report import write_report
+
+        write_report(result, report)
+        console.print(f"wrote {report}")
+
+
+@import_app.command("ie-tower")
+def import_ie_tower_command(
+    src: Path,
+    out: Path,
+    window: Annotated[int, typer.Option(help="each query ignores its own video's frames within +-N")] = 5,
+    copy: Annotated[bool, typer.Option(help="copy the images instead of linking them")] = False,
+) -> None:
+    """IE Tower (dataset.csv + processed_frames/) -> the evaluation layout, floors from labels."""
+    from textinplace.datasets.importers import import_ie_tower
+
+    counts = _run(import_ie_tower, src, out, window=window, link=not copy)
+    console.print(
+        f"{out}: {counts['queries']} queries, {counts['database']} database images, "
+        f"{counts['excluded_pairs']} excluded pairs in exclude_window{window}.csv"
+    )
+
+
+@import_app.command("vpr-bench")
+def import_vpr_bench_command(
+    src: Path,
+    out: Path,
+    window: Annotated[int, typer.Option(help="frames within +-N are positives")] = 2,
+    copy: Annotated[bool, typer.Option(help="copy the images instead of linking them")] = False,
+) -> None:
+    """A VPR-Bench folder (query/, ref/, ground_truth_new.npy) -> the evaluation layout, pseudo-coordinates."""
+    from textinplace.datasets.importers import import_vpr_bench
+
+    counts = _run(import_vpr_bench, src, out, positives_window=window, link=not copy)
+    console.print(
+        f"{out}: {counts['queries']} queries, {counts['database']} database images; "
+        f"ground truth reproduced for {counts['queries_matching_gt']} queries"
+    )
+
+
+@app.command("spot-eval")
+def spot_eval_command(
+    root: Path,
+    det_side: DetSide = DEFAULTS.det_side,
+    json_path: Annotated[Path | None, typer.Option("--json", help="write the metrics as JSON")] = None,
+) -> None:
+    """Text-spotting precision/recall/h-mean on an ICDAR 2015-style folder (images/ + gts/)."""
+    from textinplace.evaluation.spot_eval import evaluate_spotter
+
+    result = _run(evaluate_spotter, root, ModelConfig(det_side=det_side))
+    table = Table(title=f"{root}: {result['num_images']} images, detector side {det_side} px")
+    for column in ("", "precision", "recall", "h-mean"):
+        table.add_column(column)
+    for prefix, name in (("det", "detection"), ("e2e", "end-to-end")):
+        table.add_row(name, *(f"{100 * result[f'{prefix}_{m}']:.1f}" for m in ("precision", "recall", "hmean")))
+    console.print(table)
+    console.print(f"{result['ms_per_image']:.0f} ms per image")
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=1))
+
+
+@app.command()
+def synth(
+    out: Path,
+    preset: Annotated[str, typer.Option(help="tiny, demo or full")] = "demo",
+    seed: Annotated[int, typer.Option(help="layout and runs are deterministic for a seed")] = 0,
+) -> None:
+    """Render a synthetic multi-floor building with scene text into OUT (the evaluation layout)."""
+    from textinplace.synth import generate
+    from textinplace.text.spotter import PPOCRDetector, finds_text
+
+    detector = PPOCRDetector(DEFAULTS.det_side)
+    _run(generate, out, preset=preset, seed=seed, has_text=lambda image: finds_text(detector, image))
+
+
+@app.command()
+def panorama(
+    images: list[Path],
+    out: Annotated[Path, typer.Option(help="folder for the perspective views")],
+    fov: Annotated[float, typer.Option(help="horizontal field of view (degrees)")] = 90.0,
+    width: int = 640,
+    height: int = 480,
+) -> None:
+    """Cut equirectangular panoramas into four perspective views (headings 0, 90, 180, 270)."""
+    from textinplace.synth.panorama import cut_panorama_files
+
+    written = _run(cut_panorama_files, images, out, fov_deg=fov, size=(width, height))
+    console.print(f"wrote {len(written)} views to {out}")
