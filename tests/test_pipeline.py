@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from textinplace.api import Extractor, Localizer, build_map
 from textinplace.cli import app
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.datasets.layout import Pose, format_name
+from textinplace.evaluation.report import write_report
 from textinplace.evaluation.run import evaluate
 from textinplace.images import ImageLoadError
 from textinplace.mapstore import MapError, MapStore
@@ -133,3 +135,31 @@ def test_bad_folders_and_names_get_clear_messages(dataset, tmp_path):
     assert result.exit_code == 2 and "database/" in result.output
     result = runner.invoke(app, ["index", str(dataset / "database"), str(tmp_path / "m2"), "--backbone", "resnet50"])
     assert result.exit_code == 2 and "checkpoint" in result.output
+
+
+def test_report_shows_in_a_headless_browser(effnet_result, tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("chromium is not installed (./run.sh setup installs it)")
+    page = write_report(effnet_result, tmp_path / "report.html")
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--no-first-run",
+        f"--user-data-dir={tmp_path / 'profile'}",
+    ]
+    dom = subprocess.run([chromium, *flags, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert 'id="examples"' in dom.stdout and "re-ranked top-1" in dom.stdout
+    assert dom.stdout.count("data:image/jpeg;base64") == 3 * 6  # query, VPR top-1, re-ranked top-1 per query
+    shot = tmp_path / "shot.png"
+    subprocess.run(
+        [chromium, *flags, f"--screenshot={shot}", "--window-size=1000,1400", page.as_uri()],
+        capture_output=True,
+        timeout=120,
+        check=True,
+    )
+    pixels = np.asarray(Image.open(shot).convert("L"))
+    assert pixels.std() > 10  # the page rendered: text, tables and pictures, not a blank sheet

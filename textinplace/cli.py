@@ -39,9 +39,12 @@ def _model(backbone: str, aggregator: str, checkpoint: str | None, det_side: int
     )
 
 
+def _filters(filters: str) -> tuple[str, ...]:
+    return tuple(f.strip() for f in filters.split(",") if f.strip())
+
+
 def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankConfig:
-    names = tuple(f.strip() for f in filters.split(",") if f.strip())
-    return RerankConfig(top_k=k, filters=names, score=score, fix_confusions=fix_confusions)
+    return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
 
 
 def _fail(error: Exception) -> None:
@@ -232,17 +235,33 @@ def spot_eval_command(
 
 
 @app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="where the building, maps and report go")] = Path("runs/demo"),
+    preset: Annotated[str, typer.Option(help="tiny, demo or full")] = "demo",
+    seed: int = 0,
+    backbone: Backbone = DEFAULTS.backbone,
+    filters: Filters = DEFAULT_FILTERS,
+    score: ScoreOpt = RERANK.score,
+) -> None:
+    """Render a synthetic building (once), map and evaluate it, and write OUT/report.html."""
+    from textinplace.demo import run_demo
+
+    config = Config(ModelConfig(backbone=backbone), RerankConfig(filters=_filters(filters), score=score))
+    result = _run(run_demo, out, preset, seed, config)
+    print_results(result)
+    console.print(f"wrote {out / 'results.json'} and {out / 'report.html'}")
+
+
+@app.command()
 def synth(
     out: Path,
     preset: Annotated[str, typer.Option(help="tiny, demo or full")] = "demo",
     seed: Annotated[int, typer.Option(help="layout and runs are deterministic for a seed")] = 0,
 ) -> None:
     """Render a synthetic multi-floor building with scene text into OUT (the evaluation layout)."""
-    from textinplace.synth import generate
-    from textinplace.text.spotter import PPOCRDetector, finds_text
+    from textinplace.demo import ensure_building
 
-    detector = PPOCRDetector(DEFAULTS.det_side)
-    _run(generate, out, preset=preset, seed=seed, has_text=lambda image: finds_text(detector, image))
+    _run(ensure_building, out, preset, seed)
 
 
 @app.command()

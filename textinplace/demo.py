@@ -1,0 +1,34 @@
+"""The embedded default job: render the demo building once, map it, evaluate it, write a report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from textinplace.config import Config
+from textinplace.evaluation.report import write_report
+from textinplace.evaluation.run import evaluate
+
+DEMO_RECALLS = (1, 2, 3, 5, 10, 20)
+
+
+def ensure_building(out: Path, preset: str, seed: int) -> Path:
+    """The synthetic building at ``out`` (rendered unless a complete one is already there)."""
+    if (out / "meta.json").is_file():
+        return out
+    from textinplace.synth import generate
+    from textinplace.text.spotter import PPOCRDetector, finds_text
+
+    detector = PPOCRDetector(Config().model.det_side)
+    generate(out, preset=preset, seed=seed, has_text=lambda image: finds_text(detector, image))
+    return out
+
+
+def run_demo(out: str | Path = "runs/demo", preset: str = "demo", seed: int = 0, config: Config | None = None) -> dict:
+    """Render (cached), evaluate with ``config`` and write ``results.json`` and ``report.html`` under ``out``."""
+    out = Path(out)
+    building = ensure_building(out / f"building-{preset}-{seed}", preset, seed)
+    result = evaluate(building, config or Config(), recall_values=DEMO_RECALLS, cache_dir=out / "maps")
+    (out / "results.json").write_text(json.dumps(result, indent=1))
+    write_report(result, out / "report.html")
+    return result
