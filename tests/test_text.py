@@ -108,3 +108,17 @@ def test_llm_filter_falls_back_to_digits_with_a_warning():
 def test_rerank_arrays_are_numpy():
     result = rerank(["1"], [["1"]], chars_score)
     assert isinstance(result.order, np.ndarray) and result.scores.tolist() == [1.0]
+
+
+def test_floor_evidence_learns_room_number_hundreds_from_the_map():
+    from textinplace.text.floors import FloorEvidence, fragments
+
+    assert fragments("S201") == {"S201", "2##"}
+    images = [(4, (4, i), [f"4{i:02d}", "EXIT2"]) for i in range(1, 6)]
+    images += [(5, (5, i), [f"5{i:02d}", "EXIT2"]) for i in range(1, 6)]
+    evidence = FloorEvidence(images)
+    assert evidence.votes(["412"]) == {4: 1.0}  # never seen, but its hundreds say floor 4
+    assert evidence.votes(["EXIT2"]) == {}  # on both floors: tells nothing
+    assert evidence.votes(["503", "EXIT2"]) == {5: 1.0}
+    bonus = 0.5 * np.array([evidence.votes(["412"]).get(f, 0.0) for f in (5, 4, 5)])
+    assert rerank(["412"], [["501"], ["401"], ["502"]], paper_score, bonus).order.tolist() == [1, 0, 2]

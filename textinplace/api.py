@@ -26,6 +26,7 @@ from textinplace.images import ImageLoadError, load_image
 from textinplace.mapstore import MapRecord, MapStore
 from textinplace.rerank import rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
+from textinplace.text.floors import FloorEvidence
 from textinplace.text.normalize import normalize_text
 from textinplace.text.scores import get_score
 from textinplace.text.spotter import PPOCRDetector, TextBox, TextSpotter
@@ -233,6 +234,12 @@ class Reranker:
                 raise ValueError(f"unknown filter '{name}'; choose digits, idf or llm")
         self.query_filter = compose(query_filters)
         self.database_texts = [compose(database_filters)(t) for t in normalised]
+        self.floors = np.array([r.pose.floor for r in records])
+        self.floor_evidence = (
+            FloorEvidence((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts))
+            if config.floor_weight > 0
+            else None
+        )
 
     def normalise(self, texts: Iterable[TextBox]) -> list[str]:
         kept = (normalize_text(t.text, self.config.fix_confusions) for t in texts)
@@ -241,7 +248,11 @@ class Reranker:
     def __call__(self, query_texts: Sequence[TextBox], candidates: Sequence[int]):
         """(filtered query texts, :class:`~textinplace.rerank.Reranked`) for database indices ``candidates``."""
         query = self.query_filter(self.normalise(query_texts))
-        return query, rerank(query, [self.database_texts[i] for i in candidates], self.score)
+        bonus = None
+        if self.floor_evidence is not None:
+            votes = self.floor_evidence.votes(query)
+            bonus = self.config.floor_weight * np.array([votes.get(f, 0.0) for f in self.floors[candidates]])
+        return query, rerank(query, [self.database_texts[i] for i in candidates], self.score, bonus)
 
 
 class Localizer:

@@ -86,6 +86,8 @@ class RerankConfig:
         idf_max_places: with the ``idf`` filter, a text seen at more than this many distinct places
             of the map is dropped.
         fuzzy_min_ratio: with ``fuzzy``, string pairs below this similarity (0-100) count as no match.
+        floor_weight: weight of the map-learned floor evidence (:mod:`textinplace.text.floors`) added
+            to each candidate's text score; 0 gives the paper's re-ranking.
     """
 
     top_k: int = 100
@@ -94,6 +96,7 @@ class RerankConfig:
     fix_confusions: bool = True
     idf_max_places: int = 8
     fuzzy_min_ratio: float = 80.0
+    floor_weight: float = 0.0
     llm: LLMConfig = field(default_factory=LLMConfig)
 
 
