@@ -52,7 +52,7 @@ class Extractor:
             self.model.det_side, self.model.det_thresh, self.model.det_box_thresh, self.model.det_unclip_ratio
         )
         self.backbone: Backbone = build_backbone(self.model, detector)
-        self.spotter = TextSpotter(detector, self.model.rec_min_score)
+        self.spotter = TextSpotter(detector, self.model.rec_min_score, self.model.split_words)
 
     @property
     def descriptor_dim(self) -> int:

@@ -29,7 +29,8 @@ class ModelConfig:
             ``ppocr`` backbone sees ``det_side`` for both branches.
         det_side: the longer image side the text detector sees (rounded to a multiple of 32).
         det_thresh, det_box_thresh, det_unclip_ratio: DB post-processing of the detector.
-        rec_min_score: recognitions below this confidence are dropped.
+        rec_min_score: text lines read with a lower confidence are dropped.
+        split_words: store one text per word ("ROOM", "401") rather than per detected line.
     """
 
     backbone: BackboneName = "effnet"
@@ -41,6 +42,7 @@ class ModelConfig:
     det_box_thresh: float = 0.5
     det_unclip_ratio: float = 1.6
     rec_min_score: float = 0.5
+    split_words: bool = True
 
     def fingerprint(self) -> str:
         """A short hash of every field and of the checkpoint's bytes."""

@@ -22,7 +22,7 @@ def evaluate_spotter(root: str | Path, model: ModelConfig | None = None, progres
     """
     model = model or ModelConfig()
     detector = PPOCRDetector(model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio)
-    spotter = TextSpotter(detector, model.rec_min_score)
+    spotter = TextSpotter(detector, model.rec_min_score, model.split_words)
     pairs = load_icdar_folder(root)
     predictions, truths, seconds = [], [], []
     for image_path, gt_path in tqdm(pairs, desc="spotting", unit="img", disable=not progress):

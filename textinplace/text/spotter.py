@@ -127,26 +127,41 @@ def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
     return get_rotate_crop_image(image, np.asarray(quad, np.float32))
 
 
-def recognise(crops: list[np.ndarray]) -> list[tuple[str, float]]:
-    """Read each BGR crop with the PP-OCRv6 recogniser: [(text, confidence)]."""
+def recognise(crops: list[np.ndarray], quads: np.ndarray, split_words: bool) -> list[tuple[float, list[TextBox]]]:
+    """Read each BGR crop of a line quadrilateral (N, 4, 2) with the PP-OCRv6 recogniser.
+
+    Returns, per line, its confidence and one :class:`TextBox` for the line, or one per word (boxes
+    from the CTC character positions, in the image's pixels) when ``split_words``.
+    """
     if not crops:
         return []
+    from rapidocr.cal_rec_boxes import CalRecBoxes
     from rapidocr.ch_ppocr_rec import TextRecInput
 
-    output = _recognizer()(TextRecInput(img=crops))
-    return [(str(t), float(s)) for t, s in zip(output.txts, output.scores)]
+    output = _recognizer()(TextRecInput(img=crops, return_word_box=split_words))
+    scores = [float(s) for s in output.scores]
+    if not split_words:
+        return [(s, [TextBox(str(t), s, _quad(q))]) for t, s, q in zip(output.txts, scores, quads)]
+    lines = CalRecBoxes()(crops, quads, output).word_results
+    return [(s, [TextBox(str(w), float(c), _quad(b)) for w, c, b in words]) for s, words in zip(scores, lines)]
+
+
+def _quad(points) -> tuple[tuple[float, float], ...]:
+    return tuple((float(x), float(y)) for x, y in np.asarray(points, np.float32).reshape(4, 2))
 
 
 class TextSpotter:
-    """Detector boxes -> rectified crops -> recognised strings.
+    """Detector boxes -> rectified crops -> recognised strings (one per word with ``split_words``).
 
     Call :meth:`spot` with an image, and with the detector's probability map when the shared backbone
     has already produced it (the ``ppocr`` configuration); otherwise the detector runs on its own.
+    A line is kept when the recogniser's confidence reaches ``min_score``.
     """
 
-    def __init__(self, detector: PPOCRDetector, min_score: float = 0.5):
+    def __init__(self, detector: PPOCRDetector, min_score: float = 0.5, split_words: bool = True):
         self.detector = detector
         self.min_score = min_score
+        self.split_words = split_words
 
     def spot(self, image: np.ndarray, probability: np.ndarray | None = None) -> list[TextBox]:
         """Read the texts of an RGB uint8 (H, W, 3) image."""
@@ -154,11 +169,13 @@ class TextSpotter:
             probability = self.detector.probability(self.detector.backbone(self.detector.prepare(image)))
         quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
         bgr = np.ascontiguousarray(image[:, :, ::-1])
-        reads = recognise([crop_quad(bgr, q) for q in quads])
+        crops = [crop_quad(bgr, q) for q in quads]
         return [
-            TextBox(text.strip(), score, tuple((float(x), float(y)) for x, y in quad))
-            for quad, (text, score) in zip(quads, reads)
-            if score >= self.min_score and text.strip()
+            TextBox(box.text.strip(), box.score, box.quad)
+            for line_score, words in recognise(crops, quads, self.split_words)
+            if line_score >= self.min_score
+            for box in words
+            if box.text.strip()
         ]
 
 
