@@ -1,0 +1,185 @@
+"""The synthetic Maze-with-Text generator: layout, text ground truth, determinism, panorama cutting."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from textinplace.datasets.layout import list_images, load_eval_dataset, parse_pose
+from textinplace.synth import (
+    GENERATOR_VERSION,
+    Renderer,
+    RenderUnavailable,
+    build_floor,
+    cut_panorama,
+    generate,
+    make_layout,
+    resolve_config,
+)
+from textinplace.synth.building import TextWord
+from textinplace.synth.camera import Camera
+from textinplace.synth.groundtruth import Box, visible_texts
+
+TINY = resolve_config("tiny")
+GT_LINE = re.compile(r"^(-?\d+,){8}\S+$")
+
+
+def require_egl() -> None:
+    try:
+        Renderer((64, 48), samples=1).close()
+    except RenderUnavailable as error:
+        pytest.skip(f"rendering needs a headless OpenGL (EGL) context: {error}")
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    require_egl()
+    out = tmp_path_factory.mktemp("synth") / "tiny"
+    return out, generate(out, "tiny", seed=0, progress=False)
+
+
+def test_tiny_preset_writes_the_evaluation_layout(tiny_dataset: tuple[Path, dict]) -> None:
+    out, counts = tiny_dataset
+    dataset = load_eval_dataset(out)
+    assert {p.floor for p in dataset.database_poses} == {1, 2}
+    assert {p.floor for p in dataset.query_poses} == {1, 2}
+    assert all(p.heading is not None and 0 <= p.heading < 360 for p in dataset.database_poses)
+    assert len(dataset.database) == counts["total"]["database"] >= 16
+    assert len(dataset.queries) == counts["total"]["queries"] > 0
+    assert counts["total"]["queries"] <= counts["total"]["query_candidates"]
+    with open(out / "counts.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["floor"]) for r in rows] == [1, 2]
+    assert sum(int(r["database"]) for r in rows) == len(dataset.database)
+    meta = json.loads((out / "meta.json").read_text())
+    assert (meta["seed"], meta["preset"], meta["generator"]) == (0, "tiny", GENERATOR_VERSION)
+    assert not list(out.parent.glob(".tiny.*")), "the temporary folder must be gone"
+
+
+def test_same_seed_gives_the_same_bytes(tiny_dataset: tuple[Path, dict], tmp_path: Path) -> None:
+    out, _ = tiny_dataset
+    again = tmp_path / "again"
+    generate(again, "tiny", seed=0, progress=False)
+    first = [p.relative_to(out) for p in sorted(out.rglob("*")) if p.is_file()]
+    second = [p.relative_to(again) for p in sorted(again.rglob("*")) if p.is_file()]
+    assert first == second
+    image = next(p for p in first if p.suffix == ".jpg")
+    assert (out / image).read_bytes() == (again / image).read_bytes()
+    assert (out / "meta.json").read_bytes() == (again / "meta.json").read_bytes()
+
+
+def test_different_seeds_give_different_buildings() -> None:
+    layouts = [make_layout(TINY, seed) for seed in range(4)]
+    signatures = {(lay.shape, lay.corridor_width_m, tuple(lay.walls), lay.style) for lay in layouts}
+    assert len(signatures) == 4
+    again = make_layout(TINY, 3)
+    assert (again.walls, again.fixtures, again.style) == (layouts[3].walls, layouts[3].fixtures, layouts[3].style)
+
+
+def test_ground_truth_files_are_icdar_lines(tiny_dataset: tuple[Path, dict]) -> None:
+    out, _ = tiny_dataset
+    legible = 0
+    for side in ("database", "queries"):
+        images = list_images(out / side)
+        gts = sorted((out / "gts" / side).glob("*.txt"))
+        assert [g.stem for g in gts] == sorted(i.stem for i in images)
+        for gt in gts:
+            for line in gt.read_text().splitlines():
+                assert GT_LINE.match(line), f"{gt.name}: {line!r}"
+                coordinates = np.array(line.split(",")[:8], int).reshape(4, 2)
+                assert (coordinates >= 0).all() and (coordinates[:, 0] < 640).all() and (coordinates[:, 1] < 480).all()
+                legible += line.split(",", 8)[8] != "###"
+    assert legible > 20
+
+
+def test_floors_differ_in_door_plates_and_share_repeated_texts() -> None:
+    layout = make_layout(TINY, 0)
+    words = {floor: build_floor(layout, floor).words for floor in (1, 2, 4)}
+    doors = {floor: {w.text for w in ws if w.source == "door" and w.text.isdigit()} for floor, ws in words.items()}
+    assert doors[1] and doors[1].isdisjoint(doors[2])
+    assert all(number.startswith("4") and len(number) == 3 for number in doors[4])
+    assert {"401", "402"} <= doors[4]
+    for floor_words in words.values():
+        texts = {w.text for w in floor_words}
+        assert {"EXIT", "Hydrant", "12345"} <= texts
+    assert "4F" in {w.text for w in words[4]} and "4F" not in {w.text for w in words[1]}
+    geometry = [build_floor(layout, floor).mesh["wall"] for floor in (1, 2)]
+    assert np.array_equal(*geometry), "floors share their walls"
+
+
+def test_door_numbers_in_ground_truth_carry_the_floor(tiny_dataset: tuple[Path, dict]) -> None:
+    out, _ = tiny_dataset
+    seen = 0
+    for gt in (out / "gts" / "database").glob("*.txt"):
+        floor = parse_pose(gt.with_suffix(".jpg").name).floor
+        for line in gt.read_text().splitlines():
+            text = line.split(",", 8)[8]
+            if re.fullmatch(r"\d{3}", text):
+                assert text.startswith(str(floor))
+                seen += 1
+    assert seen > 0
+
+
+def test_has_text_selects_the_queries_and_failures_leave_nothing(tmp_path: Path) -> None:
+    require_egl()
+    one_floor = resolve_config("tiny", floors=1)
+    counts = generate(tmp_path / "none", one_floor, seed=1, has_text=lambda image: False, progress=False)
+    assert counts["total"]["queries"] == 0 and counts["total"]["database"] > 0
+    assert list((tmp_path / "none" / "queries").iterdir()) == []
+    with pytest.raises(FileExistsError):
+        generate(tmp_path / "none", one_floor, seed=1, progress=False)
+
+    def broken(image: np.ndarray) -> bool:
+        raise RuntimeError("detector crashed")
+
+    with pytest.raises(RuntimeError, match="detector crashed"):
+        generate(tmp_path / "broken", one_floor, seed=1, has_text=broken, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["none"]
+
+
+def test_ground_truth_projects_visible_words_only() -> None:
+    camera = Camera((0.0, 0.0, 1.5), yaw_deg=0.0)
+    word = TextWord("401", np.array([[3, 0.2, 1.6], [3, -0.2, 1.6], [3, -0.2, 1.4], [3, 0.2, 1.4]], float), "door")
+    behind = TextWord("EXIT", word.corners * [-1, -1, 1], "exit")
+    backwards = TextWord("402", word.corners[[1, 0, 3, 2]], "door")
+    texts = visible_texts(camera, (word, behind, backwards), np.zeros((0, 2, 2)), [], TINY)
+    assert [t.text for t in texts] == ["401"]
+    np.testing.assert_allclose(texts[0].quad[0], [320 - 320 * 0.2 / 3, 240 - 320 * 0.1 / 3], atol=1e-6)
+    assert texts[0].height_px == pytest.approx(320 * 0.2 / 3)
+    wall = np.array([[[2.0, -1.0], [2.0, 1.0]]])
+    assert visible_texts(camera, (word,), wall, [], TINY) == []
+    person = Box((1.0, -0.3, 0.0), (1.4, 0.3, 1.8))
+    assert visible_texts(camera, (word,), np.zeros((0, 2, 2)), [person], TINY) == []
+    far = TextWord("401", word.corners * [8, 1, 1], "door")
+    assert [t.text for t in visible_texts(camera, (far,), np.zeros((0, 2, 2)), [], TINY)] == ["###"]
+
+
+def longitude_panorama(width: int = 1024) -> np.ndarray:
+    """An equirectangular image whose red/green channels hold cos/sin of the column's longitude."""
+    longitude = np.radians((np.arange(width) + 0.5) / width * 360 - 180)
+    row = np.stack([127.5 + 127 * np.cos(longitude), 127.5 + 127 * np.sin(longitude), np.full(width, 60.0)], axis=1)
+    return np.repeat(row[None], width // 2, axis=0).round().astype(np.uint8)
+
+
+def test_panorama_views_look_at_their_heading() -> None:
+    headings = (0.0, 90.0, 180.0, 270.0, 33.0)
+    views = cut_panorama(longitude_panorama(), headings_deg=headings)
+    assert len(views) == len(headings)
+    for heading, view in zip(headings, views):
+        assert view.shape == (480, 640, 3)
+        r, g, _ = view[240, 320].astype(float)
+        seen = np.degrees(np.arctan2(g - 127.5, r - 127.5)) % 360
+        assert abs((seen - heading + 180) % 360 - 180) < 2.0
+        r_left, g_left, _ = view[240, 0].astype(float)
+        left = np.degrees(np.arctan2(g_left - 127.5, r_left - 127.5)) % 360
+        assert abs((left - (heading - 45) + 180) % 360 - 180) < 2.0, "the left edge is 45 degrees to the left"
+
+
+def test_panorama_rejects_images_that_are_not_equirectangular() -> None:
+    with pytest.raises(ValueError, match="twice as wide"):
+        cut_panorama(np.zeros((100, 100, 3), np.uint8))

@@ -1,0 +1,103 @@
+"""The one dataclass that sizes a synthetic building and its two runs, and the named presets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+GENERATOR_VERSION = "textinplace.synth/1"
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Parameters of a Maze-with-Text-like building and its database/query runs.
+
+    Lengths are metres, angles degrees, ranges ``(low, high)`` drawn uniformly per building or per view.
+    """
+
+    name: str
+    floors: int
+    main_corridor_m: tuple[float, float]
+    branch_corridor_m: tuple[float, float]
+    database_spacing_m: float
+    query_spacing_m: float
+    first_floor: int = 1
+    shapes: tuple[str, ...] = ("I", "L", "T")
+    corridor_width_m: tuple[float, float] = (2.2, 2.8)
+    ceiling_height_m: float = 3.0
+    lobby_width_m: tuple[float, float] = (7.0, 9.0)
+    lobby_depth_m: tuple[float, float] = (5.0, 7.0)
+    door_spacing_m: tuple[float, float] = (3.6, 5.5)
+    light_spacing_m: float = 3.5
+    unique_notices: int = 3
+    people_per_10m: float = 0.8
+    clutter_per_10m: float = 1.2
+    # camera and runs
+    image_size: tuple[int, int] = (640, 480)
+    hfov_deg: float = 90.0
+    msaa_samples: int = 4
+    camera_height_m: float = 1.6
+    query_height_jitter_m: float = 0.12
+    query_tilt_jitter_deg: float = 2.0
+    query_offset_m: tuple[float, float] = (0.3, 1.0)
+    wall_clearance_m: float = 0.4
+    # post-processing
+    database_jpeg_quality: int = 92
+    database_noise_sigma: float = 1.0
+    query_jpeg_quality: tuple[int, int] = (55, 85)
+    query_exposure: tuple[float, float] = (0.7, 1.3)
+    query_noise_sigma: tuple[float, float] = (2.0, 5.0)
+    query_blur_sigma_px: tuple[float, float] = (0.0, 1.2)
+    query_light_scale: tuple[float, float] = (0.7, 1.15)
+    query_lights_off: float = 0.15
+    # ground truth and query selection
+    invisible_px: float = 2.0
+    illegible_px: float = 6.0
+    oblique_ratio: float = 0.35
+    query_text_px: float = 8.0
+
+
+PRESETS: dict[str, SynthConfig] = {
+    "tiny": SynthConfig(
+        name="tiny",
+        floors=2,
+        main_corridor_m=(14.0, 18.0),
+        branch_corridor_m=(6.0, 8.0),
+        database_spacing_m=5.0,
+        query_spacing_m=6.5,
+        lobby_width_m=(6.0, 7.0),
+        lobby_depth_m=(4.5, 5.5),
+        unique_notices=2,
+    ),
+    "demo": SynthConfig(
+        name="demo",
+        floors=3,
+        main_corridor_m=(30.0, 38.0),
+        branch_corridor_m=(12.0, 18.0),
+        database_spacing_m=1.5,
+        query_spacing_m=3.0,
+    ),
+    "full": SynthConfig(
+        name="full",
+        floors=5,
+        main_corridor_m=(70.0, 90.0),
+        branch_corridor_m=(35.0, 45.0),
+        database_spacing_m=0.28,
+        query_spacing_m=1.5,
+        unique_notices=6,
+    ),
+}
+
+
+def resolve_config(preset: str | SynthConfig, **overrides: object) -> SynthConfig:
+    """The preset named ``preset`` (or ``preset`` itself) with ``overrides`` applied.
+
+    Raises:
+        ValueError: an unknown preset name.
+    """
+    if isinstance(preset, SynthConfig):
+        config = preset
+    elif preset in PRESETS:
+        config = PRESETS[preset]
+    else:
+        raise ValueError(f"unknown preset '{preset}'; choose one of {', '.join(PRESETS)}")
+    return replace(config, **overrides) if overrides else config
