@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from textinplace.datasets.layout import list_images, load_eval_dataset, parse_pose
 from textinplace.synth import (
@@ -183,3 +184,21 @@ def test_panorama_views_look_at_their_heading() -> None:
 def test_panorama_rejects_images_that_are_not_equirectangular() -> None:
     with pytest.raises(ValueError, match="twice as wide"):
         cut_panorama(np.zeros((100, 100, 3), np.uint8))
+
+
+def test_panorama_files_keep_the_pose_layout(tmp_path):
+    from textinplace.datasets.layout import Pose, format_name, parse_pose
+    from textinplace.synth.panorama import cut_panorama_files
+
+    equirect = np.zeros((256, 512, 3), np.uint8)
+    equirect[:, :, 0] = np.arange(512)[None, :] // 2
+    posed = tmp_path / format_name(Pose(3.0, 4.0, 2, 90.0), "pano1")
+    Image.fromarray(equirect).save(posed)
+    plain = tmp_path / "frame7.png"
+    Image.fromarray(equirect).save(plain)
+    written = cut_panorama_files([posed, plain], tmp_path / "views", size=(64, 48))
+    assert len(written) == 8
+    poses = [parse_pose(p) for p in written[:4]]
+    assert [p.heading for p in poses] == [90.0, 0.0, 270.0, 180.0]
+    assert {(p.x, p.y, p.floor) for p in poses} == {(3, 4, 2)}
+    assert [p.name for p in written[4:]] == [f"frame7_h{h:03d}.jpg" for h in (0, 90, 180, 270)]

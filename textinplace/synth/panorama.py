@@ -7,9 +7,16 @@ column is heading 0 and a positive heading turns right (towards larger columns);
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
+
+from textinplace.datasets.layout import LayoutError, Pose, format_name, parse_pose
+from textinplace.images import load_image
+
+PANORAMA_HEADINGS = (0.0, 90.0, 180.0, 270.0)
 
 
 @lru_cache(maxsize=32)
@@ -32,7 +39,7 @@ def _maps(
 
 def cut_panorama(
     equirect: np.ndarray,
-    headings_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0),
+    headings_deg: tuple[float, ...] = PANORAMA_HEADINGS,
     fov_deg: float = 90.0,
     size: tuple[int, int] = (640, 480),
 ) -> list[np.ndarray]:
@@ -52,3 +59,33 @@ def cut_panorama(
         map_x, map_y = _maps(panorama_size, float(heading), float(fov_deg), tuple(size))
         views.append(cv2.remap(equirect, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP))
     return views
+
+
+def cut_panorama_files(
+    panoramas: list[Path], out: Path, fov_deg: float = 90.0, size: tuple[int, int] = (640, 480)
+) -> list[Path]:
+    """Cut each panorama file into four views saved under ``out`` as JPEG.
+
+    A panorama named in the evaluation layout (``@x@y@floor@heading@name@.jpg``) gives views in that
+    layout, their headings turned by 0, 90, 180 and 270 degrees; any other name gives ``NAME_hDDD.jpg``.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for path in panoramas:
+        image = load_image(path)
+        try:
+            pose = parse_pose(path)
+        except LayoutError:
+            pose = None
+        for turn, view in zip(PANORAMA_HEADINGS, cut_panorama(image, PANORAMA_HEADINGS, fov_deg, size)):
+            if pose is None:
+                name = f"{path.stem}_h{int(turn):03d}.jpg"
+            else:
+                heading = ((pose.heading or 0.0) - turn) % 360.0  # poses turn counter-clockwise, views clockwise
+                name = format_name(
+                    Pose(pose.x, pose.y, pose.floor, heading), f"{path.stem.split('@')[-2]}_h{int(turn):03d}"
+                )
+            target = out / name
+            Image.fromarray(view).save(target, quality=95)
+            written.append(target)
+    return written
