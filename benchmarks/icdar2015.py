@@ -1,0 +1,41 @@
+"""ICDAR 2015 dev (images 1-250): detection and end-to-end precision/recall/h-mean at a few detector
+resolutions, with time per image, lines against words.
+
+    python benchmarks/icdar2015.py [--det-sides 960,1280,1600]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from common import DATA, markdown_table, require, write
+
+from textinplace.config import ModelConfig
+from textinplace.evaluation.spot_eval import evaluate_spotter
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--det-sides", default="960,1280,1600")
+    args = parser.parse_args()
+    root = require(DATA / "icdar2015-dev")
+    rows, runs = [], []
+    for split_words in (False, True):
+        for det_side in (int(v) for v in args.det_sides.split(",")):
+            result = evaluate_spotter(root, ModelConfig(det_side=det_side, split_words=split_words), progress=False)
+            runs.append({"split_words": split_words, **result})
+            rows.append(
+                ["words" if split_words else "lines", det_side]
+                + [
+                    round(100 * result[k], 1)
+                    for k in ("det_precision", "det_recall", "det_hmean", "e2e_precision", "e2e_recall", "e2e_hmean")
+                ]
+                + [result["ms_per_image"]]
+            )
+            print(rows[-1], flush=True)
+    header = ["boxes", "det side", "det P", "det R", "det H", "e2e P", "e2e R", "e2e H", "ms/img"]
+    write("icdar2015", {"runs": runs}, markdown_table(header, rows))
+
+
+if __name__ == "__main__":
+    main()

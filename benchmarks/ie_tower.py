@@ -1,0 +1,102 @@
+"""IE Tower dev (real multi-floor tower): Recall@1/5, VPR alone and re-ranked, both protocols.
+
+    python benchmarks/ie_tower.py [--backbones effnet,ppocr] [--det-sides 960]
+
+Imports ../shared/data/ie-tower-dev into runs/benchmarks/ie-tower (links), evaluates each backbone
+and detector resolution once (maps are cached), then every re-ranking variant on the cached maps,
+on the authors' split and with each query's own video excluded within +-5 frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from common import DATA, WORK, markdown_table, require, write
+
+from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.datasets.importers import import_ie_tower
+from textinplace.evaluation.run import evaluate
+
+VARIANTS = [
+    ("digits", "chars", 0.0),  # the paper (authors' code)
+    ("digits", "paper", 0.0),
+    ("digits", "fuzzy", 0.0),
+    ("digits,idf", "chars", 0.0),
+    ("digits,idf", "fuzzy", 0.0),
+    ("digits", "chars", 0.5),
+    ("digits,idf", "fuzzy", 0.5),
+    ("digits,idf", "fuzzy", 1.0),
+]
+
+
+def loss_breakdown(result: dict) -> dict:
+    """Where re-ranking cannot help or fails, counted over the queries VPR gets wrong at top-1."""
+    wrong = [q for q in result["per_query"] if not q["vpr_correct"]]
+    return {
+        "vpr_wrong": len(wrong),
+        "fixed": sum(q["rerank_correct"] for q in wrong),
+        "no_text_read": sum(not q["query_texts"] for q in wrong),
+        "text_not_matched": sum(
+            bool(q["query_texts"]) and not q["matched_texts"] and not q["rerank_correct"] for q in wrong
+        ),
+        "matched_wrong_place": sum(bool(q["matched_texts"]) and not q["rerank_correct"] for q in wrong),
+        "broken_by_rerank": sum(q["vpr_correct"] and not q["rerank_correct"] for q in result["per_query"]),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--backbones", default="effnet,ppocr")
+    parser.add_argument("--det-sides", default="960")
+    parser.add_argument("--checkpoint", default=None, help="a trained VPR head for the ppocr rows")
+    args = parser.parse_args()
+    source = require(DATA / "ie-tower-dev")
+    dataset = WORK / "ie-tower"
+    if not (dataset / "queries").is_dir():
+        import_ie_tower(source, dataset, window=5)
+    rows, runs = [], []
+    for backbone in args.backbones.split(","):
+        for det_side in (int(v) for v in args.det_sides.split(",")):
+            model = ModelConfig(
+                backbone=backbone, det_side=det_side, checkpoint=args.checkpoint if backbone == "ppocr" else None
+            )
+            for filters, score, floor_weight in VARIANTS:
+                rerank = RerankConfig(filters=tuple(filters.split(",")), score=score, floor_weight=floor_weight)
+                row = [backbone + (" (trained)" if model.checkpoint else ""), det_side, filters, score, floor_weight]
+                run = {
+                    "model": model.__dict__,
+                    "rerank": {"filters": filters, "score": score, "floor_weight": floor_weight},
+                }
+                for protocol, exclude in (("split", None), ("window5", dataset / "exclude_window5.csv")):
+                    result = evaluate(
+                        dataset, Config(model, rerank), recall_values=(1, 5), exclude=exclude, progress=False
+                    )
+                    overall = result["results"]["all"]
+                    row += [overall["vpr"]["R@1"], overall["rerank"]["R@1"], overall["rerank"]["R@5"]]
+                    run[protocol] = {
+                        "results": result["results"],
+                        "latency_ms": result["latency_ms"],
+                        "queries_with_text": result["queries_with_text"],
+                        "losses": loss_breakdown(result),
+                    }
+                rows.append(row)
+                runs.append(run)
+                print(row, flush=True)
+    header = [
+        "backbone",
+        "det side",
+        "filters",
+        "score",
+        "floor w",
+        "split VPR R@1",
+        "split re-ranked R@1",
+        "split re-ranked R@5",
+        "window VPR R@1",
+        "window re-ranked R@1",
+        "window re-ranked R@5",
+    ]
+    write("ie_tower", {"runs": runs}, markdown_table(header, rows))
+
+
+if __name__ == "__main__":
+    main()

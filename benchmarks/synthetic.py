@@ -1,0 +1,113 @@
+"""The synthetic Maze-with-Text building: Recall@1/5/10 per floor, VPR alone and re-ranked (like the
+paper's Table II), an ablation over the re-ranking parts (like Table IV), and rendering throughput.
+
+    python benchmarks/synthetic.py [--preset full] [--seed 0] [--backbones effnet,ppocr] [--checkpoint PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from common import WORK, markdown_table, write
+
+from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.demo import ensure_building
+from textinplace.evaluation.run import evaluate
+
+ABLATION = [
+    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars")),
+    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy")),
+    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy")),
+    ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5)),
+]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--preset", default="full")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--backbones", default="effnet,ppocr")
+    parser.add_argument("--checkpoint", default=None, help="a trained VPR head (its backbone's rows use it)")
+    args = parser.parse_args()
+    building = WORK / f"building-{args.preset}-{args.seed}"
+    start = time.perf_counter()
+    fresh = not (building / "meta.json").is_file()
+    ensure_building(building, args.preset, args.seed)
+    render_s = time.perf_counter() - start if fresh else None
+    meta = json.loads((building / "meta.json").read_text())
+    per_floor_rows, ablation_rows, runs = [], [], []
+    models = [ModelConfig(backbone=b) for b in args.backbones.split(",")]
+    if args.checkpoint:
+        import torch
+
+        from textinplace.vpr.checkpoint import resolve_checkpoint
+
+        card = torch.load(resolve_checkpoint(args.checkpoint), map_location="cpu", weights_only=True)
+        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=args.checkpoint))
+    for model in models:
+        label = model.backbone + (f" + {model.aggregator} (trained)" if model.checkpoint else "")
+        for name, rerank in ABLATION:
+            result = evaluate(building, Config(model, rerank), recall_values=(1, 5, 10), progress=False)
+            runs.append(
+                {
+                    "model": label,
+                    "variant": name,
+                    "results": result["results"],
+                    "latency_ms": result["latency_ms"],
+                    "queries_with_text": result["queries_with_text"],
+                }
+            )
+            overall = result["results"]["all"]
+            ablation_rows.append(
+                [
+                    label,
+                    name,
+                    overall["vpr"]["R@1"],
+                    overall["rerank"]["R@1"],
+                    overall["rerank"]["R@5"],
+                    overall["rerank"]["R@10"],
+                ]
+            )
+            if name == ABLATION[0][0] or name == ABLATION[-1][0]:
+                for group, values in result["results"].items():
+                    per_floor_rows.append(
+                        [label, name, group, values["num_queries"]]
+                        + [values["vpr"][k] for k in ("R@1", "R@5", "R@10")]
+                        + [values["rerank"][k] for k in ("R@1", "R@5", "R@10")]
+                    )
+            print(ablation_rows[-1], flush=True)
+    table = (
+        f"Building `{args.preset}` seed {args.seed}: {meta.get('counts', {}).get('total', '')}"
+        + (f"; rendered in {render_s:.0f} s" if render_s else "")
+        + "\n\n"
+        + markdown_table(
+            [
+                "model",
+                "re-ranking",
+                "floor",
+                "queries",
+                "VPR R@1",
+                "VPR R@5",
+                "VPR R@10",
+                "re-ranked R@1",
+                "re-ranked R@5",
+                "re-ranked R@10",
+            ],
+            per_floor_rows,
+        )
+        + "\n\nAblation (all floors):\n\n"
+        + markdown_table(
+            ["model", "re-ranking", "VPR R@1", "re-ranked R@1", "re-ranked R@5", "re-ranked R@10"], ablation_rows
+        )
+    )
+    write(
+        f"synthetic_{args.preset}",
+        {"preset": args.preset, "seed": args.seed, "render_s": render_s, "runs": runs},
+        table,
+    )
+
+
+if __name__ == "__main__":
+    main()
