@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,6 +51,15 @@ class ModelConfig:
             payload["checkpoint"] = _file_digest(Path(self.checkpoint))
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown model settings {unknown}")
+        return cls(**data)
 
 
 @dataclass(frozen=True)
@@ -111,16 +120,6 @@ class Config:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Config:
-        rerank = dict(data.get("rerank", {}))
-        if "llm" in rerank:
-            rerank["llm"] = LLMConfig(**rerank["llm"])
-        if "filters" in rerank:
-            rerank["filters"] = tuple(rerank["filters"])
-        model = {k: tuple(v) if isinstance(v, list) else v for k, v in data.get("model", {}).items()}
-        return cls(model=ModelConfig(**model), rerank=RerankConfig(**rerank))
 
 
 def _file_digest(path: Path) -> str:

@@ -118,8 +118,11 @@ class MapStore:
         if meta.get("format_version") != str(FORMAT_VERSION):
             connection.close()
             raise MapError(f"{root}: map format {meta.get('format_version')} is not {FORMAT_VERSION}; rebuild it")
-        model_fields = json.loads(meta["model"])
-        model = ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in model_fields.items()})
+        try:
+            model = ModelConfig.from_dict(json.loads(meta["model"]))
+        except ValueError as error:
+            connection.close()
+            raise MapError(f"{root}: built by another version of textinplace ({error}); rebuild it") from error
         dim = int(meta["descriptor_dim"])
         index = faiss.read_index(str(root / INDEX_FILE)) if (root / INDEX_FILE).is_file() else faiss.IndexFlatL2(dim)
         rows = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
