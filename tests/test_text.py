@@ -25,8 +25,13 @@ def test_normalize_and_digit_confusions():
 
 def test_digit_filter_and_composition():
     assert digit_filter(["EXIT", "401", "4F", "FIREHYDRANT"]) == ["401", "4F"]
-    idf = IdfFilter([((f, 0, 0), ["EXIT", f"{f}01", "12345"]) for f in range(1, 6)], max_places=2)
+    map_texts = [(f, (f, 0, 0), ["EXIT", f"{f}01", "12345"]) for f in range(1, 6)]
+    map_texts += [(1, (1, c, 0), ["CAFE"]) for c in range(5)]  # one floor, five places
+    map_texts += [(2, (2, 0, 0), ["2"])] * 9 + [(3, (3, 0, 0), ["2"])]  # one misreading on floor 3
+    idf = IdfFilter(map_texts, min_purity=0.8, max_places=3)
+    assert idf(["2"]) == ["2"]
     assert idf(["EXIT", "301", "12345", "UNSEEN"]) == ["301", "UNSEEN"]
+    assert idf(["CAFE"]) == [] and IdfFilter(map_texts, max_places=5)(["CAFE"]) == ["CAFE"]
     assert compose([digit_filter, idf])(["EXIT", "301", "12345", "CAFE"]) == ["301"]
 
 

@@ -222,7 +222,9 @@ class Reranker:
                 database_filters.append(digit_filter)
             elif name == "idf":
                 idf = IdfFilter(
-                    ((place_key(r.pose), set(t)) for r, t in zip(records, normalised)), config.idf_max_places
+                    ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, normalised)),
+                    config.idf_min_purity,
+                    config.idf_max_places,
                 )
                 query_filters.append(idf)
                 database_filters.append(idf)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -15,7 +16,7 @@ from textinplace.config import Config, ModelConfig, RerankConfig
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
 app.add_typer(import_app, name="import")
-console = Console()
+console = Console(width=None if sys.stdout.isatty() else 160)  # tables stay readable in logs
 errors = Console(stderr=True)
 
 Backbone = Annotated[str, typer.Option(help="ppocr (shared), effnet (separate models) or resnet50")]

@@ -94,8 +94,9 @@ class RerankConfig:
         score: ``paper`` (|Tq & Tdb| / |Tq|), ``chars`` (the authors' length-weighted code) or
             ``fuzzy`` (rapidfuzz similarity, tolerant of OCR errors).
         fix_confusions: map O/I/l/S/B to 0/1/1/5/8 inside number-like strings before matching.
-        idf_max_places: with the ``idf`` filter, a text seen at more than this many distinct places
-            of the map is dropped.
+        idf_min_purity, idf_max_places: with the ``idf`` filter, a text is dropped when less than this
+            share of the map images showing it lie on one floor, or when it is seen at more distinct
+            places (floor and 10 m cell) than this.
         fuzzy_min_ratio: with ``fuzzy``, string pairs below this similarity (0-100) count as no match.
         floor_weight: weight of the map-learned floor evidence (:mod:`textinplace.text.floors`) added
             to each candidate's text score; 0 gives the paper's re-ranking.
@@ -105,7 +106,8 @@ class RerankConfig:
     filters: tuple[FilterName, ...] = ("digits",)
     score: ScoreName = "chars"
     fix_confusions: bool = True
-    idf_max_places: int = 8
+    idf_min_purity: float = 0.8
+    idf_max_places: int = 10
     fuzzy_min_ratio: float = 80.0
     floor_weight: float = 0.0
     llm: LLMConfig = field(default_factory=LLMConfig)

@@ -1,8 +1,8 @@
 """Discriminative-text filters: keep the texts that say where you are.
 
 - ``digits``: the paper's rule, a text is kept when it holds a digit.
-- ``idf``: a text seen at many distinct places of the map tells nothing about where you are
-  ("EXIT", a hotline number); learned from the map itself.
+- ``idf``: a text the map shows on several floors or at many places tells nothing about where you
+  are ("EXIT", a hotline number); learned from the map itself.
 - ``llm``: the authors' prompt to any OpenAI-compatible chat endpoint; the digit rule still applies
   afterwards, and any failure falls back to the digit rule with a warning.
 
@@ -19,6 +19,7 @@ from pathlib import Path
 import httpx
 
 from textinplace.config import LLMConfig
+from textinplace.text.floors import text_statistics
 from textinplace.text.normalize import normalize_text
 
 TextFilter = Callable[[Sequence[str]], list[str]]
@@ -39,24 +40,26 @@ def digit_filter(texts: Sequence[str]) -> list[str]:
 
 
 class IdfFilter:
-    """Drop texts seen at more than ``max_places`` distinct places of the map.
+    """Drop the texts the map shows on many floors or at many places.
+
+    In a repetitive building the texts that repeat across floors ("EXIT", "Fire Hydrant", a hotline
+    number) are the ones that mislead; a room number seen from several spots of one floor is not.
+    A text is kept when at least ``min_purity`` of the map images showing it lie on one floor and
+    it is seen at no more than ``max_places`` distinct places; texts the map never shows are kept.
 
     Args:
-        place_texts: for each database image, its place key (any hashable, e.g. a floor and a
-            10 m cell) and its normalised texts.
-        max_places: the most places a text may appear at and still be kept.
+        place_texts: for each database image, its floor, its place key (e.g. the floor and a 10 m
+            cell) and its normalised texts.
     """
 
-    def __init__(self, place_texts: Iterable[tuple[object, Sequence[str]]], max_places: int = 3):
-        places: dict[str, set] = {}
-        for place, texts in place_texts:
-            for text in texts:
-                places.setdefault(text, set()).add(place)
-        self.place_counts = {text: len(p) for text, p in places.items()}
-        self.max_places = max_places
+    def __init__(
+        self, place_texts: Iterable[tuple[int, object, Sequence[str]]], min_purity: float = 0.8, max_places: int = 10
+    ):
+        stats = text_statistics(place_texts)
+        self.dropped = {t for t, s in stats.items() if s.purity < min_purity or s.places > max_places}
 
     def __call__(self, texts: Sequence[str]) -> list[str]:
-        return [t for t in texts if self.place_counts.get(t, 0) <= self.max_places]
+        return [t for t in texts if t not in self.dropped]
 
 
 class LLMFilter:

@@ -2,16 +2,17 @@
 
 The paper compares the query's texts with those of each top-K candidate only. A map knows more: a
 text (or a fragment of it, such as the hundreds of a room number: "401" and "412" both say floor 4)
-that occurs on one floor only tells the floor even when no candidate shows that very string. This
-module learns, from the map's texts and floors, the fragments that point to one floor, and scores
-how strongly a query's texts point to each candidate's floor.
+seen on one floor only tells the floor even when no candidate shows that very string, and a text
+seen on every floor ("EXIT", a hotline number) tells nothing. Both are learned here from the map's
+texts and floors, counting images, so that a rare misreading does not hide a strong cue.
 """
 
 from __future__ import annotations
 
 import re
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 
 _DIGIT_RUN = re.compile(r"\d{3,}")
 
@@ -25,28 +26,39 @@ def fragments(text: str) -> set[str]:
     return found
 
 
+@dataclass(frozen=True)
+class TextStats:
+    """Where a text occurs in the map: its most common floor, the share of its images on that floor,
+    and the number of distinct places (floor and cell) it is seen at."""
+
+    floor: int
+    purity: float
+    places: int
+
+
+def text_statistics(
+    images: Iterable[tuple[int, object, Sequence[str]]], expand: Callable[[str], set[str]] = lambda t: {t}
+) -> dict[str, TextStats]:
+    """Statistics of every text (or every fragment, with ``expand``) over ``(floor, place, texts)``."""
+    floors: dict[str, Counter] = defaultdict(Counter)
+    places: dict[str, set] = defaultdict(set)
+    for floor, place, texts in images:
+        for key in set().union(*(expand(t) for t in texts)) if texts else ():
+            floors[key][floor] += 1
+            places[key].add(place)
+    stats = {}
+    for key, counts in floors.items():
+        floor, count = counts.most_common(1)[0]
+        stats[key] = TextStats(floor, count / sum(counts.values()), len(places[key]))
+    return stats
+
+
 class FloorEvidence:
-    """Fragments that point to one floor, learned from ``(floor, place, texts)`` of the map's images.
+    """Fragments that point to one floor: at least ``min_purity`` of their images lie on it."""
 
-    A fragment is kept when at least ``min_purity`` of the distinct places where it occurs lie on one
-    floor (and it occurs at ``min_places`` places or more).
-    """
-
-    def __init__(
-        self, images: Iterable[tuple[int, object, Sequence[str]]], min_places: int = 1, min_purity: float = 0.8
-    ):
-        places: dict[str, set] = defaultdict(set)
-        for floor, place, texts in images:
-            for text in texts:
-                for fragment in fragments(text):
-                    places[fragment].add((floor, place))
-        self.floor_of: dict[str, tuple[int, float]] = {}
-        for fragment, seen in places.items():
-            if len(seen) < min_places:
-                continue
-            floor, count = Counter(f for f, _ in seen).most_common(1)[0]
-            if count / len(seen) >= min_purity:
-                self.floor_of[fragment] = (floor, count / len(seen))
+    def __init__(self, images: Iterable[tuple[int, object, Sequence[str]]], min_purity: float = 0.8):
+        stats = text_statistics(images, fragments)
+        self.floor_of = {key: (s.floor, s.purity) for key, s in stats.items() if s.purity >= min_purity}
 
     def votes(self, query_texts: Sequence[str]) -> dict[int, float]:
         """Per floor, the share of the query's floor-telling fragments that point to it (sums to 1 or 0)."""

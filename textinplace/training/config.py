@@ -43,7 +43,9 @@ class TrainConfig:
             so its checkpoints load today); ``boq`` = BoQ with the sizes below; ``linear`` = GeM then a
             linear projection to ``head_dim``; ``conv`` = a 1x1 convolution to ``head_dim`` + ReLU, then GeM.
         head_dim, boq_queries, boq_layers, boq_rows: sizes of the non-native heads (``boq``: ``head_dim`` is
-            the projection width, a multiple of 64; the descriptor is ``head_dim * boq_rows``).
+            the projection width, a multiple of 64; the descriptor is ``head_dim * boq_rows``). ``head_dim``
+            None = M1's channels; a square ``linear`` or ``conv`` projection starts as the identity, so
+            training starts from training-free GeM.
 
     Feature cache:
         cache_dir: where M1's features are cached (default ``out_dir/features``); share it between runs.
@@ -69,7 +71,7 @@ class TrainConfig:
     val_threshold_m: float = 10.0
     model: ModelConfig = field(default_factory=ModelConfig)
     head: HeadName = "native"
-    head_dim: int = 256
+    head_dim: int | None = None
     boq_queries: int = 16
     boq_layers: int = 1
     boq_rows: int = 4

@@ -73,6 +73,13 @@ def model_card(config: TrainConfig, samples: Samples, results: dict[str, Any]) -
     return card
 
 
+def _log_epoch(out: Path, history: list[dict[str, Any]], entry: dict[str, Any]) -> None:
+    history.append(entry)
+    with open(out / "history.jsonl", "a", encoding="utf-8") as handle:
+        handle.write(json.dumps(entry) + "\n")
+    log.info("epoch %d: %s", entry["epoch"], json.dumps(entry))
+
+
 def _attach_log(out: Path) -> logging.Handler:
     handler = logging.FileHandler(out / "train.log", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
@@ -86,7 +93,9 @@ def train(config: TrainConfig) -> Path:
 
     Resumes from ``out_dir/state.pt`` when present (same settings required, see ``RESUMABLE_CHANGES``).
     Each epoch ends with the validation Recall@1 (or the negated mean training loss without ``val_dir``);
-    the best epoch is kept and training stops after ``patience`` epochs without improvement.
+    the best epoch is kept and training stops after ``patience`` epochs without improvement. With
+    validation the untrained head is epoch 0, so a head that never beats its start is returned untrained
+    (for the identity-initialised heads: plain GeM).
     """
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -137,6 +146,12 @@ def _train(config: TrainConfig, out: Path) -> Path:
         epoch, best, bad_epochs, history = state["epoch"], state["best"], state["bad_epochs"], state["history"]
         log.info("resumed from %s at epoch %d (best %.4f)", state_path, epoch, best)
 
+    if validation is not None and not history:  # epoch 0: the untrained head is the first candidate
+        entry = {"epoch": 0, "val": validation.recall(branch, device)}
+        best = entry["val"]["R@1"]
+        save_checkpoint(best_path, backbone, aggregator_name(config), model_card(config, samples, entry))
+        _log_epoch(out, history, entry)
+
     while epoch < config.epochs and bad_epochs < config.patience:
         tick = time.perf_counter()
         batches = epoch_batches(
@@ -173,10 +188,7 @@ def _train(config: TrainConfig, out: Path) -> Path:
         else:
             bad_epochs += 1
         entry["epoch_s"] = round(time.perf_counter() - tick, 2)
-        history.append(entry)
-        with open(out / "history.jsonl", "a", encoding="utf-8") as handle:
-            handle.write(json.dumps(entry) + "\n")
-        log.info("epoch %d: %s", epoch, json.dumps(entry))
+        _log_epoch(out, history, entry)
         _save_atomically({
             "config": config.to_dict(), "branch": branch.state_dict(), "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(), "epoch": epoch, "best": best, "bad_epochs": bad_epochs,
@@ -184,6 +196,6 @@ def _train(config: TrainConfig, out: Path) -> Path:
         }, state_path)
     if bad_epochs >= config.patience:
         log.info("early stop after epoch %d: no improvement in %d epochs", epoch, bad_epochs)
-    if not best_path.is_file():  # epochs = 0: the untrained branch
+    if not best_path.is_file():  # epochs = 0 without validation: the untrained branch
         save_checkpoint(best_path, backbone, aggregator_name(config), model_card(config, samples, {"epoch": 0}))
     return best_path
