@@ -266,6 +266,52 @@ def synth(
 
 
 @app.command()
+def train(
+    data: Annotated[str, typer.Argument(help="GSV-Cities root, an evaluation-layout folder, or a CSV")],
+    out: Annotated[Path, typer.Option(help="checkpoints, logs and the feature cache go here")],
+    source: Annotated[
+        str, typer.Option(help="gsv, poses (CosPlace-style classes) or videos (frame windows)")
+    ] = "poses",
+    backbone: Backbone = DEFAULTS.backbone,
+    aggregator: Aggregator = "boq",
+    head: Annotated[str, typer.Option(help="native, boq, linear or conv")] = "native",
+    labels: Annotated[str, typer.Option(help="videos: comma-separated labels to train on")] = "",
+    floors: Annotated[str, typer.Option(help="poses: comma-separated floors to train on")] = "",
+    val_dir: Annotated[Path | None, typer.Option(help="an evaluation-layout folder never used for testing")] = None,
+    val_exclude: Annotated[Path | None, typer.Option(help="exclusion CSV for the validation folder")] = None,
+    places: Annotated[int, typer.Option(help="places per batch (P); 4 images each")] = 64,
+    epochs: int = 10,
+    patience: int = 3,
+    lr: float = 1e-4,
+    seed: int = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda")] = "auto",
+) -> None:
+    """Train the VPR branch (multi-similarity loss) on cached features of the frozen M1."""
+    from textinplace.training import TrainConfig
+    from textinplace.training import train as run_training
+
+    config = TrainConfig(
+        source=source,
+        data=data,
+        out_dir=str(out),
+        model=ModelConfig(backbone=backbone, aggregator=aggregator),
+        head=head,
+        labels=tuple(v for v in labels.split(",") if v),
+        floors=tuple(int(v) for v in floors.split(",") if v),
+        val_dir=str(val_dir) if val_dir else None,
+        val_exclude=str(val_exclude) if val_exclude else None,
+        places_per_batch=places,
+        epochs=epochs,
+        patience=patience,
+        lr=lr,
+        seed=seed,
+        device=device,
+    )
+    best = _run(run_training, config)
+    console.print(f"best checkpoint: {best} (use --checkpoint {best})")
+
+
+@app.command()
 def panorama(
     images: list[Path],
     out: Annotated[Path, typer.Option(help="folder for the perspective views")],
