@@ -12,9 +12,7 @@ half written and an interrupted indexing run resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
 import sqlite3
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -22,6 +20,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from textinplace.atomic import write_atomically
 from textinplace.config import ModelConfig
 from textinplace.datasets.layout import Pose
 from textinplace.text.spotter import TextBox
@@ -203,13 +202,7 @@ def _record(row: tuple) -> MapRecord:
 
 
 def _write_index(index: faiss.Index, path: Path) -> None:
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(handle)
-    try:
-        faiss.write_index(index, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    write_atomically(path, lambda tmp: faiss.write_index(index, tmp))
 
 
 def _describe(model: ModelConfig, fingerprint: str) -> str:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import httpx
 
+from textinplace.atomic import write_atomically
 from textinplace.config import LLMConfig
 from textinplace.text.floors import text_statistics
 from textinplace.text.normalize import normalize_text
@@ -110,9 +111,8 @@ class LLMFilter:
         return digit_filter([t for t in texts if t in kept])
 
     def _save(self) -> None:
-        tmp = self.cache_file.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.cache, indent=0, sort_keys=True))
-        tmp.replace(self.cache_file)
+        text = json.dumps(self.cache, indent=0, sort_keys=True)
+        write_atomically(self.cache_file, lambda tmp: Path(tmp).write_text(text))
 
 
 def compose(filters: Sequence[TextFilter]) -> TextFilter:

@@ -8,13 +8,12 @@ dict, one wrapped in ``state_dict``/``model_state_dict`` (the authors' training 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from textinplace.atomic import write_atomically
 from textinplace.backbones.base import Backbone
 
 FORMAT = "textinplace-vpr/1"
@@ -43,16 +42,7 @@ def save_checkpoint(path: str | Path, backbone: Backbone, aggregator: str, card:
     """Write ``backbone``'s parts atomically in the project's format with a model card."""
     state = {f"{name}.{k}": v for name, part in backbone.parts().items() for k, v in part.state_dict().items()}
     payload = {"format": FORMAT, "backbone": backbone.name, "aggregator": aggregator, "state_dict": state, "card": card}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(handle)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return path
+    return write_atomically(path, lambda tmp: torch.save(payload, tmp))
 
 
 def _unwrap(payload: Any) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
