@@ -49,6 +49,9 @@ def main() -> None:
     parser.add_argument("--backbones", default="effnet,ppocr")
     parser.add_argument("--det-sides", default="960")
     parser.add_argument("--checkpoint", default=None, help="a trained VPR head for the ppocr rows")
+    parser.add_argument("--det-box-thresh", type=float, default=ModelConfig.det_box_thresh)
+    parser.add_argument("--rec-min-score", type=float, default=ModelConfig.rec_min_score)
+    parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
     args = parser.parse_args()
     source = require(DATA / "ie-tower-dev")
     dataset = WORK / "ie-tower"
@@ -58,7 +61,11 @@ def main() -> None:
     for backbone in args.backbones.split(","):
         for det_side in (int(v) for v in args.det_sides.split(",")):
             model = ModelConfig(
-                backbone=backbone, det_side=det_side, checkpoint=args.checkpoint if backbone == "ppocr" else None
+                backbone=backbone,
+                det_side=det_side,
+                det_box_thresh=args.det_box_thresh,
+                rec_min_score=args.rec_min_score,
+                checkpoint=args.checkpoint if backbone == "ppocr" else None,
             )
             for filters, score, floor_weight in VARIANTS:
                 rerank = RerankConfig(filters=tuple(filters.split(",")), score=score, floor_weight=floor_weight)
@@ -95,7 +102,7 @@ def main() -> None:
         "window re-ranked R@1",
         "window re-ranked R@5",
     ]
-    write("ie_tower", {"runs": runs}, markdown_table(header, rows))
+    write(args.name, {"runs": runs}, markdown_table(header, rows))
 
 
 if __name__ == "__main__":
