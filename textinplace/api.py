@@ -244,7 +244,10 @@ class Reranker:
         )
 
     def normalise(self, texts: Iterable[TextBox]) -> list[str]:
-        kept = (normalize_text(t.text, self.config.fix_confusions) for t in texts)
+        """The normalised strings of the texts read with at least ``min_text_score`` confidence."""
+        kept = (
+            normalize_text(t.text, self.config.fix_confusions) for t in texts if t.score >= self.config.min_text_score
+        )
         return [t for t in kept if t]
 
     def __call__(self, query_texts: Sequence[TextBox], candidates: Sequence[int]):

@@ -98,6 +98,8 @@ class RerankConfig:
             share of the map images showing it lie on one floor, or when it is seen at more distinct
             places (floor and 10 m cell) than this.
         fuzzy_min_ratio: with ``fuzzy``, string pairs below this similarity (0-100) count as no match.
+        min_text_score: texts read with a lower recogniser confidence take no part in re-ranking
+            (both sides; OCR noise on texture reads as "0", "00", "1" at low confidence).
         floor_weight: weight of the map-learned floor evidence (:mod:`textinplace.text.floors`) added
             to each candidate's text score; 0 gives the paper's re-ranking.
     """
@@ -109,6 +111,7 @@ class RerankConfig:
     idf_min_purity: float = 0.8
     idf_max_places: int = 10
     fuzzy_min_ratio: float = 80.0
+    min_text_score: float = 0.7
     floor_weight: float = 0.0
     llm: LLMConfig = field(default_factory=LLMConfig)
 
