@@ -51,6 +51,7 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="a trained VPR head for the ppocr rows")
     parser.add_argument("--det-box-thresh", type=float, default=ModelConfig.det_box_thresh)
     parser.add_argument("--rec-min-score", type=float, default=ModelConfig.rec_min_score)
+    parser.add_argument("--min-text-score", type=float, default=RerankConfig.min_text_score)
     parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
     args = parser.parse_args()
     source = require(DATA / "ie-tower-dev")
@@ -68,7 +69,12 @@ def main() -> None:
                 checkpoint=args.checkpoint if backbone == "ppocr" else None,
             )
             for filters, score, floor_weight in VARIANTS:
-                rerank = RerankConfig(filters=tuple(filters.split(",")), score=score, floor_weight=floor_weight)
+                rerank = RerankConfig(
+                    filters=tuple(filters.split(",")),
+                    score=score,
+                    floor_weight=floor_weight,
+                    min_text_score=args.min_text_score,
+                )
                 row = [backbone + (" (trained)" if model.checkpoint else ""), det_side, filters, score, floor_weight]
                 run = {
                     "model": model.__dict__,

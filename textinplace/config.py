@@ -112,7 +112,7 @@ class RerankConfig:
     idf_max_places: int = 10
     fuzzy_min_ratio: float = 80.0
     min_text_score: float = 0.7
-    floor_weight: float = 0.0
+    floor_weight: float = 0.5
     llm: LLMConfig = field(default_factory=LLMConfig)
 
 
