@@ -2,10 +2,10 @@
 
 Layout: ``ROOT/<model key>/<image key>_<copy>.npy``, each a float16 ``(C, h, w)`` array of the stage the
 VPR branch reads. The model key hashes what M1's output depends on (backbone, image sides, stage, M1's
-weights where a checkpoint holds them, the augmentation and its seed); the image key hashes the file's
-resolved path, size and modification time. Copy 0 is the image itself, exactly what
-:class:`~textinplace.api.Extractor` feeds the VPR branch; copies 1..n are :func:`augment`-ed with a
-generator seeded by (seed, copy, path), so a cache is reproducible and shared by every run and split.
+weights where a checkpoint holds them, the augmentation); the image key hashes the file's resolved path,
+size and modification time. Copy 0 is the image itself, exactly what :class:`~textinplace.api.Extractor`
+feeds the VPR branch; copies 1..n are :func:`augment`-ed with a generator seeded by (AUGMENT_SEED, copy,
+path), so the copies are fixed per image and one cache serves every run, training seed and split.
 Files are written atomically, so an interrupted caching resumes where it stopped.
 """
 
@@ -29,6 +29,8 @@ from textinplace.config import ModelConfig
 from textinplace.images import load_image
 from textinplace.training.augment import VERSION as AUGMENT_VERSION
 from textinplace.training.augment import augment
+
+AUGMENT_SEED = 0
 
 
 def _digest(payload: object) -> str:
@@ -56,18 +58,16 @@ class FeatureCache:
         root: the cache folder (shared between runs; one subfolder per model key).
         backbone: supplies M1 (:meth:`Backbone.shared`) and the stage its VPR branch reads.
         model: the model configuration ``backbone`` was built from (part of the key).
-        seed: seeds the augmented copies.
     """
 
-    def __init__(self, root: str | Path, backbone: Backbone, model: ModelConfig, seed: int = 0):
+    def __init__(self, root: str | Path, backbone: Backbone, model: ModelConfig):
         self.backbone = backbone
         self.stage = int(getattr(backbone.vpr_branch, "stage", -1))
-        self.seed = seed
         m1 = backbone.parts().get("m1")
         m1_digest = _tensor_digest(m1) if m1 is not None else None
         key = {
             "backbone": backbone.name, "vpr_side": model.vpr_side, "det_side": model.det_side,
-            "stage": self.stage, "m1": m1_digest, "augment": AUGMENT_VERSION, "seed": seed,
+            "stage": self.stage, "m1": m1_digest, "augment": AUGMENT_VERSION, "seed": AUGMENT_SEED,
         }
         self.dir = Path(root) / f"{backbone.name}-{_digest(key)}"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -83,7 +83,7 @@ class FeatureCache:
         """M1's (C, h, w) float16 features of copy ``copy`` of the image at ``path``."""
         image = load_image(path)
         if copy:
-            rng = np.random.default_rng([self.seed, copy, zlib.crc32(str(path.resolve()).encode())])
+            rng = np.random.default_rng([AUGMENT_SEED, copy, zlib.crc32(str(path.resolve()).encode())])
             image = augment(image, rng)
         features = self.backbone.shared(image)[self.stage][0].float().numpy().astype(np.float16)
         if not np.isfinite(features).all():

@@ -31,8 +31,8 @@ class TrainConfig:
         min_images: classes with fewer distinct images are dropped (GSV-Cities' min_img_per_place).
 
     Validation (never a test split):
-        val_dir: an evaluation-layout folder (database/, queries/) to compute Recall@1 on after each epoch;
-            without it the training loss is monitored instead.
+        val_dir: an evaluation-layout folder (database/, queries/): Recall@K after each epoch, the mean of
+            R@1 and R@5 is what early stopping maximises; without it the training loss is monitored instead.
         val_exclude: an exclusion CSV for ``val_dir`` (query name, database name pairs to ignore).
         val_threshold_m: the positive distance of the validation (same floor and within this distance).
 

@@ -27,6 +27,7 @@ from textinplace.training.heads import aggregator_name, head_spec, trainable_bac
 from textinplace.training.sampler import epoch_batches, iterations_per_epoch
 from textinplace.training.samples import Samples, load_samples
 from textinplace.training.validation import RetrievalSet, branch_forward
+from textinplace.vpr.branch import VPRBranch
 from textinplace.vpr.checkpoint import save_checkpoint
 
 log = logging.getLogger("textinplace.training")
@@ -36,6 +37,12 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def val_score(recalls: dict[str, float]) -> float:
+    """What early stopping maximises: the mean of validation R@1 and R@5 (R@1 alone is too noisy on
+    the few dozen queries a held-out floor has)."""
+    return (recalls["R@1"] + recalls["R@5"]) / 2.0
 
 
 def _save_atomically(payload: dict[str, Any], path: Path) -> None:
@@ -88,12 +95,28 @@ def _attach_log(out: Path) -> logging.Handler:
     return handler
 
 
+def step(
+    branch: VPRBranch, features: torch.Tensor, labels: torch.Tensor, loss_fn: losses.BaseMetricLossFunction,
+    miner: miners.BaseMiner, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+) -> float:
+    """One iteration on (B, C, h, w) cached features and (B,) class ids: mine pairs, multi-similarity loss,
+    AdamW step, LinearLR step. Returns the loss."""
+    branch.train()
+    descriptors = branch_forward(branch, features)
+    loss = loss_fn(descriptors, labels, miner(descriptors, labels))
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    scheduler.step()
+    return float(loss.detach())
+
+
 def train(config: TrainConfig) -> Path:
     """Train the VPR branch of ``config``; returns the path of the best checkpoint (``out_dir/best.pt``).
 
     Resumes from ``out_dir/state.pt`` when present (same settings required, see ``RESUMABLE_CHANGES``).
-    Each epoch ends with the validation Recall@1 (or the negated mean training loss without ``val_dir``);
-    the best epoch is kept and training stops after ``patience`` epochs without improvement. With
+    Each epoch ends with the validation score (:func:`val_score`; without ``val_dir`` the negated mean
+    training loss); the best epoch is kept and training stops after ``patience`` epochs without improvement. With
     validation the untrained head is epoch 0, so a head that never beats its start is returned untrained
     (for the identity-initialised heads: plain GeM).
     """
@@ -115,7 +138,7 @@ def _train(config: TrainConfig, out: Path) -> Path:
     samples = load_samples(config)
     log.info("data: %s images in %s classes from %s", len(samples.paths), samples.num_classes, config.data)
     backbone = trainable_backbone(config)
-    cache = FeatureCache(config.cache_dir or out / "features", backbone, config.model, config.seed)
+    cache = FeatureCache(config.cache_dir or out / "features", backbone, config.model)
     copies = 1 + config.augmentations
     started = time.perf_counter()
     cache.ensure(samples.paths, copies, config.progress)
@@ -145,10 +168,12 @@ def _train(config: TrainConfig, out: Path) -> Path:
         scheduler.load_state_dict(state["scheduler"])
         epoch, best, bad_epochs, history = state["epoch"], state["best"], state["bad_epochs"], state["history"]
         log.info("resumed from %s at epoch %d (best %.4f)", state_path, epoch, best)
+    else:
+        (out / "history.jsonl").unlink(missing_ok=True)
 
     if validation is not None and not history:  # epoch 0: the untrained head is the first candidate
         entry = {"epoch": 0, "val": validation.recall(branch, device)}
-        best = entry["val"]["R@1"]
+        best = val_score(entry["val"])
         save_checkpoint(best_path, backbone, aggregator_name(config), model_card(config, samples, entry))
         _log_epoch(out, history, entry)
 
@@ -158,19 +183,12 @@ def _train(config: TrainConfig, out: Path) -> Path:
             samples.labels, config.places_per_batch, config.images_per_place, copies, iterations,
             np.random.default_rng([config.seed, epoch]),
         )
-        branch.train()
-        losses_seen = []
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{config.epochs}", unit="it", disable=not config.progress)
+        losses_seen: list[float] = []
         for batch in bar:
             features = cache.batch([samples.paths[i] for i in batch.images], batch.copies).to(device)
             labels = torch.from_numpy(batch.labels).to(device)
-            descriptors = branch_forward(branch, features)
-            loss = loss_fn(descriptors, labels, miner(descriptors, labels))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            scheduler.step()
-            losses_seen.append(float(loss.detach()))
+            losses_seen.append(step(branch, features, labels, loss_fn, miner, optimizer, scheduler))
             bar.set_postfix(loss=f"{losses_seen[-1]:.4f}")
         train_s = time.perf_counter() - tick
         entry: dict[str, Any] = {
@@ -179,7 +197,7 @@ def _train(config: TrainConfig, out: Path) -> Path:
         }
         if validation is not None:
             entry["val"] = validation.recall(branch, device)
-        metric = entry["val"]["R@1"] if validation is not None else -entry["loss"]
+        metric = val_score(entry["val"]) if validation is not None else -entry["loss"]
         epoch += 1
         if metric > best:
             best, bad_epochs = metric, 0
