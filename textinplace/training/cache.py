@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from textinplace.atomic import write_atomically
 from textinplace.backbones.base import Backbone
 from textinplace.config import ModelConfig
 from textinplace.images import load_image
@@ -66,8 +65,13 @@ class FeatureCache:
         m1 = backbone.parts().get("m1")
         m1_digest = _tensor_digest(m1) if m1 is not None else None
         key = {
-            "backbone": backbone.name, "vpr_side": model.vpr_side, "det_side": model.det_side,
-            "stage": self.stage, "m1": m1_digest, "augment": AUGMENT_VERSION, "seed": AUGMENT_SEED,
+            "backbone": backbone.name,
+            "vpr_side": model.vpr_side,
+            "det_side": model.det_side,
+            "stage": self.stage,
+            "m1": m1_digest,
+            "augment": AUGMENT_VERSION,
+            "seed": AUGMENT_SEED,
         }
         self.dir = Path(root) / f"{backbone.name}-{_digest(key)}"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -94,14 +98,8 @@ class FeatureCache:
         """Compute and store every missing (image, copy) for copies ``0 .. copies - 1``."""
         todo = [(Path(p), c) for p in paths for c in range(copies) if not self.file(Path(p), c).is_file()]
         for path, copy in tqdm(todo, desc=desc, unit="img", disable=not progress or not todo):
-            target = self.file(path, copy)
-            handle, tmp = tempfile.mkstemp(dir=self.dir, prefix=f".{target.stem}.", suffix=".npy")
-            os.close(handle)
-            try:
-                np.save(tmp, self.compute(path, copy))
-                os.replace(tmp, target)
-            finally:
-                Path(tmp).unlink(missing_ok=True)
+            features = self.compute(path, copy)
+            write_atomically(self.file(path, copy), lambda tmp, features=features: _save_npy(tmp, features))
 
     def load(self, path: Path, copy: int = 0) -> np.ndarray:
         """The cached (C, h, w) float16 features (computed now if missing)."""
@@ -118,3 +116,8 @@ class FeatureCache:
         common = max(set(shapes), key=shapes.count)
         maps = [m if m.shape == common else F.interpolate(m[None], size=common[1:], mode="bilinear")[0] for m in maps]
         return torch.stack(maps)
+
+
+def _save_npy(path: str, array: np.ndarray) -> None:
+    with open(path, "wb") as handle:  # a file object, so numpy adds no ".npy" to the temporary name
+        np.save(handle, array)

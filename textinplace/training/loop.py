@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import random
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ import torch
 from pytorch_metric_learning import distances, losses, miners
 from tqdm import tqdm
 
+from textinplace.atomic import write_atomically
 from textinplace.training.cache import FeatureCache
 from textinplace.training.config import RESUMABLE_CHANGES, TrainConfig
 from textinplace.training.heads import aggregator_name, head_spec, trainable_backbone
@@ -45,14 +44,8 @@ def val_score(recalls: dict[str, float]) -> float:
     return (recalls["R@1"] + recalls["R@5"]) / 2.0
 
 
-def _save_atomically(payload: dict[str, Any], path: Path) -> None:
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(handle)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+def _save_state(payload: dict[str, Any], path: Path) -> None:
+    write_atomically(path, lambda tmp: torch.save(payload, tmp))
 
 
 def _check_resumable(saved: dict[str, Any], config: TrainConfig, path: Path) -> None:
@@ -96,8 +89,13 @@ def _attach_log(out: Path) -> logging.Handler:
 
 
 def step(
-    branch: VPRBranch, features: torch.Tensor, labels: torch.Tensor, loss_fn: losses.BaseMetricLossFunction,
-    miner: miners.BaseMiner, optimizer: torch.optim.Optimizer, scheduler: torch.optim.lr_scheduler.LRScheduler,
+    branch: VPRBranch,
+    features: torch.Tensor,
+    labels: torch.Tensor,
+    loss_fn: losses.BaseMetricLossFunction,
+    miner: miners.BaseMiner,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
 ) -> float:
     """One iteration on (B, C, h, w) cached features and (B,) class ids: mine pairs, multi-similarity loss,
     AdamW step, LinearLR step. Returns the loss."""
@@ -145,7 +143,8 @@ def _train(config: TrainConfig, out: Path) -> Path:
     log.info("feature cache %s ready in %.1f s", cache.dir, time.perf_counter() - started)
     validation = (
         RetrievalSet(config.val_dir, cache, config.val_exclude, config.val_threshold_m, config.progress)
-        if config.val_dir else None
+        if config.val_dir
+        else None
     )
 
     branch = backbone.vpr_branch.to(device).requires_grad_(True)
@@ -180,7 +179,11 @@ def _train(config: TrainConfig, out: Path) -> Path:
     while epoch < config.epochs and bad_epochs < config.patience:
         tick = time.perf_counter()
         batches = epoch_batches(
-            samples.labels, config.places_per_batch, config.images_per_place, copies, iterations,
+            samples.labels,
+            config.places_per_batch,
+            config.images_per_place,
+            copies,
+            iterations,
             np.random.default_rng([config.seed, epoch]),
         )
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{config.epochs}", unit="it", disable=not config.progress)
@@ -192,8 +195,11 @@ def _train(config: TrainConfig, out: Path) -> Path:
             bar.set_postfix(loss=f"{losses_seen[-1]:.4f}")
         train_s = time.perf_counter() - tick
         entry: dict[str, Any] = {
-            "epoch": epoch + 1, "loss": float(np.mean(losses_seen)), "lr": scheduler.get_last_lr()[0],
-            "iterations": len(batches), "train_s": round(train_s, 2),
+            "epoch": epoch + 1,
+            "loss": float(np.mean(losses_seen)),
+            "lr": scheduler.get_last_lr()[0],
+            "iterations": len(batches),
+            "train_s": round(train_s, 2),
         }
         if validation is not None:
             entry["val"] = validation.recall(branch, device)
@@ -207,11 +213,19 @@ def _train(config: TrainConfig, out: Path) -> Path:
             bad_epochs += 1
         entry["epoch_s"] = round(time.perf_counter() - tick, 2)
         _log_epoch(out, history, entry)
-        _save_atomically({
-            "config": config.to_dict(), "branch": branch.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(), "epoch": epoch, "best": best, "bad_epochs": bad_epochs,
-            "history": history,
-        }, state_path)
+        _save_state(
+            {
+                "config": config.to_dict(),
+                "branch": branch.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "epoch": epoch,
+                "best": best,
+                "bad_epochs": bad_epochs,
+                "history": history,
+            },
+            state_path,
+        )
     if bad_epochs >= config.patience:
         log.info("early stop after epoch %d: no improvement in %d epochs", epoch, bad_epochs)
     if not best_path.is_file():  # epochs = 0 without validation: the untrained branch
