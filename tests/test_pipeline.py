@@ -8,6 +8,7 @@ import subprocess
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 from scenes import draw_place, write_two_floor_dataset
 from typer.testing import CliRunner
@@ -163,3 +164,19 @@ def test_report_shows_in_a_headless_browser(effnet_result, tmp_path):
     )
     pixels = np.asarray(Image.open(shot).convert("L"))
     assert pixels.std() > 10  # the page rendered: text, tables and pictures, not a blank sheet
+
+
+def test_thread_setting_reaches_both_runtimes(monkeypatch):
+    from textinplace.config import num_threads
+
+    before = torch.get_num_threads()
+    monkeypatch.setenv("TEXTINPLACE_THREADS", "1")
+    assert num_threads() == 1
+    Extractor(ModelConfig(backbone="ppocr"))
+    assert torch.get_num_threads() == 1
+    torch.set_num_threads(before)
+    monkeypatch.setenv("TEXTINPLACE_THREADS", "two")
+    with pytest.raises(ValueError, match="TEXTINPLACE_THREADS"):
+        num_threads()
+    monkeypatch.delenv("TEXTINPLACE_THREADS")
+    assert num_threads() >= 1

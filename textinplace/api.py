@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from textinplace.backbones import Backbone, build_backbone
-from textinplace.config import ModelConfig, RerankConfig
+from textinplace.config import ModelConfig, RerankConfig, num_threads
 from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.images import ImageLoadError, load_image
 from textinplace.mapstore import MapRecord, MapStore
@@ -48,6 +49,7 @@ class Extractor:
 
     def __init__(self, model: ModelConfig | None = None):
         self.model = model or ModelConfig()
+        torch.set_num_threads(num_threads())
         detector = PPOCRDetector(
             self.model.det_side, self.model.det_thresh, self.model.det_box_thresh, self.model.det_unclip_ratio
         )

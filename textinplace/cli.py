@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -32,6 +33,17 @@ Confusions = Annotated[bool, typer.Option(help="read O/I/S/B as 0/1/5/8 inside n
 DEFAULTS = ModelConfig()
 RERANK = RerankConfig()
 DEFAULT_FILTERS = ",".join(RERANK.filters)
+
+
+@app.callback()
+def main(
+    threads: Annotated[
+        int | None, typer.Option(min=1, help="threads for the networks (default: every core; 1 when other jobs share them)")
+    ] = None,
+) -> None:
+    """Indoor place recognition that reads scene text."""
+    if threads:
+        os.environ["TEXTINPLACE_THREADS"] = str(threads)
 
 
 def _model(backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int) -> ModelConfig:

@@ -127,6 +127,21 @@ class Config:
         return asdict(self)
 
 
+def num_threads() -> int:
+    """Threads for torch and onnxruntime: ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``),
+    else every core. One thread is several times faster when other jobs share the cores.
+
+    Raises:
+        ValueError: ``TEXTINPLACE_THREADS`` is not a positive integer.
+    """
+    value = os.environ.get("TEXTINPLACE_THREADS", "")
+    if not value:
+        return os.cpu_count() or 1
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"TEXTINPLACE_THREADS={value!r}: expected a positive number of threads")
+    return int(value)
+
+
 def _file_digest(path: Path) -> str:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint file not found; pass the path of a saved state dict")

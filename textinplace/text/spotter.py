@@ -9,7 +9,6 @@ rest of the branch. Nothing is downloaded: every weight comes inside the rapidoc
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+from textinplace.config import num_threads
 from textinplace.images import resize_long_side
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
@@ -49,7 +49,7 @@ def rapidocr_models_dir() -> Path:
 
 def _session(model: onnx.ModelProto | str) -> ort.InferenceSession:
     options = ort.SessionOptions()
-    options.intra_op_num_threads = os.cpu_count() or 1
+    options.intra_op_num_threads = num_threads()
     options.log_severity_level = 3
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-waiting beside other work
     payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
