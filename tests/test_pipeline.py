@@ -21,6 +21,7 @@ from textinplace.evaluation.report import write_report
 from textinplace.evaluation.run import evaluate
 from textinplace.images import ImageLoadError
 from textinplace.mapstore import MapError, MapStore
+from textinplace.text.spotter import TextSpotter
 
 runner = CliRunner()
 
@@ -51,6 +52,19 @@ def test_second_evaluation_reuses_both_maps(dataset, effnet_result, monkeypatch)
     monkeypatch.setattr(Extractor, "__call__", fail)
     again = evaluate(dataset, Config(ModelConfig(backbone="effnet"), RerankConfig(score="fuzzy")), progress=False)
     assert again["results"]["all"]["rerank"]["R@1"] == 100.0
+
+
+def test_another_vpr_head_takes_the_texts_over(dataset, effnet_result, monkeypatch):
+    def fail(*args):
+        raise AssertionError("the text pass ran again")
+
+    monkeypatch.setattr(TextSpotter, "spot", fail)
+    other_head = evaluate(dataset, Config(ModelConfig(backbone="effnet", vpr_side=320)), progress=False)
+    assert other_head["per_query"][0]["query_texts"] == effnet_result["per_query"][0]["query_texts"]
+    assert other_head["queries_with_text"] == effnet_result["queries_with_text"]
+    assert other_head["latency_ms"]["sts"] == effnet_result["latency_ms"]["sts"]
+    with pytest.raises(AssertionError, match="text pass"):  # other text settings read anew
+        evaluate(dataset, Config(ModelConfig(backbone="effnet", det_side=640)), progress=False)
 
 
 def test_shared_backbone_feeds_both_branches():

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +24,7 @@ from textinplace.backbones import Backbone, build_backbone
 from textinplace.config import ModelConfig, RerankConfig, num_threads
 from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.images import ImageLoadError, load_image
-from textinplace.mapstore import MapRecord, MapStore
+from textinplace.mapstore import MapError, MapRecord, MapStore
 from textinplace.rerank import rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
 from textinplace.text.floors import FloorEvidence
@@ -60,12 +60,18 @@ class Extractor:
     def descriptor_dim(self) -> int:
         return self.backbone.descriptor_dim
 
-    def __call__(self, image: np.ndarray) -> Extraction:
-        """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` and ``sts``."""
+    def __call__(self, image: np.ndarray, known: Extraction | None = None) -> Extraction:
+        """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` and ``sts``.
+
+        ``known``: this image's extraction by a configuration with the same :meth:`ModelConfig.text_settings`;
+        its texts and text-stage time are taken over and only the VPR branch runs.
+        """
         start = time.perf_counter()
         shared = self.backbone.shared(image)
         descriptor = self.backbone.describe(shared)
         middle = time.perf_counter()
+        if known is not None:
+            return Extraction(descriptor, known.texts, {"extraction": middle - start, "sts": known.seconds["sts"]})
         texts = self.spotter.spot(image, self.backbone.text_probability(shared))
         end = time.perf_counter()
         return Extraction(descriptor, texts, {"extraction": middle - start, "sts": end - middle})
@@ -97,10 +103,13 @@ def index_images(
     skip_bad: bool = False,
     progress: bool = True,
     desc: str = "indexing",
+    known: Mapping[str, Extraction] | None = None,
 ) -> list[str]:
     """Add the entries not yet in ``store``; returns the files skipped as unreadable.
 
     Records are written in batches, so an interrupted run keeps what it finished and resumes there.
+    ``known`` (key -> extraction with the same text settings, e.g. :func:`known_extractions`) spares the
+    text pass of those images.
 
     Raises:
         ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
@@ -119,7 +128,7 @@ def index_images(
                 warnings.warn(str(error), stacklevel=2)
                 skipped.append(str(entry.path))
                 continue
-            extraction = extractor(image)
+            extraction = extractor(image, known.get(entry.key) if known else None)
             records.append(
                 MapRecord(entry.key, str(entry.path.resolve()), entry.pose, extraction.texts, extraction.seconds)
             )
@@ -131,6 +140,24 @@ def index_images(
         if records:
             store.add(records, np.stack(descriptors))
     return skipped
+
+
+def known_extractions(maps: Iterable[Path], model: ModelConfig) -> dict[str, Extraction]:
+    """Key -> texts and text-stage time already stored in those of ``maps`` (folders) that read text as
+    ``model`` does (same :meth:`ModelConfig.text_settings`), so a map with another VPR head needs no text
+    pass. Folders that hold no readable map are passed over."""
+    known: dict[str, Extraction] = {}
+    for folder in maps:
+        try:
+            store = MapStore.open(folder)
+        except MapError:
+            continue
+        if store.fingerprint != model.fingerprint() and store.model.text_settings() == model.text_settings():
+            known.update(
+                (r.key, Extraction(np.empty(0), r.texts, r.seconds)) for r in store.records() if "sts" in r.seconds
+            )
+        store.close()
+    return known
 
 
 def build_map(

@@ -44,6 +44,11 @@ class ModelConfig:
     rec_min_score: float = 0.5
     split_words: bool = True
 
+    def text_settings(self) -> dict[str, Any]:
+        """The fields the texts of an image depend on: two configurations that agree here (and differ only
+        in the VPR head: aggregator, checkpoint, vpr_side) read the same texts with the same stage split."""
+        return {f: getattr(self, f) for f in TEXT_FIELDS}
+
     def fingerprint(self) -> str:
         """A short hash of every field and of the checkpoint's bytes."""
         payload = asdict(self)
@@ -60,6 +65,9 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown model settings {unknown}")
         return cls(**data)
+
+
+TEXT_FIELDS = ("backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words")
 
 
 @dataclass(frozen=True)

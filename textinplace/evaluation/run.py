@@ -1,7 +1,8 @@
 """Evaluate a configuration on a dataset in the evaluation layout, like the paper's Tables II and V.
 
 Both sides are indexed into maps under a cache folder (keyed by the model's fingerprint) and reused,
-so a second run with other re-ranking options recomputes nothing but the re-ranking.
+so a second run with other re-ranking options recomputes nothing but the re-ranking, and a run with
+another VPR head (aggregator, checkpoint) takes the texts over from a cached map of the same backbone.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from textinplace.api import Extractor, Reranker, image_entries, index_images
+from textinplace.api import Extractor, Reranker, image_entries, index_images, known_extractions
 from textinplace.config import Config
 from textinplace.datasets.layout import load_eval_dataset
 from textinplace.evaluation.recall import positives, read_exclusions, recall_at
@@ -54,7 +55,9 @@ def evaluate(
     stores = {}
     for side, side_entries in entries.items():
         store = MapStore.create(cache / f"{side}-{fingerprint}", extractor.model, extractor.descriptor_dim)
-        index_images(store, extractor, side_entries, progress=progress, desc=f"indexing {side}")
+        todo = [e for e in side_entries if e.key not in store]
+        known = known_extractions(sorted(cache.glob(f"{side}-*")), config.model) if todo else None
+        index_images(store, extractor, todo, progress=progress, desc=f"indexing {side}", known=known)
         stores[side] = store
     db_records = stores["database"].records()
     query_records = stores["queries"].records()
