@@ -191,6 +191,16 @@ def test_light_heads_train_and_reload(tmp_path, videos, head):
     card = load_checkpoint(best, trainable_backbone(config), head)
     assert card["head"]["kind"] == head and card["head"]["in_channels"] == 1280
 
+    model = replace(SMALL, aggregator=head, checkpoint=str(best))  # index / eval / localize load it by path
+    extractor = Extractor(model)
+    trained = trainable_backbone(replace(config, model=model))
+    image = load_image(sorted(videos.iterdir())[0])
+    descriptor = extractor(image).descriptor
+    assert descriptor.shape == (extractor.descriptor_dim,) and extractor.descriptor_dim == trained.descriptor_dim
+    np.testing.assert_allclose(descriptor, trained.describe(trained.shared(image)), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="needs trained weights"):
+        Extractor(replace(SMALL, aggregator=head))
+
 
 def test_resume_continues_where_it_stopped(tmp_path, videos, monkeypatch):
     whole = config_for(tmp_path / "a", videos, head="linear", head_dim=64, epochs=2, iterations_per_epoch=2)

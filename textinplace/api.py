@@ -50,9 +50,7 @@ class Extractor:
     def __init__(self, model: ModelConfig | None = None):
         self.model = model or ModelConfig()
         torch.set_num_threads(num_threads())
-        detector = PPOCRDetector(
-            self.model.det_side, self.model.det_thresh, self.model.det_box_thresh, self.model.det_unclip_ratio
-        )
+        detector = PPOCRDetector.for_model(self.model)
         self.backbone: Backbone = build_backbone(self.model, detector)
         self.spotter = TextSpotter(detector, self.model.rec_min_score, self.model.split_words)
 

@@ -38,7 +38,8 @@ DEFAULT_FILTERS = ",".join(RERANK.filters)
 @app.callback()
 def main(
     threads: Annotated[
-        int | None, typer.Option(min=1, help="threads for the networks (default: every core; 1 when other jobs share them)")
+        int | None,
+        typer.Option(min=1, help="threads for the networks (default: every core; 1 when other jobs share them)"),
     ] = None,
 ) -> None:
     """Indoor place recognition that reads scene text."""

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 BackboneName = Literal["ppocr", "effnet", "resnet50"]
-AggregatorName = Literal["gem", "boq"]
+AggregatorName = Literal["gem", "boq", "linear", "conv"]
 FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
 
@@ -23,7 +23,8 @@ class ModelConfig:
         backbone: ``ppocr`` (PP-OCRv6 detector backbone shared by both branches), ``effnet``
             (EfficientNet-Lite0 for VPR + the separate PP-OCR spotter) or ``resnet50`` (the authors'
             layout, needs ``checkpoint``).
-        aggregator: ``gem`` (training-free) or ``boq`` (Bag-of-Queries, needs trained weights).
+        aggregator: ``gem`` (training-free) or ``boq`` (Bag-of-Queries, needs trained weights); ``linear``
+            and ``conv`` name the lighter trained heads of :mod:`textinplace.vpr.heads` (from a checkpoint).
         checkpoint: a VPR-branch checkpoint file (a TextInPlace/BoQ state dict), or None.
         vpr_side: the longer image side the VPR branch sees (``effnet``, ``resnet50``); the shared
             ``ppocr`` backbone sees ``det_side`` for both branches.
@@ -53,7 +54,9 @@ class ModelConfig:
         """A short hash of every field and of the checkpoint's bytes."""
         payload = asdict(self)
         if self.checkpoint:
-            payload["checkpoint"] = _file_digest(Path(self.checkpoint))
+            from textinplace.vpr.checkpoint import resolve_checkpoint  # a path or a shipped name
+
+            payload["checkpoint"] = _file_digest(resolve_checkpoint(self.checkpoint))
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -67,7 +70,9 @@ class ModelConfig:
         return cls(**data)
 
 
-TEXT_FIELDS = ("backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words")
+TEXT_FIELDS = (
+    "backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words"
+)
 
 
 @dataclass(frozen=True)
@@ -151,8 +156,6 @@ def num_threads() -> int:
 
 
 def _file_digest(path: Path) -> str:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint file not found; pass the path of a saved state dict")
     digest = hashlib.sha256()
     with path.open("rb") as handle:
         for chunk in iter(lambda: handle.read(1 << 20), b""):

@@ -9,20 +9,22 @@ from textinplace.text.spotter import PPOCRDetector
 __all__ = ["Backbone", "build_backbone"]
 
 
-def build_backbone(config: ModelConfig, detector: PPOCRDetector) -> Backbone:
-    """The backbone named by ``config``, its checkpoint loaded when one is given.
+def build_backbone(config: ModelConfig, detector: PPOCRDetector, untrained: bool = False) -> Backbone:
+    """The backbone named by ``config``, its checkpoint loaded when one is given; with ``untrained`` (for
+    training) a trained aggregator may start from scratch and the checkpoint is not loaded.
 
     Raises:
-        ValueError: an unknown name, or ``resnet50`` without a checkpoint.
+        ValueError: an unknown name, or ``resnet50`` or a trained aggregator without a checkpoint.
     """
+    native = config.aggregator if config.aggregator in ("gem", "boq") else "gem"  # linear/conv: from the checkpoint
     if config.backbone == "ppocr":
         from textinplace.backbones.ppocr import PPOCRBackbone
 
-        backbone: Backbone = PPOCRBackbone(detector, config.aggregator)
+        backbone: Backbone = PPOCRBackbone(detector, native)
     elif config.backbone == "effnet":
         from textinplace.backbones.effnet import EffNetBackbone
 
-        backbone = EffNetBackbone(config.aggregator, config.vpr_side)
+        backbone = EffNetBackbone(native, config.vpr_side)
     elif config.backbone == "resnet50":
         from textinplace.backbones.resnet50 import ResNet50Backbone
 
@@ -31,11 +33,16 @@ def build_backbone(config: ModelConfig, detector: PPOCRDetector) -> Backbone:
                 "backbone resnet50 has no offline ImageNet weights: pass checkpoint=PATH "
                 "(the Bag-of-Queries resnet50_16384.pth or a TextInPlace VPR checkpoint)"
             )
-        backbone = ResNet50Backbone(config.aggregator, config.vpr_side)
+        backbone = ResNet50Backbone(native, config.vpr_side)
     else:
         raise ValueError(f"unknown backbone '{config.backbone}'; choose ppocr, effnet or resnet50")
-    if config.aggregator == "boq" and not config.checkpoint:
-        raise ValueError("aggregator boq needs trained weights: pass checkpoint=PATH (see `textinplace train`)")
+    if untrained:
+        return backbone
+    if config.aggregator != "gem" and not config.checkpoint:
+        raise ValueError(
+            f"aggregator {config.aggregator} needs trained weights: pass checkpoint=PATH or a shipped name "
+            "(see `textinplace train`)"
+        )
     if config.checkpoint:
         from textinplace.vpr.checkpoint import load_checkpoint
 

@@ -21,7 +21,7 @@ def evaluate_spotter(root: str | Path, model: ModelConfig | None = None, progres
     thresholds and the recogniser's minimum confidence come from ``model``.
     """
     model = model or ModelConfig()
-    detector = PPOCRDetector(model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio)
+    detector = PPOCRDetector.for_model(model)
     spotter = TextSpotter(detector, model.rec_min_score, model.split_words)
     pairs = load_icdar_folder(root)
     predictions, truths, seconds = [], [], []

@@ -17,7 +17,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from textinplace.config import num_threads
+from textinplace.config import ModelConfig, num_threads
 from textinplace.images import resize_long_side
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
@@ -89,6 +89,11 @@ class PPOCRDetector:
             score_mode="fast",
             use_dilation=True,
         )
+
+    @classmethod
+    def for_model(cls, model: ModelConfig) -> PPOCRDetector:
+        """The detector with ``model``'s side and DB settings."""
+        return cls(model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio)
 
     def prepare(self, image: np.ndarray) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, (v/255 - 0.5)/0.5."""

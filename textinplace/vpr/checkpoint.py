@@ -59,7 +59,8 @@ def _unwrap(payload: Any) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
 
 
 def load_checkpoint(path: str | Path, backbone: Backbone, aggregator: str) -> dict[str, Any]:
-    """Load a checkpoint into ``backbone``'s parts; returns its model card ({} for foreign files).
+    """Load a checkpoint into ``backbone``'s parts; returns its model card ({} for foreign files). A checkpoint
+    of a non-native head (``card["head"]``) replaces ``backbone.vpr_branch`` with that head.
 
     Raises:
         CheckpointError: unreadable file, another backbone or aggregator, or keys/shapes that differ.
@@ -78,6 +79,11 @@ def load_checkpoint(path: str | Path, backbone: Backbone, aggregator: str) -> di
                 f"{path}: trained for {field} '{meta[field]}', but the configuration uses '{wanted}'; "
                 f"set {field}={meta[field]} or pass another checkpoint"
             )
+    spec = (meta.get("card") or {}).get("head")
+    if spec:  # a head lighter than the backbone's own branch (textinplace.vpr.heads), rebuilt from its spec
+        from textinplace.vpr.heads import build_branch
+
+        backbone.vpr_branch = build_branch(spec)
     if backbone.name == "resnet50":
         from textinplace.backbones.resnet50 import boq_key_map
 
