@@ -14,7 +14,7 @@ ModelConfig can build (gem, native boq) are also run through textinplace.evaluat
 
     python benchmarks/train_ie_tower.py --work /tmp/tip-train [--backbones ppocr effnet] [--rows ...] [--full-eval]
 
-Writes WORK/results.json and prints the markdown table of benchmarks/TRAINING_RESULTS.md.
+Writes benchmarks/results/train_ie_tower.{json,md} (--results); runs already trained in WORK resume.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import RESULTS
 
 from textinplace.config import Config, ModelConfig
 from textinplace.datasets.importers import import_ie_tower
@@ -117,13 +118,13 @@ def recalls(config: TrainConfig, checkpoint: Path | None, val: Path, test: Path)
     }
 
 
-def full_eval(model: ModelConfig, test: Path, work: Path) -> dict:
+def full_eval(model: ModelConfig, test: Path, cache: Path) -> dict:
     """textinplace.evaluation.evaluate on the test floors, both protocols: VPR and re-ranked Recall@K."""
     from textinplace.evaluation.run import evaluate
 
     results = {}
     for name, exclude in (("authors", None), ("window5", test / EXCLUDE)):
-        report = evaluate(test, Config(model=model), exclude=exclude, cache_dir=work / "eval-cache", progress=False)
+        report = evaluate(test, Config(model=model), exclude=exclude, cache_dir=cache, progress=False)
         results[name] = {"vpr": report["results"]["all"]["vpr"], "rerank": report["results"]["all"]["rerank"],
                          "latency_ms": report["latency_ms"]}
     return results
@@ -147,7 +148,7 @@ def run_row(work: Path, backbone: str, row: str, seed: int, args: argparse.Names
     result["test"] = recalls(config, checkpoint, val, test)
     if args.full_eval and config.head == "native" and seed == args.seeds[0]:
         model = replace(config.model, checkpoint=str(checkpoint) if checkpoint else None)
-        result["evaluate"] = full_eval(model, test, work)
+        result["evaluate"] = full_eval(model, test, args.eval_cache or work / "eval-cache")
     return result
 
 
@@ -163,8 +164,18 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=30, help="iterations per epoch")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--full-eval", action="store_true", help="also run evaluate() where ModelConfig can")
+    parser.add_argument("--eval-cache", type=Path,
+                        help="maps for --full-eval/--evaluate; the whole IE Tower's cache (ie_tower.py's) holds the "
+                        "test floors already, and a trained head then reuses its texts (default WORK/eval-cache)")
+    parser.add_argument("--evaluate", nargs="+", metavar="CHECKPOINT",
+                        help="only run these checkpoints (files or shipped names) and the GeM of both backbones "
+                        "through evaluate() on the test floors, re-ranking included, at each --det-sides")
+    parser.add_argument("--det-sides", nargs="+", type=int, default=[ModelConfig().det_side])
     parser.add_argument("--ship", nargs=2, metavar=("BACKBONE/ROW", "NAME"),
-                        help="copy the run of BACKBONE/ROW with the best validation to textinplace/weights/NAME.pt")
+                        help="only copy the run of BACKBONE/ROW with the best validation (from the results file) "
+                        "to textinplace/weights/NAME.pt")
+    parser.add_argument("--results", type=Path, default=RESULTS / "train_ie_tower.json",
+                        help="results file, read first so runs accumulate; the table goes beside it (.md)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     if not IE_TOWER.is_dir():
@@ -172,8 +183,17 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     work = args.work
     val, test = prepare(work)
-    results_path = work / "results.json"
+    results_path = args.results
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    if args.ship:  # from the runs already in the results file; nothing is trained
+        print("shipped", ship(results, *args.ship, args))
+        return
+    if args.evaluate:
+        evaluate_checkpoints(results, args, test)
+        results_path.write_text(json.dumps(results, indent=1))
+        results_path.with_suffix(".md").write_text(tables(results) + "\n")
+        print(tables(results))
+        return
     for backbone in args.backbones:
         for row in args.rows:
             for seed in args.seeds[:1] if row == "gem" else args.seeds:
@@ -181,9 +201,26 @@ def main() -> None:
                 results[f"{backbone}/{row}/s{seed}"] = result
                 results_path.write_text(json.dumps(results, indent=1))
                 print(f"{backbone}/{row}/s{seed}", json.dumps(result["test"]), flush=True)
-    print_table(results)
-    if args.ship:
-        print("shipped", ship(results, *args.ship, args))
+    table = tables(results)
+    results_path.with_suffix(".md").write_text(table + "\n")
+    print(table)
+
+
+def evaluate_checkpoints(results: dict, args: argparse.Namespace, test: Path) -> None:
+    """``results["evaluate"][label]``: VPR and re-ranked recalls on the test floors for GeM (both backbones)
+    and each checkpoint of ``args.evaluate``, at each detector side."""
+    from textinplace.vpr.checkpoint import resolve_checkpoint
+
+    cache = args.eval_cache or args.work / "eval-cache"
+    models = [ModelConfig(backbone=b) for b in ("effnet", "ppocr")]
+    for name in args.evaluate:
+        card = torch.load(resolve_checkpoint(name), map_location="cpu", weights_only=True)
+        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=name))
+    for model in models:
+        for side in args.det_sides:
+            label = f"{model.backbone}/{Path(model.checkpoint).stem if model.checkpoint else 'gem'}/det{side}"
+            results.setdefault("evaluate", {})[label] = full_eval(replace(model, det_side=side), test, cache)
+            print(label, json.dumps({k: v["rerank"] for k, v in results["evaluate"][label].items()}), flush=True)
 
 
 def ship(results: dict, row_key: str, name: str, args: argparse.Namespace) -> Path:
@@ -218,22 +255,38 @@ def mean_sd(values: list[float]) -> str:
     return f"{np.mean(values):.1f}" if len(values) == 1 else f"{np.mean(values):.1f} ± {np.std(values):.1f}"
 
 
-def print_table(results: dict) -> None:
-    """One line per (backbone, row): mean ± sd over seeds of the VPR recalls."""
-    print("| backbone | head | dim | params | seeds | best epoch | s/epoch | val R@1 | test R@1 authors' split | "
-          "test R@5 | test R@1 +-5 window | test R@5 |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+def tables(results: dict) -> str:
+    """Markdown: one line per (backbone, row) with mean ± sd over seeds of the VPR recalls, then the rows
+    run through ``evaluate`` (--full-eval) with and without re-ranking."""
+    lines = [
+        "| backbone | head | dim | params | seeds | best epoch | s/epoch | val R@1 | test R@1 authors' split | "
+        "test R@5 | test R@1 +-5 window | test R@5 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     groups: dict[tuple[str, str], list[dict]] = {}
-    for result in results.values():
-        groups.setdefault((result["backbone"], result["row"]), []).append(result)
+    for key, result in results.items():
+        if key != "evaluate":
+            groups.setdefault((result["backbone"], result["row"]), []).append(result)
     for (backbone, row), runs in groups.items():
         tests = [r["test"] for r in runs]
         cells = [mean_sd([t[p][k] for t in tests]) for p, k in (("val", "R@1"), ("authors", "R@1"),
                  ("authors", "R@5"), ("window5", "R@1"), ("window5", "R@5"))]
         best = ", ".join(str(r["best_epoch"]) for r in runs) if "best_epoch" in runs[0] else "-"
         seconds = mean_sd([r["epoch_s"] for r in runs if r.get("epoch_s")]) if "epoch_s" in runs[0] else "-"
-        print(f"| {backbone} | {row} | {tests[0]['dim']} | {tests[0]['params']:,} | {len(runs)} | {best} | "
-              f"{seconds} | " + " | ".join(cells) + " |")
+        lines.append(f"| {backbone} | {row} | {tests[0]['dim']} | {tests[0]['params']:,} | {len(runs)} | {best} | "
+                     f"{seconds} | " + " | ".join(cells) + " |")
+    evaluated = {f"{r['backbone']}/{r['row']}/s{r['seed']}": r["evaluate"]
+                 for k, r in results.items() if k != "evaluate" and "evaluate" in r}
+    evaluated.update(results.get("evaluate", {}))
+    if evaluated:
+        lines += ["", "| configuration | split VPR R@1 | split re-ranked R@1 | split re-ranked R@5 | "
+                  "window VPR R@1 | window re-ranked R@1 | window re-ranked R@5 |",
+                  "|---|---|---|---|---|---|---|"]
+        for label, e in evaluated.items():
+            a, w = e["authors"], e["window5"]
+            lines.append(f"| {label} | {a['vpr']['R@1']} | {a['rerank']['R@1']} | {a['rerank']['R@5']} | "
+                         f"{w['vpr']['R@1']} | {w['rerank']['R@1']} | {w['rerank']['R@5']} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

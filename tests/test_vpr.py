@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pytest
 import torch
 
 from textinplace.backbones.resnet50 import BOQ_PREFIXES, ResNet50Backbone
+from textinplace.config import ModelConfig
 from textinplace.vpr.aggregators import BoQ, gem
 from textinplace.vpr.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
@@ -76,3 +80,17 @@ def test_own_format_round_trip_and_refusals(tmp_path):
         load_checkpoint(junk, ResNet50Backbone(), "boq")
     with pytest.raises(CheckpointError, match="no such checkpoint"):
         load_checkpoint(tmp_path / "missing.pt", ResNet50Backbone(), "boq")
+
+
+def test_shipped_head_loads_by_name():
+    """The shipped shared-backbone head (benchmarks/train_ie_tower.py --ship): a name, not a path."""
+    from textinplace.api import Extractor
+    from textinplace.vpr.checkpoint import WEIGHTS_DIR
+
+    card = json.loads((WEIGHTS_DIR / "ppocr-boq-small-ietower.json").read_text())
+    model = ModelConfig(backbone="ppocr", aggregator="boq", checkpoint="ppocr-boq-small-ietower")
+    assert len(model.fingerprint()) == 16
+    extractor = Extractor(model)
+    assert extractor.descriptor_dim == card["head"]["dim"] * card["head"]["rows"] == 512
+    descriptor = extractor(np.full((240, 320, 3), 128, np.uint8)).descriptor
+    assert descriptor.shape == (512,) and abs(np.linalg.norm(descriptor) - 1) < 1e-5
