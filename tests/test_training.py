@@ -251,3 +251,26 @@ def test_retrieval_set_counts_like_evaluate(tmp_path, val_dir):
     fast = RetrievalSet(val_dir, FeatureCache(tmp_path / "cache", backbone, model), progress=False)
     report = evaluate(val_dir, Config(model=model), cache_dir=tmp_path / "eval", progress=False)
     assert fast.recall(backbone.vpr_branch) == report["results"]["all"]["vpr"]
+
+
+def test_train_command_end_to_end(tmp_path, videos, val_dir):
+    """`textinplace train` -> a checkpoint that `textinplace eval` loads (a small BoQ head, one epoch)."""
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "run"
+    trained = runner.invoke(app, [
+        "--threads", "1", "train", str(videos), "--out", str(out), "--source", "videos", "--window", "4",
+        "--backbone", "effnet", "--head", "boq", "--head-dim", "64", "--boq-rows", "2", "--places", "4",
+        "--augmentations", "0", "--epochs", "1", "--val-dir", str(val_dir),
+    ])
+    assert trained.exit_code == 0, trained.output
+    assert (out / "best.pt").is_file() and "best checkpoint" in trained.output
+    evaluated = runner.invoke(app, [
+        "eval", str(val_dir), "--backbone", "effnet", "--aggregator", "boq", "--checkpoint", str(out / "best.pt"),
+        "--json", str(tmp_path / "eval.json"), "--cache", str(tmp_path / "maps"),
+    ])
+    assert evaluated.exit_code == 0, evaluated.output
+    assert json.loads((tmp_path / "eval.json").read_text())["results"]["all"]["num_queries"] > 0
