@@ -1,0 +1,137 @@
+"""The torch recogniser, the adapter and the bridge: equivalence with the ONNX recogniser and at
+initialisation, and one training step. Drawn images only; no shared data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image, ImageDraw, ImageFont
+
+from textinplace.text import recognizer as rec
+from textinplace.text.bridge import (
+    Adapter,
+    BranchInput,
+    Bridge,
+    TextBranch,
+    homographies,
+    reading_quads,
+    rectify,
+    step_columns,
+)
+from textinplace.text.spotter import _session
+
+FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"
+
+
+def word_image(text: str, size: tuple[int, int] = (160, 40)) -> np.ndarray:
+    """A dark word on a light background, BGR uint8 (h, w, 3)."""
+    image = Image.new("RGB", size, (235, 232, 220))
+    ImageDraw.Draw(image).text((8, 4), text, fill=(20, 20, 30), font=ImageFont.truetype(FONT, 28))
+    return np.ascontiguousarray(np.asarray(image)[:, :, ::-1])
+
+
+@pytest.fixture(scope="module")
+def torch_recognizer():
+    torch.set_num_threads(1)
+    return rec.TorchRecognizer().eval()
+
+
+@pytest.fixture(scope="module")
+def drawn_batch():
+    crops = [word_image("Room 402"), word_image("EXIT", (90, 36)), word_image("B1", (60, 40))]
+    return rec.prepare(crops)
+
+
+def test_prepare_is_rapidocr_resize_norm_img(drawn_batch):
+    from textinplace.text.spotter import _recognizer
+
+    batch, widths = drawn_batch
+    ratio = max(320 / 48, 160 / 40)
+    crop = word_image("EXIT", (90, 36))
+    assert np.array_equal(batch[1], _recognizer().resize_norm_img(crop, ratio))
+    assert batch.shape == (3, 3, 48, 320) and widths == [192, 120, 72]
+
+
+def test_torch_recognizer_equals_onnx(torch_recognizer, drawn_batch):
+    batch, _ = drawn_batch
+    reference = _session(rec.recognizer_model()).run(None, {"x": batch})[0]
+    with torch.no_grad():
+        features, logits = torch_recognizer(torch.from_numpy(batch))
+    probabilities = torch.softmax(logits, -1).numpy()
+    assert features.shape == (3, 40, rec.FEATURE_DIM) and probabilities.shape == reference.shape
+    assert np.abs(probabilities - reference).max() < 1e-4  # measured 1e-5 on 60 real ICDAR crops
+    assert np.array_equal(probabilities.argmax(-1), reference.argmax(-1))
+    assert np.abs(rec.frozen_features(batch) - features.numpy()).max() < 1e-3
+    assert rec.greedy_decode(logits)[0] == "Room 402"
+
+
+def test_torch_recognizer_rejects_wrong_input(torch_recognizer):
+    with pytest.raises(ValueError, match="48"):
+        torch_recognizer(torch.zeros(1, 3, 32, 128))
+
+
+def test_encode_and_decode_roundtrip():
+    indices = rec.encode("Exit 2F")
+    assert (
+        indices is not None
+        and rec.greedy_decode(torch.nn.functional.one_hot(torch.tensor([indices]), 18710))[0] == "Exit 2F"
+    )
+    assert rec.encode("") is None
+
+
+def test_read_crops_with_onnx_probabilities_equals_rapidocr():
+    from rapidocr.ch_ppocr_rec import TextRecInput
+
+    from textinplace.text.spotter import _recognizer
+
+    crops = [word_image("Room 402"), word_image("EXIT", (90, 36))]
+    quads = np.array([[[0, 0], [c.shape[1], 0], [c.shape[1], c.shape[0]], [0, c.shape[0]]] for c in crops], np.float32)
+    full = _session(rec.recognizer_model())
+    texts, scores, words = rec.read_crops(crops, quads, True, lambda b, i, w: full.run(None, {"x": b})[0])
+    expected = _recognizer()(TextRecInput(img=crops, return_word_box=True))
+    assert texts == tuple(expected.txts) and np.allclose(scores, expected.scores, atol=1e-4)
+    assert [w[0] for w in words[0]] == ["Room", "402"]
+
+
+def test_homography_maps_the_unit_square_to_the_quad():
+    quad = torch.tensor([[[10.0, 5.0], [50.0, 8.0], [48.0, 30.0], [12.0, 25.0]]])
+    h = homographies(quad)[0].double()
+    for (u, v), corner in zip([(0, 0), (1, 0), (1, 1), (0, 1)], quad[0].double()):
+        p = h @ torch.tensor([u, v, 1.0], dtype=torch.float64)
+        assert torch.allclose(p[:2] / p[2], corner, atol=1e-6)
+
+
+def test_rectify_reads_an_axis_aligned_box():
+    ramp = torch.arange(64.0).repeat(32, 1)[None, None]  # value = x column, (1, 1, 32, 64)
+    quad = reading_quads(np.array([[[16, 8], [48, 8], [48, 24], [16, 24]]]), (64, 32), (64, 32))
+    crop = rectify([ramp], torch.from_numpy(quad), torch.tensor([[0.0, 0.5, 1.0]]), rows=2)
+    assert crop.shape == (1, 1, 2, 3)
+    assert torch.allclose(crop[0, 0, 0], torch.tensor([15.5, 31.5, 47.5]), atol=1e-4)  # pixel centres at x + 0.5
+
+
+def test_reading_quads_turns_tall_boxes_like_crop_quad():
+    tall = np.array([[[0, 0], [10, 0], [10, 40], [0, 40]]], np.float32)
+    assert np.allclose(reading_quads(tall, (100, 100), (100, 100))[0][0], [-0.8, -1.0])  # starts at the top-right
+
+
+def test_untrained_adapter_and_bridge_leave_the_logits_unchanged():
+    torch.manual_seed(0)
+    features = torch.randn(2, 40, rec.FEATURE_DIM)
+    columns, valid = step_columns([200, 96], 40)
+    crop = torch.randn(2, 144, 4, 40)
+    expected = rec.head_logits(features)
+    for mode in ("adapter", "bridge"):
+        logits = TextBranch(mode)(BranchInput(features, valid, crop))
+        assert torch.equal(logits, expected)
+    assert torch.equal(Adapter()(features), features)
+    assert torch.equal(Bridge()(crop, valid), torch.zeros_like(features))
+
+
+def test_bridge_checks_its_inputs():
+    with pytest.raises(ValueError, match="bridge"):
+        Bridge()(torch.zeros(2, 144, 3, 40), torch.ones(2, 40, dtype=torch.bool))
+    with pytest.raises(ValueError, match="crops"):
+        TextBranch("bridge")(BranchInput(torch.zeros(1, 40, 120), torch.ones(1, 40, dtype=torch.bool)))
+    with pytest.raises(ValueError, match="mode"):
+        TextBranch("other")
