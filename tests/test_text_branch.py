@@ -108,6 +108,14 @@ def test_rectify_reads_an_axis_aligned_box():
     crop = rectify([ramp], torch.from_numpy(quad), torch.tensor([[0.0, 0.5, 1.0]]), rows=2)
     assert crop.shape == (1, 1, 2, 3)
     assert torch.allclose(crop[0, 0, 0], torch.tensor([15.5, 31.5, 47.5]), atol=1e-4)  # pixel centres at x + 0.5
+    quads = reading_quads(
+        np.array([[[16, 8], [48, 8], [48, 24], [16, 24]], [[0, 0], [30, 4], [28, 30], [2, 20]]]), (64, 32), (64, 32)
+    )
+    columns = torch.tensor([[0.0, 0.5, 1.0], [0.2, 0.4, 0.9]])
+    both = rectify([ramp], torch.from_numpy(quads), columns, rows=2)
+    for i in range(2):  # a batch of words samples each word as it would be alone
+        alone = rectify([ramp], torch.from_numpy(quads[i : i + 1]), columns[i : i + 1], rows=2)
+        assert torch.allclose(both[i : i + 1], alone)
 
 
 def test_reading_quads_turns_tall_boxes_like_crop_quad():
@@ -135,3 +143,93 @@ def test_bridge_checks_its_inputs():
         TextBranch("bridge")(BranchInput(torch.zeros(1, 40, 120), torch.ones(1, 40, dtype=torch.bool)))
     with pytest.raises(ValueError, match="mode"):
         TextBranch("other")
+
+
+def _drawn_samples(with_crops: bool) -> list:
+    from textinplace.training.text_branch import WordSample
+
+    samples = []
+    for text, size in (("Room 402", (160, 40)), ("EXIT", (90, 36)), ("B1", (60, 40))):
+        batch, widths = rec.prepare([word_image(text, size)])
+        features = rec.frozen_features(batch)[0]
+        crop = np.random.default_rng(len(text)).normal(size=(144, 4, features.shape[0])).astype(np.float16)
+        target = "Roam 4O2" if text == "Room 402" else text  # a label the recogniser disagrees with
+        samples.append(WordSample(features, widths[0], rec.encode(target), target, crop if with_crops else None))
+    return samples
+
+
+@pytest.mark.parametrize("mode", ["adapter", "bridge"])
+def test_one_training_step_changes_the_weights_and_lowers_the_loss(mode):
+    from textinplace.training.text_branch import collate, ctc_loss
+
+    torch.manual_seed(0)
+    samples = _drawn_samples(with_crops=mode == "bridge")
+    branch = TextBranch(mode)
+    before = {k: v.clone() for k, v in branch.state_dict().items()}
+    optimizer = torch.optim.AdamW(branch.parameters(), lr=1e-3)
+    inputs, steps = collate(samples, mode == "bridge")
+    losses = []
+    for _ in range(3):
+        loss = ctc_loss(branch(inputs), samples, steps)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    after = branch.state_dict()
+    assert not torch.equal(before["adapter.fc2.weight"], after["adapter.fc2.weight"])
+    if mode == "bridge":
+        assert not torch.equal(before["bridge.out.weight"], after["bridge.out.weight"])
+    final = float(ctc_loss(branch(inputs), samples, steps).detach())
+    assert final < losses[0]
+
+
+def test_word_accuracy_and_saved_branch(tmp_path):
+    from textinplace.text.bridge import load_text_branch
+    from textinplace.training.text_branch import train_branch, word_accuracy
+
+    samples = _drawn_samples(with_crops=False)
+    assert word_accuracy(None, samples)["accuracy"] == pytest.approx(100 * 2 / 3, abs=0.01)
+    branch = TextBranch("adapter")
+    history = train_branch(branch, samples, epochs=2, batch_size=3, lr=1e-3, validation=samples)
+    assert len(history) == 2 and {"loss", "accuracy"} <= set(history[0])
+    branch.save(tmp_path / "text_adapter.pt")
+    loaded = load_text_branch("adapter", tmp_path / "text_adapter.pt")
+    assert all(torch.equal(a, b) for a, b in zip(branch.state_dict().values(), loaded.state_dict().values()))
+    with pytest.raises(ValueError, match="not 'bridge'"):
+        load_text_branch("bridge", tmp_path / "text_adapter.pt")
+    with pytest.raises(FileNotFoundError, match="train-text"):
+        load_text_branch("adapter", tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("mode", ["adapter", "bridge"])
+def test_spotter_with_an_untrained_branch_reads_what_the_recogniser_reads(mode, tmp_path):
+    from scenes import draw_place
+
+    from textinplace.text.spotter import PPOCRDetector, TextSpotter
+
+    image = draw_place(1, 4)
+    detector = PPOCRDetector(640)
+    plain = TextSpotter(detector).spot(image)
+    TextBranch(mode).save(tmp_path / "branch.pt")
+    from textinplace.text.bridge import load_text_branch
+
+    spotter = TextSpotter(detector, branch=load_text_branch(mode, tmp_path / "branch.pt"))
+    branched = spotter.spot(image)
+    assert [b.text for b in branched] == [b.text for b in plain] == ["402"]
+    assert np.allclose([b.score for b in branched], [b.score for b in plain], atol=1e-3)
+    assert np.allclose([b.quad for b in branched], [b.quad for b in plain])
+
+
+def test_fingerprint_ignores_an_off_text_branch_and_hashes_the_weights(tmp_path):
+    import hashlib
+    import json
+    from dataclasses import asdict
+
+    from textinplace.config import ModelConfig
+
+    payload = asdict(ModelConfig())
+    del payload["text_branch"], payload["text_weights"]
+    assert ModelConfig().fingerprint() == hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    TextBranch("adapter").save(tmp_path / "a.pt")
+    with_branch = ModelConfig(text_branch="adapter", text_weights=str(tmp_path / "a.pt"))
+    assert with_branch.fingerprint() != ModelConfig().fingerprint()

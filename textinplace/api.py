@@ -54,7 +54,7 @@ class Extractor:
             self.model.det_side, self.model.det_thresh, self.model.det_box_thresh, self.model.det_unclip_ratio
         )
         self.backbone: Backbone = build_backbone(self.model, detector)
-        self.spotter = TextSpotter(detector, self.model.rec_min_score, self.model.split_words)
+        self.spotter = TextSpotter.from_config(self.model, detector)
 
     @property
     def descriptor_dim(self) -> int:
@@ -66,7 +66,9 @@ class Extractor:
         shared = self.backbone.shared(image)
         descriptor = self.backbone.describe(shared)
         middle = time.perf_counter()
-        texts = self.spotter.spot(image, self.backbone.text_probability(shared))
+        probability = self.backbone.text_probability(shared)
+        stages = [s.numpy() for s in shared] if probability is not None else None  # the shared ppocr backbone
+        texts = self.spotter.spot(image, probability, stages)
         end = time.perf_counter()
         return Extraction(descriptor, texts, {"extraction": middle - start, "sts": end - middle})
 

@@ -331,6 +331,33 @@ def train(
     console.print(f"best checkpoint: {best} (use --checkpoint {best})")
 
 
+@app.command("train-text")
+def train_text(
+    words: Annotated[Path, typer.Argument(help="word crops with gt.txt (e.g. ICDAR 2015 word-train)")],
+    out: Annotated[Path, typer.Option(help="weights text_adapter.pt / text_bridge.pt, caches, report.json")],
+    scenes: Annotated[list[Path] | None, typer.Option(help="synthetic buildings (views + gts/) for the bridge")] = None,
+    mode: Annotated[str, typer.Option(help="adapter, bridge or both")] = "both",
+    epochs: int = 8,
+    held_share: Annotated[float, typer.Option(help="share of the word crops held apart for the accuracy")] = 0.12,
+    det_side: DetSide = DEFAULTS.det_side,
+) -> None:
+    """Train the text branch's adapter and bridge (detector and recogniser frozen, CTC loss)."""
+    import logging
+
+    from textinplace.training.text_branch import fit_text_branches
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    modes = {"adapter": ("adapter",), "bridge": ("adapter", "bridge"), "both": ("adapter", "bridge")}.get(mode)
+    if modes is None:
+        _fail(ValueError(f"--mode {mode!r}: expected adapter, bridge or both"))
+    report = _run(
+        fit_text_branches, words, out, scenes or (), modes, held_share=held_share, epochs=epochs, det_side=det_side
+    )
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    console.print(json.dumps(report["held_apart"], indent=1))
+    console.print(f"weights: {report['weights']} (ModelConfig text_branch=MODE, text_weights=FILE)")
+
+
 @app.command()
 def panorama(
     images: list[Path],

@@ -13,6 +13,7 @@ BackboneName = Literal["ppocr", "effnet", "resnet50"]
 AggregatorName = Literal["gem", "boq"]
 FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
+TextBranchName = Literal["off", "adapter", "bridge"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,10 @@ class ModelConfig:
         det_thresh, det_box_thresh, det_unclip_ratio: DB post-processing of the detector.
         rec_min_score: text lines read with a lower confidence are dropped.
         split_words: store one text per word ("ROOM", "401") rather than per detected line.
+        text_branch: ``off`` (the shipped recogniser as is), ``adapter`` or ``bridge`` (adapter + bridge
+            on the detector's features), see :mod:`textinplace.text.bridge`.
+        text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
+            inside the package for ``text_branch``.
     """
 
     backbone: BackboneName = "effnet"
@@ -43,12 +48,22 @@ class ModelConfig:
     det_unclip_ratio: float = 1.6
     rec_min_score: float = 0.5
     split_words: bool = True
+    text_branch: TextBranchName = "off"
+    text_weights: str | None = None
 
     def fingerprint(self) -> str:
-        """A short hash of every field and of the checkpoint's bytes."""
+        """A short hash of every field and of the checkpoint's and text weights' bytes."""
         payload = asdict(self)
         if self.checkpoint:
             payload["checkpoint"] = _file_digest(Path(self.checkpoint))
+        del payload["text_branch"], payload["text_weights"]  # maps made before the text branch keep their hash
+        if self.text_branch != "off":
+            from textinplace.text.bridge import text_weights_path
+
+            payload["text_branch"] = [
+                self.text_branch,
+                _file_digest(text_weights_path(self.text_branch, self.text_weights)),
+            ]
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 

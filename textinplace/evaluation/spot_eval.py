@@ -22,7 +22,7 @@ def evaluate_spotter(root: str | Path, model: ModelConfig | None = None, progres
     """
     model = model or ModelConfig()
     detector = PPOCRDetector(model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio)
-    spotter = TextSpotter(detector, model.rec_min_score, model.split_words)
+    spotter = TextSpotter.from_config(model, detector)
     pairs = load_icdar_folder(root)
     predictions, truths, seconds = [], [], []
     for image_path, gt_path in tqdm(pairs, desc="spotting", unit="img", disable=not progress):
@@ -35,6 +35,7 @@ def evaluate_spotter(root: str | Path, model: ModelConfig | None = None, progres
     result = evaluate_spotting(predictions, truths)
     result.update(
         det_side=model.det_side,
+        text_branch=model.text_branch,
         ms_per_image=round(1000.0 * float(np.mean(seconds)), 1) if seconds else 0.0,
         root=str(root),
     )

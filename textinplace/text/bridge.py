@@ -15,6 +15,7 @@ Everything here is plain torch; the frozen detector and recogniser run in onnxru
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -92,7 +93,7 @@ def rectify(
     v = (torch.arange(rows, dtype=torch.float64) + 0.5) / rows
     uu = columns.double()[:, None, :].expand(n, rows, k)
     vv = v[None, :, None].expand(n, rows, k)
-    points = torch.stack([uu, vv, torch.ones_like(uu)], -1) @ h.transpose(1, 2)  # (N, rows, K, 3)
+    points = torch.stack([uu, vv, torch.ones_like(uu)], -1) @ h.transpose(1, 2)[:, None]  # (N, rows, K, 3)
     grid = (points[..., :2] / points[..., 2:].clamp_min(1e-9)).float()
     crops = []
     for feature_map in maps:
@@ -207,3 +208,63 @@ class TextBranch(nn.Module):
         branch = cls(payload["mode"], payload["hidden"])
         branch.load_state_dict(payload["state"])
         return branch.eval()
+
+
+def stage_maps(stages: list[np.ndarray]) -> list[torch.Tensor]:
+    """The detector stages the bridge reads (strides 4 and 8) from the backbone's four outputs."""
+    return [torch.from_numpy(np.ascontiguousarray(s)) for s in stages[: len(BRIDGE_CHANNELS)]]
+
+
+def bridge_crops(maps: list[torch.Tensor], reading: np.ndarray, widths: list[int], steps: int) -> torch.Tensor:
+    """Rectified detector-feature crops (N, 144, rows, steps) for N words of one image.
+
+    ``reading``: (N, 4, 2) normalised corners from :func:`reading_quads`; ``widths``: each crop's
+    resized width in the recogniser input (so column t lies under recogniser step t).
+    """
+    columns, _ = step_columns(widths, steps)
+    return rectify(maps, torch.from_numpy(np.asarray(reading, np.float32)), columns)
+
+
+def branch_probabilities(branch: TextBranch, maps: list[torch.Tensor] | None, reading: np.ndarray | None):
+    """A :data:`textinplace.text.recognizer.ProbabilityFn` for one image: frozen recogniser features
+    (onnxruntime), then ``branch`` (and the bridge crops of ``maps`` at the ``reading`` quads)."""
+    from textinplace.text.recognizer import frozen_features
+
+    def probabilities(batch: np.ndarray, indices: list[int], widths: list[int]) -> np.ndarray:
+        features = torch.from_numpy(frozen_features(batch))
+        steps = features.shape[1]
+        _, valid = step_columns(widths, steps)
+        crop = None
+        if branch.bridge is not None:
+            if maps is None or reading is None:
+                raise ValueError("the bridge needs the detector stages and the boxes")
+            crop = bridge_crops(maps, reading[indices], widths, steps)
+        with torch.no_grad():
+            return torch.softmax(branch(BranchInput(features, valid, crop)), -1).numpy()
+
+    return probabilities
+
+
+def text_weights_path(mode: str, path: str | Path | None = None) -> Path:
+    """The weights file of a text branch: ``path``, else ``textinplace/weights/text_<mode>.pt``.
+
+    Raises:
+        FileNotFoundError: no such file (the message says how to train one).
+    """
+    resolved = Path(path) if path else Path(__file__).resolve().parents[1] / "weights" / f"text_{mode}.pt"
+    if not resolved.is_file():
+        raise FileNotFoundError(
+            f"{resolved}: no text-branch weights for {mode!r}; train them with `textinplace train-text` "
+            "and pass the file as text_weights, or use text_branch='off'"
+        )
+    return resolved
+
+
+def load_text_branch(mode: str, path: str | Path | None = None) -> TextBranch | None:
+    """The trained :class:`TextBranch` for ``mode`` (None for ``off``), checked to be of that mode."""
+    if mode == "off":
+        return None
+    branch = TextBranch.load(text_weights_path(mode, path))
+    if branch.mode != mode:
+        raise ValueError(f"{path}: holds a {branch.mode!r} text branch, not {mode!r}")
+    return branch

@@ -140,10 +140,15 @@ def recognise(crops: list[np.ndarray], quads: np.ndarray, split_words: bool) -> 
 
     output = _recognizer()(TextRecInput(img=crops, return_word_box=split_words))
     scores = [float(s) for s in output.scores]
-    if not split_words:
-        return [(s, [TextBox(str(t), s, _quad(q))]) for t, s, q in zip(output.txts, scores, quads)]
-    lines = CalRecBoxes()(crops, quads, output).word_results
-    return [(s, [TextBox(str(w), float(c), _quad(b)) for w, c, b in words]) for s, words in zip(scores, lines)]
+    words = CalRecBoxes()(crops, quads, output).word_results if split_words else None
+    return _text_boxes(output.txts, scores, words, quads)
+
+
+def _text_boxes(texts, scores: list[float], words, quads: np.ndarray) -> list[tuple[float, list[TextBox]]]:
+    """Per line (confidence, its TextBox), or (confidence, one TextBox per word) when ``words`` are given."""
+    if words is None:
+        return [(s, [TextBox(str(t), s, _quad(q))]) for t, s, q in zip(texts, scores, quads)]
+    return [(s, [TextBox(str(w), float(c), _quad(b)) for w, c, b in line]) for s, line in zip(scores, words)]
 
 
 def _quad(points) -> tuple[tuple[float, float], ...]:
@@ -158,25 +163,57 @@ class TextSpotter:
     A line is kept when the recogniser's confidence reaches ``min_score``.
     """
 
-    def __init__(self, detector: PPOCRDetector, min_score: float = 0.5, split_words: bool = True):
+    def __init__(self, detector: PPOCRDetector, min_score: float = 0.5, split_words: bool = True, branch=None):
         self.detector = detector
         self.min_score = min_score
         self.split_words = split_words
+        self.branch = branch  # a trained textinplace.text.bridge.TextBranch, or None for the recogniser as is
 
-    def spot(self, image: np.ndarray, probability: np.ndarray | None = None) -> list[TextBox]:
-        """Read the texts of an RGB uint8 (H, W, 3) image."""
-        if probability is None:
-            probability = self.detector.probability(self.detector.backbone(self.detector.prepare(image)))
+    @classmethod
+    def from_config(cls, model, detector: PPOCRDetector) -> TextSpotter:
+        """The spotter a :class:`textinplace.config.ModelConfig` asks for (its text branch loaded)."""
+        from textinplace.text.bridge import load_text_branch
+
+        branch = load_text_branch(model.text_branch, model.text_weights)
+        return cls(detector, model.rec_min_score, model.split_words, branch)
+
+    def spot(
+        self, image: np.ndarray, probability: np.ndarray | None = None, stages: list[np.ndarray] | None = None
+    ) -> list[TextBox]:
+        """Read the texts of an RGB uint8 (H, W, 3) image; ``stages``: its detector-backbone maps if known."""
+        needs_stages = self.branch is not None and self.branch.bridge is not None
+        if probability is None or (needs_stages and stages is None):
+            stages = self.detector.backbone(self.detector.prepare(image))
+            probability = self.detector.probability(stages)
         quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
         bgr = np.ascontiguousarray(image[:, :, ::-1])
         crops = [crop_quad(bgr, q) for q in quads]
+        if self.branch is None:
+            lines = recognise(crops, quads, self.split_words)
+        else:
+            lines = self._recognise_with_branch(crops, quads, stages, (image.shape[1], image.shape[0]))
         return [
             TextBox(box.text.strip(), box.score, box.quad)
-            for line_score, words in recognise(crops, quads, self.split_words)
+            for line_score, words in lines
             if line_score >= self.min_score
             for box in words
             if box.text.strip()
         ]
+
+    def _recognise_with_branch(self, crops, quads, stages, image_size) -> list[tuple[float, list[TextBox]]]:
+        """:func:`recognise` with the adapter (and bridge) between the recogniser's features and its head."""
+        if not crops:
+            return []
+        from textinplace.text.bridge import branch_probabilities, reading_quads, stage_maps
+        from textinplace.text.recognizer import read_crops
+
+        maps = reading = None
+        if self.branch.bridge is not None:
+            maps = stage_maps(stages)
+            network_size = (stages[0].shape[3] * 4, stages[0].shape[2] * 4)
+            reading = reading_quads(quads, network_size, image_size)
+        probabilities = branch_probabilities(self.branch, maps, reading)
+        return _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
 
 
 def finds_text(detector: PPOCRDetector, image: np.ndarray) -> bool:

@@ -1,0 +1,65 @@
+"""The text branch's adapter and bridge against the recogniser as shipped: word accuracy on the held-apart
+ICDAR 2015 word-train crops, ICDAR 2015 dev end-to-end h-mean and time per image, for off / adapter /
+adapter + bridge.
+
+    textinplace train-text ../shared/data/icdar2015-word-train --out runs/bridge/train \\
+        --scenes runs/bridge/building-demo-1      # after: textinplace synth runs/bridge/building-demo-1 --seed 1
+    python benchmarks/bridge.py --train-dir runs/bridge/train [--det-side 960]
+
+The word accuracies come from the training run's report.json (same held-apart split); the end-to-end
+numbers are measured here with the weights it wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from common import DATA, markdown_table, require, write
+
+from textinplace.config import ModelConfig, num_threads
+from textinplace.evaluation.spot_eval import evaluate_spotter
+
+LABELS = {"off": "off (PP-OCRv6 as shipped)", "adapter": "adapter", "bridge": "adapter + bridge"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--train-dir", type=Path, required=True, help="the train-text output folder")
+    parser.add_argument("--det-side", type=int, default=ModelConfig.det_side)
+    parser.add_argument("--modes", default="off,adapter,bridge")
+    args = parser.parse_args()
+    root = require(DATA / "icdar2015-dev")
+    report = json.loads((args.train_dir / "report.json").read_text())
+    rows, runs = [], []
+    for mode in args.modes.split(","):
+        weights = report["weights"].get(mode) if mode != "off" else None
+        model = ModelConfig(det_side=args.det_side, text_branch=mode, text_weights=weights)
+        result = evaluate_spotter(root, model, progress=False)
+        words = report["held_apart"][mode]
+        runs.append({"mode": mode, "weights": weights, "word_accuracy": words, **result})
+        rows.append(
+            [LABELS[mode], words["accuracy"], words["accuracy_nocase"]]
+            + [round(100 * result[k], 1) for k in ("det_hmean", "e2e_precision", "e2e_recall", "e2e_hmean")]
+            + [result["ms_per_image"]]
+        )
+        print(rows[-1], flush=True)
+    header = ["text branch", "word acc %", "word acc (no case) %", "det H", "e2e P", "e2e R", "e2e H", "ms/img"]
+    split = report["split"]
+    note = (
+        f"\n\nHeld-apart crops: {split['held_apart']} of ICDAR 2015 word-train (fixed split, seed 0); trained on "
+        f"{split['train']} crops (+ {split['scene_words']} synthetic scene words for the bridge), epoch picked on "
+        f"{split['val']} more. ICDAR 2015 dev = test images 1-250, IoU 0.5, no lexicon, words, det side "
+        f"{args.det_side}; {num_threads()} thread(s).\n\nCommand: `python benchmarks/{Path(sys.argv[0]).name} "
+        + " ".join(sys.argv[1:])
+        + "`"
+    )
+    payload = {"command": " ".join(sys.argv), "threads": num_threads(), "split": split, "runs": runs}
+    payload["training_history"] = report["history"]
+    write("bridge", payload, markdown_table(header, rows) + note)
+
+
+if __name__ == "__main__":
+    main()
