@@ -292,12 +292,14 @@ def fit_text_branches(
     lr: float = 1e-3,
     det_side: int = 960,
     seed: int = 0,
+    reuse: bool = True,
 ) -> dict:
     """Train the adapter (word crops) and the bridge (word crops + scenes), writing ``out/text_<mode>.pt``.
 
     The word crops are split once (``seed``): ``held_share`` held apart for the final word accuracy,
     ``val_share`` of the rest to pick the epoch, the remainder to train. The bridge starts from the
-    trained adapter. Frozen features are cached in ``out`` (delete the ``cache-*.pkl`` files to redo).
+    trained adapter. Frozen features are cached in ``out`` (delete the ``cache-*.pkl`` files to redo);
+    with ``reuse``, a mode whose weights file is already in ``out`` is loaded, not trained again.
 
     Returns:
         {"split": sizes, "held_apart": {mode: word accuracy}, "history": {mode: epochs}, "weights": paths}.
@@ -326,14 +328,18 @@ def fit_text_branches(
     }
     previous: TextBranch | None = None
     for mode in modes:
-        branch = TextBranch(mode)
-        if previous is not None:
-            branch.adapter.load_state_dict(previous.adapter.state_dict())
-        samples = train + (scene_words if mode == "bridge" else [])
-        report["history"][mode] = train_branch(branch, samples, epochs, batch_size, lr, seed=seed, validation=val)
-        report["held_apart"][mode] = word_accuracy(branch, held_apart)
         path = out / f"text_{mode}.pt"
-        branch.save(path)
+        if path.is_file() and reuse:
+            branch = TextBranch.load(path)
+            report["history"][mode] = f"reused {path} (delete it to train again)"
+        else:
+            branch = TextBranch(mode)
+            if previous is not None:
+                branch.adapter.load_state_dict(previous.adapter.state_dict())
+            samples = train + (scene_words if mode == "bridge" else [])
+            report["history"][mode] = train_branch(branch, samples, epochs, batch_size, lr, seed=seed, validation=val)
+            branch.save(path)
+        report["held_apart"][mode] = word_accuracy(branch, held_apart)
         report["weights"][mode] = str(path)
         previous = branch
         log.info("%s: held-apart %s", mode, report["held_apart"][mode])
