@@ -5,6 +5,7 @@ adapter + bridge.
     textinplace train-text ../shared/data/icdar2015-word-train --out runs/bridge/train \\
         --scenes runs/bridge/building-demo-1      # after: textinplace synth runs/bridge/building-demo-1 --seed 1
     python benchmarks/bridge.py --train-dir runs/bridge/train [--det-side 960]
+    python benchmarks/bridge.py --overhead 40      # time of the untrained (identity) modules
 
 The word accuracies come from the training run's report.json (same held-apart split); the end-to-end
 numbers are measured here with the weights it wrote.
@@ -25,13 +26,63 @@ from textinplace.evaluation.spot_eval import evaluate_spotter
 LABELS = {"off": "off (PP-OCRv6 as shipped)", "adapter": "adapter", "bridge": "adapter + bridge"}
 
 
+def overhead(root: Path, det_side: int, images: int) -> None:
+    """What the modules cost: untrained (identity) adapter and bridge against off on the first images,
+    the same texts read; results/bridge_overhead.{json,md}."""
+    import tempfile
+    import time
+
+    import numpy as np
+
+    from textinplace.evaluation.spotting import load_icdar_folder
+    from textinplace.images import load_image
+    from textinplace.text.bridge import TextBranch, load_text_branch
+    from textinplace.text.spotter import PPOCRDetector, TextSpotter
+
+    detector = PPOCRDetector(det_side)
+    paths = [p for p, _ in load_icdar_folder(root)[:images]]
+    loaded = [load_image(p) for p in paths]
+    rows, runs, reference = [], [], None
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in ("off", "adapter", "bridge"):
+            branch = None
+            if mode != "off":
+                TextBranch(mode).save(Path(tmp) / f"{mode}.pt")
+                branch = load_text_branch(mode, Path(tmp) / f"{mode}.pt")
+            spotter = TextSpotter(detector, ModelConfig.rec_min_score, True, branch)
+            spotter.spot(loaded[0])  # warm-up
+            seconds, texts = [], []
+            for image in loaded:
+                start = time.perf_counter()
+                texts.append([b.text for b in spotter.spot(image)])
+                seconds.append(time.perf_counter() - start)
+            reference = texts if reference is None else reference
+            ms = round(1000 * float(np.mean(seconds)), 1)
+            runs.append({"mode": mode, "ms_per_image": ms, "same_texts_as_off": texts == reference})
+            rows.append([LABELS[mode] + (" (untrained)" if branch else ""), ms, texts == reference])
+            print(rows[-1], flush=True)
+    note = (
+        f"\n\nFirst {images} ICDAR 2015 dev images, det side {det_side}, {num_threads()} thread(s). off runs "
+        "rapidocr's own recogniser session; the branch rows run the recogniser body in onnxruntime (the "
+        "project's session settings), then the modules and the CTC head in torch.\n\nCommand: `python "
+        f"benchmarks/bridge.py --overhead {images}`"
+    )
+    payload = {"command": " ".join(sys.argv), "threads": num_threads(), "runs": runs}
+    write("bridge_overhead", payload, markdown_table(["text branch", "ms/img", "same texts as off"], rows) + note)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--train-dir", type=Path, required=True, help="the train-text output folder")
+    parser.add_argument("--train-dir", type=Path, help="the train-text output folder")
+    parser.add_argument("--overhead", type=int, default=0, help="only time untrained modules on N images")
     parser.add_argument("--det-side", type=int, default=ModelConfig.det_side)
     parser.add_argument("--modes", default="off,adapter,bridge")
     args = parser.parse_args()
     root = require(DATA / "icdar2015-dev")
+    if args.overhead:
+        return overhead(root, args.det_side, args.overhead)
+    if args.train_dir is None:
+        parser.error("--train-dir is required (the train-text output folder)")
     report = json.loads((args.train_dir / "report.json").read_text())
     rows, runs = [], []
     for mode in args.modes.split(","):
