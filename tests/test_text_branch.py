@@ -233,3 +233,27 @@ def test_fingerprint_ignores_an_off_text_branch_and_hashes_the_weights(tmp_path)
     TextBranch("adapter").save(tmp_path / "a.pt")
     with_branch = ModelConfig(text_branch="adapter", text_weights=str(tmp_path / "a.pt"))
     assert with_branch.fingerprint() != ModelConfig().fingerprint()
+
+
+def test_word_list_split_and_pairs(tmp_path):
+    import cv2
+
+    from textinplace.training.text_branch import holdout_split, read_word_list, word_pairs
+
+    for number, (text, size) in enumerate((("EXIT", (90, 36)), ("B1", (60, 40)), ("402", (70, 30))), start=1):
+        cv2.imwrite(str(tmp_path / f"word_{number}.png"), word_image(text, size))
+    (tmp_path / "gt.txt").write_text(
+        '\ufeffword_1.png, "EXIT"\nword_2.png, "B1"\nword_3.png, "4,02"\n', encoding="utf-8"
+    )
+    items = read_word_list(tmp_path)
+    assert [t for _, t in items] == ["EXIT", "B1", "4,02"]
+    train, held = holdout_split(100, 0.12, seed=0)
+    assert len(held) == 12 and sorted(np.concatenate([train, held]).tolist()) == list(range(100))
+    assert np.array_equal(held, holdout_split(100, 0.12, seed=0)[1])
+    lines = word_pairs(items, 4, seed=0)
+    for image, text in lines:
+        first, second = text.split(" ", 1)
+        assert image.ndim == 3 and image.shape[0] in (36, 40) and first != second
+    (tmp_path / "gt.txt").write_text("word_1.png EXIT\n", encoding="utf-8")
+    with pytest.raises(ValueError, match="line 1"):
+        read_word_list(tmp_path)

@@ -340,6 +340,7 @@ def train_text(
     epochs: int = 8,
     held_share: Annotated[float, typer.Option(help="share of the word crops held apart for the accuracy")] = 0.12,
     det_side: DetSide = DEFAULTS.det_side,
+    pairs: Annotated[int, typer.Option(help="two-word lines made from the training crops (teach the space)")] = 2000,
 ) -> None:
     """Train the text branch's adapter and bridge (detector and recogniser frozen, CTC loss)."""
     import logging
@@ -350,9 +351,8 @@ def train_text(
     modes = {"adapter": ("adapter",), "bridge": ("adapter", "bridge"), "both": ("adapter", "bridge")}.get(mode)
     if modes is None:
         _fail(ValueError(f"--mode {mode!r}: expected adapter, bridge or both"))
-    report = _run(
-        fit_text_branches, words, out, scenes or (), modes, held_share=held_share, epochs=epochs, det_side=det_side
-    )
+    options = {"held_share": held_share, "epochs": epochs, "det_side": det_side, "pairs": pairs}
+    report = _run(fit_text_branches, words, out, scenes or (), modes, **options)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     console.print(json.dumps(report["held_apart"], indent=1))
     console.print(f"weights: {report['weights']} (ModelConfig text_branch=MODE, text_weights=FILE)")

@@ -85,17 +85,45 @@ def _word_sample(crop_bgr: np.ndarray, text: str, maps=None, reading: np.ndarray
     return WordSample(features, widths[0], encode(text), text, crop)
 
 
-def lone_word_samples(items: Sequence[tuple[Path, str]], detector=None, scene_scale: float = 0.75) -> list[WordSample]:
-    """Cache word crops; with ``detector`` (a PPOCRDetector) also the bridge crop of each word shown alone.
+def _read_crop(path: str | Path) -> np.ndarray:
+    crop = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if crop is None:
+        raise ValueError(f"{path}: unreadable word crop")
+    return crop
+
+
+def word_pairs(items: Sequence[tuple[Path, str]], count: int, seed: int = 0) -> list[tuple[np.ndarray, str]]:
+    """``count`` two-word lines made of random crops side by side: (BGR image, "first second").
+
+    The detector hands the recogniser whole lines, which single-word crops never show: without such
+    lines a trained branch forgets the space and the spotter stops splitting lines into words. Both
+    crops are brought to the taller one's height, with a gap of 0.4 x that height in their edge colour.
+    """
+    rng = np.random.default_rng(seed)
+    lines = []
+    for _ in range(count):
+        (path_a, text_a), (path_b, text_b) = (items[int(i)] for i in rng.choice(len(items), 2, replace=False))
+        a, b = _read_crop(path_a), _read_crop(path_b)
+        height = max(a.shape[0], b.shape[0])
+        a, b = (cv2.resize(c, (max(1, round(c.shape[1] * height / c.shape[0])), height)) for c in (a, b))
+        edge = np.concatenate([a[:, -1], b[:, 0]]).mean(0)
+        gap = np.broadcast_to(edge.astype(np.uint8), (height, max(2, round(0.4 * height)), 3))
+        lines.append((np.ascontiguousarray(np.concatenate([a, gap, b], 1)), f"{text_a} {text_b}"))
+    return lines
+
+
+def lone_word_samples(
+    items: Sequence[tuple[Path | np.ndarray, str]], detector=None, scene_scale: float = 0.75
+) -> list[WordSample]:
+    """Cache word crops (files or BGR arrays); with ``detector`` (a PPOCRDetector) also the bridge crop
+    of each word shown alone.
 
     The crop is scaled by ``scene_scale`` (ICDAR's 1280-px scenes seen at a 960-px detector side),
     given a replicated margin and padded to multiples of 32, then run through the detector backbone.
     """
     samples = []
-    for path, text in items:
-        crop = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if crop is None:
-            raise ValueError(f"{path}: unreadable word crop")
+    for source, text in items:
+        crop = source if isinstance(source, np.ndarray) else _read_crop(source)
         maps = reading = None
         if detector is not None:
             h, w = crop.shape[:2]
@@ -293,11 +321,13 @@ def fit_text_branches(
     det_side: int = 960,
     seed: int = 0,
     reuse: bool = True,
+    pairs: int = 0,
 ) -> dict:
     """Train the adapter (word crops) and the bridge (word crops + scenes), writing ``out/text_<mode>.pt``.
 
     The word crops are split once (``seed``): ``held_share`` held apart for the final word accuracy,
-    ``val_share`` of the rest to pick the epoch, the remainder to train. The bridge starts from the
+    ``val_share`` of the rest to pick the epoch, the remainder to train, with ``pairs`` two-word lines
+    made from the training crops (:func:`word_pairs`). The bridge starts from the
     trained adapter. Frozen features are cached in ``out`` (delete the ``cache-*.pkl`` files to redo);
     with ``reuse``, a mode whose weights file is already in ``out`` is loaded, not trained again.
 
@@ -314,6 +344,12 @@ def fit_text_branches(
     rest, held = holdout_split(len(words), held_share, seed)
     fit_idx, val_idx = holdout_split(len(rest), val_share, seed + 1)
     train = [words[i] for i in rest[fit_idx]]
+    if pairs:
+        fit_items = [items[i] for i in rest[fit_idx]]
+        train += _cached(
+            out / f"cache-pairs-{pairs}.pkl",
+            lambda: lone_word_samples(word_pairs(fit_items, pairs, seed), detector, scene_scale=det_side / 1280),
+        )
     val = [words[i] for i in rest[val_idx]]
     held_apart = [words[i] for i in held]
     scene_words: list[WordSample] = []
@@ -321,7 +357,13 @@ def fit_text_branches(
         pairs = synthetic_scene_pairs(root)
         scene_words += _cached(out / f"cache-scenes-{number}.pkl", lambda p=pairs: scene_samples(p, detector))
     report: dict = {
-        "split": {"train": len(train), "val": len(val), "held_apart": len(held_apart), "scene_words": len(scene_words)},
+        "split": {
+            "train": len(train),
+            "pairs": pairs,
+            "val": len(val),
+            "held_apart": len(held_apart),
+            "scene_words": len(scene_words),
+        },
         "held_apart": {"off": word_accuracy(None, held_apart)},
         "history": {},
         "weights": {},
