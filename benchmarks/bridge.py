@@ -77,6 +77,7 @@ def main() -> None:
     parser.add_argument("--overhead", type=int, default=0, help="only time untrained modules on N images")
     parser.add_argument("--det-side", type=int, default=ModelConfig.det_side)
     parser.add_argument("--modes", default="off,adapter,bridge")
+    parser.add_argument("--name", default="bridge", help="results/NAME.json and .md")
     args = parser.parse_args()
     root = require(DATA / "icdar2015-dev")
     if args.overhead:
@@ -101,7 +102,8 @@ def main() -> None:
     split = report["split"]
     note = (
         f"\n\nHeld-apart crops: {split['held_apart']} of ICDAR 2015 word-train (fixed split, seed 0); trained on "
-        f"{split['train']} crops (+ {split['scene_words']} synthetic scene words for the bridge), epoch picked on "
+        f"{split['train']} samples ({split.get('pairs', 0)} of them two-word lines made from the training crops; "
+        f"+ {split['scene_words']} synthetic scene words for the bridge), epoch picked on "
         f"{split['val']} more. ICDAR 2015 dev = test images 1-250, IoU 0.5, no lexicon, words, det side "
         f"{args.det_side}; {num_threads()} thread(s).\n\nCommand: `python benchmarks/{Path(sys.argv[0]).name} "
         + " ".join(sys.argv[1:])
@@ -109,7 +111,7 @@ def main() -> None:
     )
     payload = {"command": " ".join(sys.argv), "threads": num_threads(), "split": split, "runs": runs}
     payload["training_history"] = report["history"]
-    write("bridge", payload, markdown_table(header, rows) + note)
+    write(args.name, payload, markdown_table(header, rows) + note)
 
 
 if __name__ == "__main__":

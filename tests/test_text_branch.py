@@ -257,3 +257,15 @@ def test_word_list_split_and_pairs(tmp_path):
     (tmp_path / "gt.txt").write_text("word_1.png EXIT\n", encoding="utf-8")
     with pytest.raises(ValueError, match="line 1"):
         read_word_list(tmp_path)
+
+
+def test_train_text_cli_rejects_a_bad_mode_and_missing_words(tmp_path):
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["train-text", str(tmp_path), "--out", str(tmp_path / "out"), "--mode", "nope"])
+    assert result.exit_code == 2 and "expected adapter, bridge or both" in result.output
+    result = runner.invoke(app, ["train-text", str(tmp_path / "absent"), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
