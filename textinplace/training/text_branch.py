@@ -354,8 +354,8 @@ def fit_text_branches(
     held_apart = [words[i] for i in held]
     scene_words: list[WordSample] = []
     for number, root in enumerate(scenes):
-        pairs = synthetic_scene_pairs(root)
-        scene_words += _cached(out / f"cache-scenes-{number}.pkl", lambda p=pairs: scene_samples(p, detector))
+        views = synthetic_scene_pairs(root)
+        scene_words += _cached(out / f"cache-scenes-{number}.pkl", lambda v=views: scene_samples(v, detector))
     report: dict = {
         "split": {
             "train": len(train),
