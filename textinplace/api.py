@@ -52,7 +52,7 @@ class Extractor:
         torch.set_num_threads(num_threads())
         detector = PPOCRDetector.for_model(self.model)
         self.backbone: Backbone = build_backbone(self.model, detector)
-        self.spotter = TextSpotter(detector, self.model.rec_min_score, self.model.split_words)
+        self.spotter = TextSpotter.from_config(self.model, detector)
 
     @property
     def descriptor_dim(self) -> int:
@@ -70,7 +70,9 @@ class Extractor:
         middle = time.perf_counter()
         if known is not None:
             return Extraction(descriptor, known.texts, {"extraction": middle - start, "sts": known.seconds["sts"]})
-        texts = self.spotter.spot(image, self.backbone.text_probability(shared))
+        probability = self.backbone.text_probability(shared)
+        stages = [s.numpy() for s in shared] if probability is not None else None  # the shared ppocr backbone
+        texts = self.spotter.spot(image, probability, stages)
         end = time.perf_counter()
         return Extraction(descriptor, texts, {"extraction": middle - start, "sts": end - middle})
 

@@ -13,6 +13,7 @@ BackboneName = Literal["ppocr", "effnet", "resnet50"]
 AggregatorName = Literal["gem", "boq", "linear", "conv"]
 FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
+TextBranchName = Literal["off", "adapter", "bridge"]
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,10 @@ class ModelConfig:
         det_thresh, det_box_thresh, det_unclip_ratio: DB post-processing of the detector.
         rec_min_score: text lines read with a lower confidence are dropped.
         split_words: store one text per word ("ROOM", "401") rather than per detected line.
+        text_branch: ``off`` (the shipped recogniser as is), ``adapter`` or ``bridge`` (adapter + bridge
+            on the detector's features), see :mod:`textinplace.text.bridge`.
+        text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
+            inside the package for ``text_branch``.
     """
 
     backbone: BackboneName = "effnet"
@@ -44,6 +49,8 @@ class ModelConfig:
     det_unclip_ratio: float = 1.6
     rec_min_score: float = 0.5
     split_words: bool = True
+    text_branch: TextBranchName = "off"
+    text_weights: str | None = None
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -51,12 +58,20 @@ class ModelConfig:
         return {f: getattr(self, f) for f in TEXT_FIELDS}
 
     def fingerprint(self) -> str:
-        """A short hash of every field and of the checkpoint's bytes."""
+        """A short hash of every field and of the checkpoint's and text weights' bytes."""
         payload = asdict(self)
         if self.checkpoint:
             from textinplace.vpr.checkpoint import resolve_checkpoint  # a path or a shipped name
 
             payload["checkpoint"] = _file_digest(resolve_checkpoint(self.checkpoint))
+        del payload["text_branch"], payload["text_weights"]  # maps made before the text branch keep their hash
+        if self.text_branch != "off":
+            from textinplace.text.bridge import text_weights_path
+
+            payload["text_branch"] = [
+                self.text_branch,
+                _file_digest(text_weights_path(self.text_branch, self.text_weights)),
+            ]
         blob = json.dumps(payload, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
@@ -71,7 +86,8 @@ class ModelConfig:
 
 
 TEXT_FIELDS = (
-    "backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words"
+    "backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words",
+    "text_branch", "text_weights",
 )
 
 
