@@ -1,7 +1,8 @@
 """The synthetic Maze-with-Text building: Recall@1/5/10 per floor, VPR alone and re-ranked (like the
 paper's Table II), an ablation over the re-ranking parts (like Table IV), and rendering throughput.
 
-    python benchmarks/synthetic.py [--preset full] [--seed 0] [--backbones effnet,ppocr] [--checkpoint PATH]
+    python benchmarks/synthetic.py [--preset full] [--seed 0] [--backbones effnet,ppocr] [--det-side 960]
+                                   [--checkpoint PATH]
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.demo import ensure_building
 from textinplace.evaluation.run import evaluate
 
-ABLATION = [
-    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars")),
-    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy")),
-    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy")),
+ABLATION = [  # the last one is the default configuration
+    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0)),
+    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy", floor_weight=0.0)),
+    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.0)),
     ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5)),
+    ("defaults: digits + chars + floor evidence", RerankConfig()),
 ]
 
 
@@ -29,6 +31,7 @@ def main() -> None:
     parser.add_argument("--preset", default="full")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backbones", default="effnet,ppocr")
+    parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the text detector's input side")
     parser.add_argument("--checkpoint", default=None, help="a trained VPR head (its backbone's rows use it)")
     args = parser.parse_args()
     building = WORK / f"building-{args.preset}-{args.seed}"
@@ -38,14 +41,15 @@ def main() -> None:
     render_s = time.perf_counter() - start if fresh else None
     meta = json.loads((building / "meta.json").read_text())
     per_floor_rows, ablation_rows, runs = [], [], []
-    models = [ModelConfig(backbone=b) for b in args.backbones.split(",")]
+    models = [ModelConfig(backbone=b, det_side=args.det_side) for b in args.backbones.split(",")]
     if args.checkpoint:
         import torch
 
         from textinplace.vpr.checkpoint import resolve_checkpoint
 
         card = torch.load(resolve_checkpoint(args.checkpoint), map_location="cpu", weights_only=True)
-        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=args.checkpoint))
+        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=args.checkpoint,
+                                  det_side=args.det_side))
     for model in models:
         label = model.backbone + (f" + {model.aggregator} (trained)" if model.checkpoint else "")
         for name, rerank in ABLATION:
@@ -79,7 +83,8 @@ def main() -> None:
                     )
             print(ablation_rows[-1], flush=True)
     table = (
-        f"Building `{args.preset}` seed {args.seed}: {meta.get('counts', {}).get('total', '')}"
+        f"Building `{args.preset}` seed {args.seed}: {meta.get('counts', {}).get('total', '')}; "
+        f"detector side {args.det_side}"
         + (f"; rendered in {render_s:.0f} s" if render_s else "")
         + "\n\n"
         + markdown_table(
@@ -103,8 +108,8 @@ def main() -> None:
         )
     )
     write(
-        f"synthetic_{args.preset}",
-        {"preset": args.preset, "seed": args.seed, "render_s": render_s, "runs": runs},
+        f"synthetic_{args.preset}" + (f"_det{args.det_side}" if args.det_side != ModelConfig().det_side else ""),
+        {"preset": args.preset, "seed": args.seed, "det_side": args.det_side, "render_s": render_s, "runs": runs},
         table,
     )
 
