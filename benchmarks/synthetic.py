@@ -2,7 +2,7 @@
 paper's Table II), an ablation over the re-ranking parts (like Table IV), and rendering throughput.
 
     python benchmarks/synthetic.py [--preset full] [--seed 0] [--backbones effnet,ppocr] [--det-side 960]
-                                   [--checkpoint PATH]
+                                   [--checkpoints PATH_OR_NAME ...] [--name NAME]
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 from common import WORK, markdown_table, write
 
@@ -26,13 +27,20 @@ ABLATION = [  # the last one is the default configuration
 ]
 
 
+def head_label(checkpoint: str) -> str:
+    """A shipped name as it is; a training run's ``DIR/best.pt`` as DIR."""
+    path = Path(checkpoint)
+    return path.parent.name if path.suffix == ".pt" else checkpoint
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="full")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backbones", default="effnet,ppocr")
     parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the text detector's input side")
-    parser.add_argument("--checkpoint", default=None, help="a trained VPR head (its backbone's rows use it)")
+    parser.add_argument("--checkpoints", nargs="*", default=[], help="trained VPR heads (files or shipped names)")
+    parser.add_argument("--name", help="results/NAME.{json,md} (default synthetic_PRESET[_detSIDE])")
     args = parser.parse_args()
     building = WORK / f"building-{args.preset}-{args.seed}"
     start = time.perf_counter()
@@ -42,16 +50,16 @@ def main() -> None:
     meta = json.loads((building / "meta.json").read_text())
     per_floor_rows, ablation_rows, runs = [], [], []
     models = [ModelConfig(backbone=b, det_side=args.det_side) for b in args.backbones.split(",")]
-    if args.checkpoint:
+    for checkpoint in args.checkpoints:
         import torch
 
         from textinplace.vpr.checkpoint import resolve_checkpoint
 
-        card = torch.load(resolve_checkpoint(args.checkpoint), map_location="cpu", weights_only=True)
-        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=args.checkpoint,
+        card = torch.load(resolve_checkpoint(checkpoint), map_location="cpu", weights_only=True)
+        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=checkpoint,
                                   det_side=args.det_side))
     for model in models:
-        label = model.backbone + (f" + {model.aggregator} (trained)" if model.checkpoint else "")
+        label = model.backbone + (f" + {head_label(model.checkpoint)}" if model.checkpoint else "")
         for name, rerank in ABLATION:
             result = evaluate(building, Config(model, rerank), recall_values=(1, 5, 10), progress=False)
             runs.append(
@@ -107,8 +115,9 @@ def main() -> None:
             ["model", "re-ranking", "VPR R@1", "re-ranked R@1", "re-ranked R@5", "re-ranked R@10"], ablation_rows
         )
     )
+    side = "" if args.det_side == ModelConfig().det_side else f"_det{args.det_side}"
     write(
-        f"synthetic_{args.preset}" + (f"_det{args.det_side}" if args.det_side != ModelConfig().det_side else ""),
+        args.name or f"synthetic_{args.preset}{side}",
         {"preset": args.preset, "seed": args.seed, "det_side": args.det_side, "render_s": render_s, "runs": runs},
         table,
     )
