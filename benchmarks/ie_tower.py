@@ -52,6 +52,8 @@ def main() -> None:
     parser.add_argument("--det-box-thresh", type=float, default=ModelConfig.det_box_thresh)
     parser.add_argument("--rec-min-score", type=float, default=ModelConfig.rec_min_score)
     parser.add_argument("--min-text-score", type=float, default=RerankConfig.min_text_score)
+    parser.add_argument("--text-branch", default="off", help="off, adapter or bridge (issue 6)")
+    parser.add_argument("--text-weights", default=None, help="the text branch's weights (textinplace train-text)")
     parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
     args = parser.parse_args()
     source = require(DATA / "ie-tower-dev")
@@ -67,6 +69,8 @@ def main() -> None:
                 det_box_thresh=args.det_box_thresh,
                 rec_min_score=args.rec_min_score,
                 checkpoint=args.checkpoint if backbone == "ppocr" else None,
+                text_branch=args.text_branch,
+                text_weights=args.text_weights,
             )
             for filters, score, floor_weight in VARIANTS:
                 rerank = RerankConfig(
@@ -75,7 +79,9 @@ def main() -> None:
                     floor_weight=floor_weight,
                     min_text_score=args.min_text_score,
                 )
-                row = [backbone + (" (trained)" if model.checkpoint else ""), det_side, filters, score, floor_weight]
+                label = backbone + (" (trained)" if model.checkpoint else "")
+                label += f" + text {args.text_branch}" if args.text_branch != "off" else ""
+                row = [label, det_side, filters, score, floor_weight]
                 run = {
                     "model": model.__dict__,
                     "rerank": {"filters": filters, "score": score, "floor_weight": floor_weight},
