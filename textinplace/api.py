@@ -147,12 +147,13 @@ def known_extractions(maps: Iterable[Path], model: ModelConfig) -> dict[str, Ext
     ``model`` does (same :meth:`ModelConfig.text_settings`), so a map with another VPR head needs no text
     pass. Folders that hold no readable map are passed over."""
     known: dict[str, Extraction] = {}
+    fingerprint, settings = model.fingerprint(), model.text_settings()  # the fingerprint hashes the checkpoint
     for folder in maps:
         try:
             store = MapStore.open(folder)
         except MapError:
             continue
-        if store.fingerprint != model.fingerprint() and store.model.text_settings() == model.text_settings():
+        if store.fingerprint != fingerprint and store.model.text_settings() == settings:
             known.update(
                 (r.key, Extraction(np.empty(0), r.texts, r.seconds)) for r in store.records() if "sts" in r.seconds
             )
