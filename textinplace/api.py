@@ -10,6 +10,7 @@ One image's way through the system::
 
 from __future__ import annotations
 
+import threading
 import time
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
@@ -301,15 +302,35 @@ class Localizer:
     def __init__(self, map_dir: str | Path, rerank: RerankConfig | None = None):
         self.store = MapStore.open(map_dir)
         self.extractor = Extractor(self.store.model)
-        self.records = self.store.records()
-        self.reranker = Reranker(rerank or RerankConfig(), self.records, Path(map_dir))
+        self.config = rerank or RerankConfig()
+        self._search_lock = threading.Lock()  # a faiss index must not grow while it is searched
+        self._view = MapView.of(self.store.records(), self.config, Path(map_dir))
 
-    def localize_extraction(self, name: str, extraction: Extraction, top: int | None = None) -> Localization:
-        """Retrieve and re-rank for an already extracted query."""
+    @property
+    def records(self) -> list[MapRecord]:
+        return self._view.records
+
+    @property
+    def reranker(self) -> Reranker:
+        return self._view.reranker(self.config)
+
+    def record(self, key: str) -> MapRecord | None:
+        """The map's record of ``key``, or None."""
+        position = self._view.positions.get(key)
+        return None if position is None else self._view.records[position]
+
+    def localize_extraction(
+        self, name: str, extraction: Extraction, top: int | None = None, rerank: RerankConfig | None = None
+    ) -> Localization:
+        """Retrieve and re-rank for an already extracted query (with ``rerank`` instead of the Localizer's own)."""
+        config = rerank or self.config
         start = time.perf_counter()
-        indices, distances = self.store.search(extraction.descriptor[None], self.reranker.config.top_k)
+        with self._search_lock:  # the view and the index agree: an add shows both or neither
+            view = self._view
+            indices, distances = self.store.search(extraction.descriptor[None], config.top_k)
+        reranker = view.reranker(config)
         retrieved = time.perf_counter()
-        query_texts, reranked = self.reranker(extraction.texts, indices[0])
+        query_texts, reranked = reranker(extraction.texts, indices[0])
         done = time.perf_counter()
         seconds = dict(extraction.seconds, retrieval=retrieved - start, rerank=done - retrieved)
         candidates = []
@@ -317,7 +338,7 @@ class Localizer:
             if top is not None and rank >= top:
                 break
             index = int(indices[0][position])
-            record = self.records[index]
+            record = view.records[index]
             candidates.append(
                 Candidate(
                     rank,
@@ -328,7 +349,7 @@ class Localizer:
                     float(distances[0][position]),
                     float(score),
                     matched,
-                    self.reranker.database_texts[index],
+                    reranker.database_texts[index],
                 )
             )
         return Localization(name, query_texts, candidates, seconds)
@@ -338,3 +359,52 @@ class Localizer:
         name = "<array>" if isinstance(image, np.ndarray) else str(image)
         array = image if isinstance(image, np.ndarray) else load_image(image)
         return self.localize_extraction(name, self.extractor(array), top)
+
+    def add_extraction(self, key: str, path: str, pose: Pose, extraction: Extraction) -> MapRecord:
+        """Add one extracted image to the map durably, then show it to readers: a search sees the map
+        before the add or after it, never half of it. One writer: call from the thread that made the
+        Localizer (the map's SQLite connection belongs to it).
+
+        Raises:
+            MapError: ``key`` is already in the map.
+        """
+        if key in self.store:
+            raise MapError(f"{key}: already in the map; add it under another name")
+        record = MapRecord(key, path, pose, extraction.texts, extraction.seconds)
+        view = MapView.of([*self._view.records, record], self.config, self._view.cache_dir)  # readers keep the old
+        with self._search_lock:
+            self.store.add([record], extraction.descriptor[None])
+            self._view = view
+        return record
+
+    def add_image(self, image: np.ndarray, key: str, pose: Pose, path: str) -> MapRecord:
+        """Extract an RGB uint8 (H, W, 3) image stored at ``path`` and add it as ``key`` (:meth:`add_extraction`)."""
+        return self.add_extraction(key, path, pose, self.extractor(image))
+
+
+@dataclass(frozen=True)
+class MapView:
+    """What the readers of a growing map see at once: its records, their positions by key, and the
+    re-rankers over them (one per re-ranking configuration asked for). Replaced whole by each add."""
+
+    records: list[MapRecord]
+    positions: dict[str, int]
+    cache_dir: Path
+    rerankers: dict[RerankConfig, Reranker] = field(default_factory=dict)
+
+    MAX_RERANKERS = 8
+
+    @classmethod
+    def of(cls, records: list[MapRecord], config: RerankConfig, cache_dir: Path) -> MapView:
+        view = cls(records, {r.key: i for i, r in enumerate(records)}, cache_dir)
+        view.reranker(config)  # made before readers see the view
+        return view
+
+    def reranker(self, config: RerankConfig) -> Reranker:
+        """The re-ranker of ``config`` over these records (kept for the first few configurations)."""
+        reranker = self.rerankers.get(config)
+        if reranker is None:
+            reranker = Reranker(config, self.records, self.cache_dir)
+            if len(self.rerankers) < self.MAX_RERANKERS:
+                self.rerankers[config] = reranker
+        return reranker

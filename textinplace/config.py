@@ -177,3 +177,41 @@ def _file_digest(path: Path) -> str:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The localisation service (``textinplace serve``): binding, back-pressure, upload limits, pose output.
+
+    Attributes:
+        host, port: where it listens; any host but a loopback address needs a token.
+        workers: threads that extract and localise concurrently (each uses ``num_threads()`` threads).
+        queue: requests that may wait for a worker; beyond ``workers + queue`` the answer is 503.
+        retry_after_s: the Retry-After a 503 carries.
+        max_upload_mb: the largest request body accepted (413 beyond).
+        max_pixels: PIL's decompression-bomb limit (``Image.MAX_IMAGE_PIXELS``); larger images get 413.
+        floor_height_m: the pose's z is ``floor * floor_height_m``.
+        min_position_std_m: the smallest standard deviation the pose covariance gives x, y and z.
+        min_yaw_std_deg: the smallest standard deviation it gives the yaw.
+        unknown_variance: the variance of the angles the map does not know (roll, pitch; yaw without headings).
+        max_streams: streams kept at once; the least recently used is dropped beyond.
+        thumbnail_side: the longer side of the map thumbnails the page shows (px).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    workers: int = 1
+    queue: int = 8
+    retry_after_s: int = 1
+    max_upload_mb: float = 20.0
+    max_pixels: int = 40_000_000
+    floor_height_m: float = 3.5
+    min_position_std_m: float = 0.5
+    min_yaw_std_deg: float = 5.0
+    unknown_variance: float = 1e6
+    max_streams: int = 64
+    thumbnail_side: int = 320
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * 1024 * 1024)

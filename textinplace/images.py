@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import warnings
 from pathlib import Path
 
@@ -32,10 +33,19 @@ def load_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ImageLoadError(f"{path}: no such file")
+    return _decode(path, path)
+
+
+def decode_image(data: bytes, name: str = "upload") -> np.ndarray:
+    """:func:`load_image` for an encoded image in memory (an upload); messages name it ``name``."""
+    return _decode(io.BytesIO(data), name)
+
+
+def _decode(source: Path | io.BytesIO, path: Path | str) -> np.ndarray:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
-            with Image.open(path) as image:
+            with Image.open(source) as image:
                 image.load()
                 image = ImageOps.exif_transpose(image)
     except (UnidentifiedImageError, Image.DecompressionBombError, Image.DecompressionBombWarning) as error:
@@ -45,7 +55,7 @@ def load_image(path: str | Path) -> np.ndarray:
     return _to_rgb8(image, path)
 
 
-def _to_rgb8(image: Image.Image, path: Path) -> np.ndarray:
+def _to_rgb8(image: Image.Image, path: Path | str) -> np.ndarray:
     if image.mode in ("I;16", "I;16B", "I;16L", "I"):
         array = np.asarray(image, dtype=np.float64)
         top = 65535.0 if array.max() > 255 else 255.0
