@@ -12,7 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.config import Config, ModelConfig, RerankConfig, ServiceConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
@@ -382,3 +382,30 @@ def panorama(
 
     written = _run(cut_panorama_files, images, out, fov_deg=fov, size=(width, height))
     console.print(f"wrote {len(written)} views to {out}")
+
+
+SERVICE = ServiceConfig()
+
+
+@app.command()
+def serve(
+    map_dir: Path,
+    host: Annotated[str, typer.Option(help="address to listen on; any but loopback needs a token")] = SERVICE.host,
+    port: int = SERVICE.port,
+    token_file: Annotated[
+        Path | None, typer.Option(help="file holding the bearer token (else TEXTINPLACE_TOKEN; none: no token)")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="requests extracted at once")] = SERVICE.workers,
+    queue: Annotated[int, typer.Option(min=0, help="requests that may wait; beyond, 503")] = SERVICE.queue,
+    max_upload_mb: Annotated[float, typer.Option(min=0.001, help="largest upload (413)")] = SERVICE.max_upload_mb,
+    floor_height: Annotated[float, typer.Option(help="metres per floor (the pose's z)")] = SERVICE.floor_height_m,
+) -> None:
+    """Serve MAP_DIR over HTTP: POST /v1/localize, POST /v1/images, GET /v1/map, /metrics, a page at /."""
+    from textinplace.service import serve as serve_map
+    from textinplace.service.auth import read_token
+
+    token = _run(read_token, token_file)
+    config = ServiceConfig(
+        host=host, port=port, workers=workers, queue=queue, max_upload_mb=max_upload_mb, floor_height_m=floor_height
+    )
+    _run(serve_map, map_dir, config, token)

@@ -1,0 +1,233 @@
+"""The localisation service over HTTP: a real `textinplace serve` on loopback, the drawn two-floor map."""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import subprocess
+import threading
+
+import numpy as np
+import pytest
+from PIL import Image
+from scenes import draw_place
+from serving import build_test_map, copy_map, encode, running_service, serve_command
+
+from textinplace.mapstore import MapStore
+
+TOKEN = "s3cret-token-for-tests"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return build_test_map(tmp_path_factory.mktemp("service"))
+
+
+@pytest.fixture(scope="module")
+def service(built, tmp_path_factory):
+    root = tmp_path_factory.mktemp("served")
+    map_dir = copy_map(built[1], root / "map")
+    with running_service(map_dir, root / "log.txt", "--max-upload-mb", "2") as running:
+        yield running
+
+
+@pytest.fixture(scope="module")
+def client(service):
+    with service.client() as client:
+        yield client
+
+
+def png_of(image: Image.Image) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def query_jpeg(place: int, floor: int) -> bytes:
+    return encode(draw_place(place, floor, jitter=6))
+
+
+def test_localize_answers_the_floor_with_a_ros_pose(client):
+    response = client.post("/v1/localize", params={"top": 3}, files={"image": ("q.jpg", query_jpeg(1, 2))})
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    assert answer["floor"] == 2 and 0 <= answer["confidence"] <= 1
+    best = answer["candidates"][0]
+    assert (best["floor"], best["x"], best["matched_texts"]) == (2, 30.0, ["202"])
+    assert [b["text"] for b in best["matched_boxes"]] == ["202"] and len(best["matched_boxes"][0]["quad"]) == 4
+    assert [b["text"] for b in answer["text_boxes"]] == ["202"]
+    assert {"decode", "extraction", "sts", "retrieval", "rerank"} <= set(answer["seconds"])
+    assert len(answer["candidates"]) == 3
+    pose = answer["pose"]
+    assert pose["header"]["frame_id"] == "map" and set(pose["header"]["stamp"]) == {"sec", "nanosec"}
+    assert pose["pose"]["pose"]["position"] == {"x": 30.0, "y": 0.0, "z": 7.0}  # floor 2 at 3.5 m a floor
+    assert pose["pose"]["pose"]["orientation"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}  # heading 0
+    covariance = np.array(pose["pose"]["covariance"]).reshape(6, 6)
+    assert np.allclose(covariance, covariance.T) and (np.diag(covariance) > 0).all()
+    raw = client.post("/v1/localize", content=query_jpeg(2, 1), headers={"Content-Type": "image/jpeg"})
+    assert raw.status_code == 200 and raw.json()["candidates"][0]["matched_texts"] == ["103"]
+
+
+def test_timestamp_is_the_pose_stamp(client):
+    answer = client.post(
+        "/v1/localize", params={"timestamp": 12.25, "top": 1}, files={"image": ("q.jpg", query_jpeg(0, 1))}
+    ).json()
+    assert answer["pose"]["header"]["stamp"] == {"sec": 12, "nanosec": 250_000_000}
+
+
+def test_added_image_is_in_the_map_and_retrievable(client):
+    before = client.get("/v1/map").json()
+    assert before["images"] == 6 and before["images_per_floor"] == {"1": 3, "2": 3}
+    image = draw_place(0, 3)  # a third floor the map has not seen
+    added = client.post(
+        "/v1/images",
+        params={"name": "f3p0", "x": 0, "y": 0, "floor": 3, "heading": 90},
+        content=encode(image, "PNG"),
+        headers={"Content-Type": "image/png"},
+    )
+    assert added.status_code == 201, added.text
+    key = added.json()["key"]
+    assert key == "added/@0.00@0.00@3@90.0@f3p0@.png" and added.json()["images"] == 7
+    assert [t["text"] for t in added.json()["texts"]] == ["301"]
+    after = client.get("/v1/map").json()
+    assert after["images"] == 7 and after["images_per_floor"]["3"] == 1
+    answer = client.post("/v1/localize", files={"image": ("q.jpg", query_jpeg(0, 3))}).json()
+    assert answer["floor"] == 3 and answer["candidates"][0]["key"] == key
+    assert answer["pose"]["pose"]["pose"]["orientation"]["z"] == pytest.approx(np.sin(np.pi / 4))
+    thumbnail = client.get(f"/v1/thumbnails/{key}")
+    assert thumbnail.status_code == 200 and thumbnail.headers["content-type"] == "image/jpeg"
+    assert 0 < float(thumbnail.headers["x-scale"]) <= 1
+    again = client.post(
+        "/v1/images", params={"name": "f3p0", "x": 0, "y": 0, "floor": 3, "heading": 90},
+        content=encode(image, "PNG"), headers={"Content-Type": "image/png"},
+    )
+    assert again.status_code == 409
+    by_name = client.post("/v1/images", files={"image": ("@30.00@0.00@3@0.0@f3p1@.jpg", encode(draw_place(1, 3)))})
+    assert by_name.status_code == 201 and by_name.json()["floor"] == 3 and by_name.json()["x"] == 30.0
+
+
+def test_each_kind_of_bad_input_gets_its_status_and_one_line(client):
+    jpeg = query_jpeg(0, 1)
+    cases = {
+        "over the size cap": (413, {"content": b"\xff" * (2 * 1024 * 1024 + 1)}),
+        "streamed over the size cap": (413, {"content": iter([b"\xff" * 1024 * 1024] * 3)}),
+        "over the pixel cap": (413, {"content": png_of(Image.new("L", (8000, 6000)))}),  # 48 MP
+        "not an image": (415, {"content": b"hello, this is text"}),
+        "truncated": (422, {"content": jpeg[: len(jpeg) // 2]}),
+        "tiny": (422, {"content": encode(np.zeros((10, 10, 3), np.uint8), "PNG")}),
+        "empty": (422, {"content": b""}),
+    }
+    for what, (code, body) in cases.items():
+        response = client.post("/v1/localize", headers={"Content-Type": "image/jpeg"}, **body)
+        assert response.status_code == code, (what, response.text)
+        detail = response.json()["detail"]
+        assert isinstance(detail, str) and "\n" not in detail and detail, what
+    assert client.post("/v1/localize", content=jpeg, headers={"Content-Type": "text/plain"}).status_code == 415
+    assert client.post("/v1/localize", files={"other": ("q.jpg", jpeg)}).status_code == 422
+    assert client.post("/v1/localize", params={"top": 0}, files={"image": ("q.jpg", jpeg)}).status_code == 422
+    assert client.post("/v1/localize", params={"path": "/etc"}, files={"image": ("q.jpg", jpeg)}).status_code == 422
+    assert client.post("/v1/images", files={"image": ("plain.jpg", jpeg)}).status_code == 422  # no pose
+    bad_name = client.post("/v1/images", params={"name": "a b", "x": 0, "y": 0, "floor": 1}, files={"image": jpeg})
+    assert bad_name.status_code == 422 and "image name" in bad_name.json()["detail"]
+    for key in ("../../../etc/passwd", "%2e%2e/%2e%2e/etc/passwd", "/etc/passwd"):
+        assert client.get(f"/v1/thumbnails/{key}").status_code == 404
+    assert client.delete("/v1/streams/nobody").status_code == 404
+
+
+def test_metrics_count_requests_stages_and_the_map(client):
+    client.post("/v1/localize", files={"image": ("q.jpg", query_jpeg(0, 2))})
+    text = client.get("/metrics").text
+    assert 'textinplace_requests_total{route="/v1/localize",status="200"}' in text
+    assert 'textinplace_stage_seconds_bucket{le="+Inf",stage="extraction"}' in text
+    assert 'textinplace_request_seconds_count{route="/v1/localize"}' in text
+    assert "textinplace_map_images " in text and 'textinplace_pool_pending{pool="workers"}' in text
+
+
+def test_cors_is_off(client):
+    preflight = client.options(
+        "/v1/localize", headers={"Origin": "http://example.com", "Access-Control-Request-Method": "POST"}
+    )
+    assert "access-control-allow-origin" not in preflight.headers
+    assert "access-control-allow-origin" not in client.get("/v1/map", headers={"Origin": "http://x.org"}).headers
+
+
+def test_token_guards_every_endpoint_but_healthz(built, tmp_path):
+    log = tmp_path / "log.txt"
+    with running_service(built[1], log, env={"TEXTINPLACE_TOKEN": TOKEN}) as service:
+        with service.client() as anonymous, service.client(TOKEN) as allowed, service.client("wrong") as wrong:
+            assert anonymous.get("/healthz").status_code == 200
+            for method, path in (("GET", "/v1/map"), ("GET", "/metrics"), ("GET", "/openapi.json"),
+                                 ("POST", "/v1/localize"), ("POST", "/v1/images"), ("DELETE", "/v1/streams/a"),
+                                 ("GET", "/v1/thumbnails/x.jpg")):
+                for client in (anonymous, wrong):
+                    response = client.request(method, path)
+                    assert response.status_code == 401, (method, path)
+                    assert response.headers["www-authenticate"] == "Bearer"
+            assert allowed.get("/v1/map").status_code == 200
+            answer = allowed.post("/v1/localize", files={"image": ("q.jpg", query_jpeg(2, 2))})
+            assert answer.status_code == 200 and answer.json()["floor"] == 2
+    assert TOKEN not in log.read_text() and "/v1/localize" in log.read_text()  # the access log, without it
+
+
+def test_refuses_a_public_address_without_a_token(built, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "TEXTINPLACE_TOKEN"}
+    public = subprocess.run(serve_command(built[1], "--host", "0.0.0.0"), capture_output=True, text=True, env=env)
+    assert public.returncode == 2 and "--token-file" in public.stderr
+    assert len(public.stderr.strip().splitlines()) == 1
+    (tmp_path / "empty").write_text("\n")
+    empty = subprocess.run(serve_command(built[1], "--token-file", str(tmp_path / "empty")), capture_output=True)
+    assert empty.returncode == 2 and b"empty" in empty.stderr
+
+
+def test_full_queue_answers_503_with_retry_after(built, tmp_path):
+    with running_service(built[1], tmp_path / "log.txt", "--workers", "1", "--queue", "0") as service:
+        jpeg = query_jpeg(0, 1)
+        statuses: list[tuple[int, str | None]] = []
+
+        def send() -> None:
+            with service.client() as client:
+                response = client.post("/v1/localize", files={"image": ("q.jpg", jpeg)})
+                statuses.append((response.status_code, response.headers.get("retry-after")))
+
+        threads = [threading.Thread(target=send) for _ in range(6)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert (200, None) in statuses and (503, "1") in statuses
+        assert {code for code, _ in statuses} == {200, 503}
+        with service.client() as client:
+            assert 'textinplace_rejected_total{pool="workers"}' in client.get("/metrics").text
+
+
+def test_the_page_shows_the_floor_of_a_dropped_photo(service, tmp_path):
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed")
+    from playwright.sync_api import sync_playwright
+
+    photo = tmp_path / "photo.jpg"
+    Image.fromarray(draw_place(2, 2, jitter=6)).save(photo)
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-gpu"])
+        try:
+            page = browser.new_page()
+            page.goto(service.url + "/")
+            page.set_input_files("#file", str(photo))
+            page.wait_for_selector("#floor", timeout=60_000)
+            assert page.inner_text("#floor") == "floor 2"
+            page.wait_for_function("document.querySelectorAll('figure.candidate canvas').length === 5", timeout=60_000)
+            assert "203" in page.inner_text("#candidates")
+            assert page.inner_text("#error") == ""
+        finally:
+            browser.close()
+
+
+def test_stopped_service_leaves_a_clean_map(built, tmp_path):
+    map_dir = copy_map(built[1], tmp_path / "map")
+    with running_service(map_dir, tmp_path / "log.txt") as service, service.client() as client:
+        response = client.post("/v1/images", files={"image": ("@0.00@9.00@1@0.0@extra@.jpg", query_jpeg(0, 1))})
+        assert response.status_code == 201
+    store = MapStore.open(map_dir)
+    assert len(store) == len(store.records()) == 7 and "added/@0.00@9.00@1@0.0@extra@.jpg" in store

@@ -1,0 +1,88 @@
+"""The app factory and the ``serve`` entry point: FastAPI on uvicorn, one Localizer loaded in the lifespan."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request, status
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+from PIL import Image
+
+from textinplace.config import ServiceConfig
+from textinplace.mapstore import MapStore
+from textinplace.service.auth import check_binding
+from textinplace.service.metrics import Metrics, RequestMetrics
+from textinplace.service.routes import STATIC, api, protected, public
+from textinplace.service.runtime import Runtime
+from textinplace.service.uploads import BodySizeLimit
+from textinplace.service.workers import Busy
+
+DESCRIPTION = """Indoor localisation from one photo, re-ranked by the scene text it shares with the map.
+
+Every endpoint but `/healthz` (and the page at `/`) needs `Authorization: Bearer <token>` when the service
+has a token. Images go as the multipart field `image` or as a raw `image/jpeg` / `image/png` body."""
+
+
+def create_app(map_dir: str | Path, config: ServiceConfig | None = None, token: str | None = None) -> FastAPI:
+    """The service over the map at ``map_dir``; its networks and map load once, at start-up.
+
+    Raises:
+        MapError: no usable map at ``map_dir``.
+    """
+    map_dir = Path(map_dir)
+    config = config or ServiceConfig()
+    MapStore.open(map_dir).close()  # fail now, with the map's own message, not inside the server
+    Image.MAX_IMAGE_PIXELS = config.max_pixels  # PIL's decompression-bomb guard, set explicitly
+
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        runtime = await Runtime.start(map_dir, config, metrics)
+        app.state.runtime = runtime
+        yield
+        await runtime.stop()
+
+    app = FastAPI(
+        title="textinplace",
+        version="1",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        openapi_url=None,  # served by routes.protected, behind the token
+        docs_url=None,
+        redoc_url=None,
+    )
+    app.state.token = token
+    app.state.config = config
+    app.include_router(api)
+    app.include_router(protected)
+    app.include_router(public)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    app.add_exception_handler(Busy, busy_handler)
+    app.add_middleware(RequestMetrics, metrics=metrics)
+    app.add_middleware(BodySizeLimit, max_bytes=config.max_upload_bytes)
+    return app
+
+
+async def busy_handler(request: Request, error: Busy) -> JSONResponse:
+    request.app.state.runtime.metrics.rejected.labels(error.pool).inc()
+    retry = request.app.state.config.retry_after_s
+    return JSONResponse(
+        {"detail": str(error)}, status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": str(retry)}
+    )
+
+
+def serve(map_dir: str | Path, config: ServiceConfig | None = None, token: str | None = None) -> None:
+    """Run the service until interrupted (uvicorn; the access log shows paths, never headers).
+
+    Raises:
+        ValueError: a non-loopback host without a token, or no usable map.
+    """
+    import uvicorn
+
+    config = config or ServiceConfig()
+    check_binding(config.host, token)
+    app = create_app(map_dir, config, token)
+    uvicorn.run(app, host=config.host, port=config.port, log_level="info", server_header=False)

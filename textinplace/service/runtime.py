@@ -1,0 +1,251 @@
+"""One map served: the Localizer (made once), the worker pool that extracts and localises, the single
+writer that adds images, and the translation of the API's answers into the service's models."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+
+from fastapi import HTTPException, status
+from PIL import Image
+
+from textinplace.api import Extraction, Localization, Localizer
+from textinplace.atomic import write_atomically
+from textinplace.config import ServiceConfig
+from textinplace.datasets.layout import LayoutError, Pose, format_name, parse_pose
+from textinplace.images import ImageLoadError, load_image, resize_long_side
+from textinplace.mapstore import MapRecord
+from textinplace.service.metrics import Metrics
+from textinplace.service.models import (
+    IMAGE_NAME,
+    AddedImage,
+    AddImageOptions,
+    CandidateOut,
+    LocalizeAnswer,
+    LocalizeOptions,
+    MapInfo,
+    TextBoxOut,
+)
+from textinplace.service.pose import pose_message
+from textinplace.service.streams import Streams
+from textinplace.service.uploads import DecodedImage, Upload, decode_upload
+from textinplace.service.workers import WorkerPool
+from textinplace.text.spotter import TextBox
+
+ADDED = "added"  # MAP_DIR/added/ holds the images added through the service
+
+
+class Runtime:
+    """Made by :meth:`start` in the app's lifespan. The Localizer is built on the writer's thread, which
+    owns the map's SQLite connection; every add goes through that one thread."""
+
+    def __init__(
+        self, map_dir: Path, localizer: Localizer, config: ServiceConfig, writer: WorkerPool, metrics: Metrics
+    ):
+        self.map_dir = map_dir
+        self.localizer = localizer
+        self.config = config
+        self.writer = writer
+        self.pool = WorkerPool("workers", config.workers, config.queue)
+        self.metrics = metrics
+        self.streams: Streams[None] = Streams(lambda: None, config.max_streams)
+        self.metrics.watch(lambda: len(self.localizer.records), {p.name: self._pending(p) for p in self.pools})
+
+    @classmethod
+    async def start(cls, map_dir: Path, config: ServiceConfig, metrics: Metrics) -> Runtime:
+        writer = WorkerPool("writer", 1, config.queue)
+        localizer = await writer.run(Localizer, map_dir)
+        return cls(map_dir, localizer, config, writer, metrics)
+
+    @property
+    def pools(self) -> tuple[WorkerPool, WorkerPool]:
+        return self.pool, self.writer
+
+    @staticmethod
+    def _pending(pool: WorkerPool):
+        return lambda: pool.pending
+
+    async def stop(self) -> None:
+        self.pool.shutdown()
+        await self.writer.run(self.localizer.store.close)
+        self.writer.shutdown()
+
+    async def localize(self, upload: Upload, options: LocalizeOptions) -> LocalizeAnswer:
+        return await self.pool.run(self._localize, upload, options, options.timestamp or time.time())
+
+    async def add(self, upload: Upload, options: AddImageOptions) -> AddedImage:
+        name, pose = requested_pose(options, upload.filename)
+        image, extraction = await self.pool.run(self._extract, upload)
+        record = await self.writer.run(self._write, name, pose, upload, image, extraction)
+        return AddedImage(
+            key=record.key,
+            x=pose.x,
+            y=pose.y,
+            floor=pose.floor,
+            heading=pose.heading,
+            texts=[box_out(t) for t in record.texts],
+            images=len(self.localizer.records),
+        )
+
+    def map_info(self) -> MapInfo:
+        records = self.localizer.records
+        rerank = asdict(self.localizer.config)
+        del rerank["llm"]  # an endpoint and perhaps a key: not for clients
+        return MapInfo(
+            name=self.map_dir.name,
+            fingerprint=self.localizer.store.fingerprint,
+            model=asdict(self.localizer.store.model),
+            rerank=rerank,
+            images=len(records),
+            images_per_floor=dict(sorted(Counter(r.pose.floor for r in records).items())),
+        )
+
+    def drop_stream(self, stream_id: str) -> bool:
+        return self.streams.drop(stream_id)
+
+    def thumbnail(self, key: str) -> tuple[bytes, float]:
+        """(JPEG bytes, thumbnail width / image width) of the map image ``key``.
+
+        Raises:
+            HTTPException: 404 for a key not in the map or whose image file is gone.
+        """
+        record = self.localizer.record(key)
+        if record is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, "no image with this key in the map")
+        try:
+            image = load_image(record.path)
+        except ImageLoadError as error:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, "the map's file for this key cannot be read") from error
+        small = resize_long_side(image, min(self.config.thumbnail_side, max(image.shape[:2])))
+        buffer = io.BytesIO()
+        Image.fromarray(small).save(buffer, format="JPEG", quality=85)
+        return buffer.getvalue(), small.shape[1] / image.shape[1]
+
+    def _extract(self, upload: Upload) -> tuple[DecodedImage, Extraction]:
+        start = time.perf_counter()
+        image = decode_upload(upload, self.config.max_pixels)
+        decoded = time.perf_counter() - start
+        extraction = self.localizer.extractor(image.pixels)
+        extraction.seconds = {"decode": decoded, **extraction.seconds}
+        return image, extraction
+
+    def _localize(self, upload: Upload, options: LocalizeOptions, stamp: float) -> LocalizeAnswer:
+        _, extraction = self._extract(upload)
+        if options.stream:
+            self.streams.get(options.stream)
+        if not self.localizer.records:
+            raise HTTPException(status.HTTP_409_CONFLICT, "the map is empty; add images with POST /v1/images first")
+        localization = self.localizer.localize_extraction(
+            upload.filename or "<upload>", extraction, options.top, options.rerank()
+        )
+        self.metrics.observe_stages(localization.seconds)
+        return self._answer(localization, options, stamp)
+
+    def _answer(self, localization: Localization, options: LocalizeOptions, stamp: float) -> LocalizeAnswer:
+        candidates = localization.candidates
+        return LocalizeAnswer(
+            query_texts=localization.query_texts,
+            text_boxes=[box_out(t) for t in localization.text_boxes],
+            floor=localization.floor,
+            confidence=localization.confidence,
+            floor_posterior=localization.floor_posterior,
+            candidates=[
+                CandidateOut(
+                    rank=c.rank,
+                    vpr_rank=c.vpr_rank,
+                    key=c.key,
+                    x=c.pose.x,
+                    y=c.pose.y,
+                    floor=c.pose.floor,
+                    heading=c.pose.heading,
+                    distance=c.distance,
+                    text_score=c.text_score,
+                    matched_texts=c.matched_texts,
+                    matched_boxes=[box_out(t) for t in self._matched_boxes(c.key, c.matched_texts)],
+                )
+                for c in candidates
+            ],
+            pose=pose_message(candidates, localization.floor, stamp, self.config),
+            seconds={k: round(v, 5) for k, v in localization.seconds.items()},
+            stream=options.stream,
+        )
+
+    def _matched_boxes(self, key: str, matched: list[str]) -> list[TextBox]:
+        """The boxes of ``key``'s stored texts that read as one of ``matched`` once normalised."""
+        record = self.localizer.record(key)
+        if record is None or not matched:
+            return []
+        normalise = self.localizer.reranker.normalise
+        return [t for t in record.texts if set(normalise([t])) & set(matched)]
+
+    def _write(self, name: str, pose: Pose, upload: Upload, image: DecodedImage, extraction: Extraction) -> MapRecord:
+        """On the writer thread: the image file, then the map's record (what a 2xx acknowledges)."""
+        suffix = image.suffix or ".png"
+        key = f"{ADDED}/{format_name(pose, name, suffix)}"
+        if key in self.localizer.store:
+            raise HTTPException(status.HTTP_409_CONFLICT, f"{key} is already in the map; add it under another name")
+        path = self.map_dir / key
+        data = upload.data if image.suffix else _png(image.pixels)
+        write_atomically(path, lambda tmp: _write_synced(tmp, data))
+        try:
+            return self.localizer.add_extraction(key, str(path.resolve()), pose, extraction)
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+
+
+def requested_pose(options: AddImageOptions, filename: str | None) -> tuple[str, Pose]:
+    """(name, pose) of an image to add: the name from ``options.name`` or the uploaded file's name, the pose
+    from the fields x, y, floor (heading) or else from a name ``@x@y@floor@heading@name@.jpg``.
+
+    Raises:
+        HTTPException: 422 when neither gives a pose, or for a name with other characters than [A-Za-z0-9_.-].
+    """
+    given = Path(options.name or filename or "").name  # whatever folders a client names are dropped
+    pose = None
+    if given.startswith("@"):
+        parts = Path(given).stem.split("@")
+        if len(parts) != 7:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{given}: name it @x@y@floor@heading@name@.jpg")
+        try:
+            pose = parse_pose(given)
+        except LayoutError as error:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(error)) from error
+        name = parts[5]
+    else:
+        name = Path(given).stem
+    if options.x is not None and options.y is not None and options.floor is not None:
+        pose = Pose(options.x, options.y, options.floor, options.heading)
+    if pose is None:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            "give the pose: x, y and floor (and heading) as parameters, or name=@x@y@floor@heading@name@.jpg",
+        )
+    if not re.fullmatch(IMAGE_NAME, name):
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"image name {name!r}: use 1-80 of the characters A-Z a-z 0-9 _ . - (not starting with '.')",
+        )
+    return name, pose
+
+
+def box_out(box: TextBox) -> TextBoxOut:
+    return TextBoxOut(text=box.text, score=round(float(box.score), 4), quad=[tuple(p) for p in box.quad])
+
+
+def _png(pixels) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _write_synced(path: str, data: bytes) -> None:
+    with open(path, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
