@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,11 +21,12 @@ import torch
 from tqdm import tqdm
 
 from textinplace.backbones import Backbone, build_backbone
-from textinplace.config import ModelConfig, RerankConfig, num_threads
+from textinplace.config import ModelConfig, RerankConfig, StreamConfig, num_threads
 from textinplace.datasets.layout import Pose, list_images, parse_pose
+from textinplace.fusion import floor_mass, observation_likelihood, place_agreement, similarity_weights, update
 from textinplace.images import ImageLoadError, load_image
 from textinplace.mapstore import MapError, MapRecord, MapStore
-from textinplace.rerank import rerank
+from textinplace.rerank import Reranked, rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
 from textinplace.text.floors import FloorEvidence
 from textinplace.text.normalize import normalize_text
@@ -212,17 +213,37 @@ class Candidate:
 
 @dataclass
 class Localization:
-    """The answer for one query: candidates best first, the query's texts, seconds per stage."""
+    """The answer for one query: candidates best first, the query's texts, seconds per stage.
+
+    Attributes:
+        query_texts: the query's normalised, filtered texts that took part in re-ranking.
+        text_boxes: every text read in the query frame, with its quadrilateral and confidence.
+        floor: the answered floor (the top candidate's), None when nothing was retrieved.
+        confidence: in [0, 1], the belief in the answered floor times the share of the similar images on
+            that floor that agree with the top answer's place (:mod:`textinplace.fusion`).
+        floor_posterior: floor -> probability, from this frame alone or, in a stream, fused over frames.
+        support: for a stream, the earlier frames whose texts supported the answer (name, age, texts).
+    """
 
     query: str
     query_texts: list[str]
     candidates: list[Candidate]
     seconds: dict[str, float] = field(default_factory=dict)
+    text_boxes: list[TextBox] = field(default_factory=list)
+    floor: int | None = None
+    confidence: float = 0.0
+    floor_posterior: dict[int, float] = field(default_factory=dict)
+    support: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {
             "query": self.query,
+            "floor": self.floor,
+            "confidence": round(self.confidence, 4),
+            "floor_posterior": {str(f): round(p, 4) for f, p in self.floor_posterior.items()},
             "query_texts": self.query_texts,
+            "text_boxes": [t.to_dict() for t in self.text_boxes],
+            "support": self.support,
             "seconds": {k: round(v, 5) for k, v in self.seconds.items()},
             "candidates": [c.to_dict() for c in self.candidates],
         }
@@ -267,10 +288,8 @@ class Reranker:
         self.query_filter = compose(query_filters)
         self.database_texts = [compose(database_filters)(t) for t in normalised]
         self.floors = np.array([r.pose.floor for r in records])
-        self.floor_evidence = (
-            FloorEvidence((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts))
-            if config.floor_weight > 0
-            else None
+        self.floor_evidence = FloorEvidence(
+            (r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts)
         )
 
     def normalise(self, texts: Iterable[TextBox]) -> list[str]:
@@ -280,14 +299,64 @@ class Reranker:
         )
         return [t for t in kept if t]
 
+    def query_texts(self, texts: Iterable[TextBox]) -> list[str]:
+        """The query-side texts that take part in re-ranking: normalised, then through every filter."""
+        return self.query_filter(self.normalise(texts))
+
+    def floor_bonus(self, query: Sequence[str], candidates: Sequence[int]) -> np.ndarray | None:
+        """(K,) ``floor_weight`` times the floor votes of the (filtered) ``query`` texts for each candidate."""
+        if self.config.floor_weight <= 0:
+            return None
+        votes = self.floor_evidence.votes(query)
+        return self.config.floor_weight * np.array([votes.get(f, 0.0) for f in self.floors[candidates]])
+
     def __call__(self, query_texts: Sequence[TextBox], candidates: Sequence[int]):
         """(filtered query texts, :class:`~textinplace.rerank.Reranked`) for database indices ``candidates``."""
-        query = self.query_filter(self.normalise(query_texts))
-        bonus = None
-        if self.floor_evidence is not None:
-            votes = self.floor_evidence.votes(query)
-            bonus = self.config.floor_weight * np.array([votes.get(f, 0.0) for f in self.floors[candidates]])
+        query = self.query_texts(query_texts)
+        bonus = self.floor_bonus(query, candidates)
         return query, rerank(query, [self.database_texts[i] for i in candidates], self.score, bonus)
+
+
+@dataclass(frozen=True)
+class Retrieval:
+    """One frame's VPR top-K: (K,) database indices best first and their (K,) squared L2 distances."""
+
+    indices: np.ndarray
+    distances: np.ndarray
+
+
+@dataclass(frozen=True)
+class FloorView:
+    """What the floor belief needs of a map: its floors (F,), each image's floor (N,) and (x, y) (N, 2)."""
+
+    floors: tuple[int, ...]
+    image_floors: np.ndarray
+    image_xy: np.ndarray
+
+    @classmethod
+    def of(cls, poses: Sequence[Pose]) -> FloorView:
+        image_floors = np.array([p.floor for p in poses], dtype=np.int64)
+        xy = np.array([(p.x, p.y) for p in poses], dtype=np.float64).reshape(-1, 2)
+        return cls(tuple(sorted(set(image_floors.tolist()))), image_floors, xy)
+
+    def frame_likelihood(self, retrieval: Retrieval, votes: Mapping[int, float], config: StreamConfig) -> np.ndarray:
+        """(F,) one frame's likelihood of each floor from its VPR top-K and its texts' floor ``votes``."""
+        weights = similarity_weights(retrieval.distances, config.vpr_temperature)
+        mass = floor_mass(self.image_floors[retrieval.indices], weights, self.floors)
+        return observation_likelihood(mass, votes, self.floors, config.vpr_floor_floor, config.text_strength)
+
+    def confidence(self, retrieval: Retrieval, top: int, posterior: np.ndarray, config: StreamConfig) -> float:
+        """Belief in the floor of database image ``top`` times the place agreement of the top-K there."""
+        weights = similarity_weights(retrieval.distances, config.vpr_temperature)
+        position = int(np.flatnonzero(retrieval.indices == top)[0])
+        agreement = place_agreement(
+            self.image_xy[retrieval.indices],
+            self.image_floors[retrieval.indices],
+            weights,
+            position,
+            config.place_radius_m,
+        )
+        return float(posterior[self.floors.index(int(self.image_floors[top]))]) * agreement
 
 
 class Localizer:
@@ -296,27 +365,42 @@ class Localizer:
     Args:
         map_dir: a map built by :func:`build_map`.
         rerank: filters, score and K (the map does not depend on them).
+        stream: how the floor belief and the confidence weigh the evidence (also for one frame).
     """
 
-    def __init__(self, map_dir: str | Path, rerank: RerankConfig | None = None):
+    def __init__(self, map_dir: str | Path, rerank: RerankConfig | None = None, stream: StreamConfig | None = None):
         self.store = MapStore.open(map_dir)
         self.extractor = Extractor(self.store.model)
         self.records = self.store.records()
         self.reranker = Reranker(rerank or RerankConfig(), self.records, Path(map_dir))
+        self.stream_config = stream or StreamConfig()
+        self.floor_view = FloorView.of([r.pose for r in self.records])
 
-    def localize_extraction(self, name: str, extraction: Extraction, top: int | None = None) -> Localization:
-        """Retrieve and re-rank for an already extracted query."""
-        start = time.perf_counter()
-        indices, distances = self.store.search(extraction.descriptor[None], self.reranker.config.top_k)
-        retrieved = time.perf_counter()
-        query_texts, reranked = self.reranker(extraction.texts, indices[0])
-        done = time.perf_counter()
-        seconds = dict(extraction.seconds, retrieval=retrieved - start, rerank=done - retrieved)
+    def retrieve(self, descriptor: np.ndarray, exclude: Collection[int] = ()) -> Retrieval:
+        """The top-K of a (D,) descriptor, leaving out the database indices in ``exclude``."""
+        k = self.reranker.config.top_k
+        indices, distances = self.store.search(descriptor[None], k + len(exclude))
+        keep = [i for i, index in enumerate(indices[0]) if index >= 0 and int(index) not in exclude][:k]
+        return Retrieval(indices[0][keep], distances[0][keep])
+
+    def answer(
+        self,
+        name: str,
+        extraction: Extraction,
+        retrieval: Retrieval,
+        query_texts: list[str],
+        reranked: Reranked,
+        posterior: np.ndarray,
+        top: int | None,
+        seconds: Mapping[str, float],
+        support: list[dict] | None = None,
+    ) -> Localization:
+        """The :class:`Localization` of a re-ranked retrieval with its floor ``posterior`` (F,)."""
         candidates = []
         for rank, (position, score, matched) in enumerate(zip(reranked.order, reranked.scores, reranked.matched)):
             if top is not None and rank >= top:
                 break
-            index = int(indices[0][position])
+            index = int(retrieval.indices[position])
             record = self.records[index]
             candidates.append(
                 Candidate(
@@ -325,13 +409,36 @@ class Localizer:
                     record.key,
                     record.path,
                     record.pose,
-                    float(distances[0][position]),
+                    float(retrieval.distances[position]),
                     float(score),
                     matched,
                     self.reranker.database_texts[index],
                 )
             )
-        return Localization(name, query_texts, candidates, seconds)
+        best = int(retrieval.indices[reranked.order[0]]) if len(reranked.order) else None
+        return Localization(
+            name,
+            query_texts,
+            candidates,
+            dict(extraction.seconds, **seconds),
+            list(extraction.texts),
+            None if best is None else self.records[best].pose.floor,
+            0.0 if best is None else self.floor_view.confidence(retrieval, best, posterior, self.stream_config),
+            {f: float(p) for f, p in zip(self.floor_view.floors, posterior)},
+            support or [],
+        )
+
+    def localize_extraction(self, name: str, extraction: Extraction, top: int | None = None) -> Localization:
+        """Retrieve and re-rank for an already extracted query; the floor posterior is this frame's alone."""
+        start = time.perf_counter()
+        retrieval = self.retrieve(extraction.descriptor)
+        retrieved = time.perf_counter()
+        query_texts, reranked = self.reranker(extraction.texts, retrieval.indices)
+        votes = self.reranker.floor_evidence.votes(query_texts)
+        likelihood = self.floor_view.frame_likelihood(retrieval, votes, self.stream_config)
+        posterior = update(np.full(len(likelihood), 1.0 / len(likelihood)), likelihood)
+        seconds = {"retrieval": retrieved - start, "rerank": time.perf_counter() - retrieved}
+        return self.answer(name, extraction, retrieval, query_texts, reranked, posterior, top, seconds)
 
     def localize(self, image: str | Path | np.ndarray, top: int | None = 10) -> Localization:
         """Localise one photo (a path or an RGB uint8 array)."""

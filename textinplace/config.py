@@ -86,8 +86,15 @@ class ModelConfig:
 
 
 TEXT_FIELDS = (
-    "backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words",
-    "text_branch", "text_weights",
+    "backbone",
+    "det_side",
+    "det_thresh",
+    "det_box_thresh",
+    "det_unclip_ratio",
+    "rec_min_score",
+    "split_words",
+    "text_branch",
+    "text_weights",
 )
 
 
@@ -143,6 +150,45 @@ class RerankConfig:
     min_text_score: float = 0.7
     floor_weight: float = 0.5
     llm: LLMConfig = field(default_factory=LLMConfig)
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """How a stream of frames is fused (:mod:`textinplace.stream`); query-time only, like re-ranking.
+
+    Attributes:
+        floor_change_per_s: probability per second that the camera changes floor (lift, stairs); the
+            floor belief's transition spreads that mass evenly over the other floors.
+        vpr_temperature: softmax temperature over the top-K's cosine similarities that turns them into
+            each floor's share of the frame's VPR evidence (lower trusts the nearest images more).
+        vpr_floor_floor: the least likelihood any floor keeps from one frame's VPR evidence (0-1), so a
+            single confusing frame cannot rule a floor out.
+        text_strength: how strongly the map-learned floor evidence of a frame's texts moves the belief
+            (likelihood ``exp(text_strength * vote)``).
+        belief_weight: weight of the floor belief (before the current frame) added to each candidate's
+            score; 0 switches the belief out of the ranking.
+        text_memory_s: texts read in the last this many seconds join the current frame's texts.
+        text_half_life_s: a carried text's weight halves every this many seconds (the current frame's is 1).
+        place_radius_m: for the confidence, candidates within this distance of the top answer agree with it.
+        sequence_weight: weight of the place consistency along the stream (the recent frames' top-K near
+            each candidate); 0 switches it off.
+        sequence_radius_m: how far a recent frame's retrieved images may lie from a candidate to support it.
+        frame_interval_s: the time step assumed for a frame pushed without a timestamp.
+        max_frames: frames kept per stream (bounds the state).
+    """
+
+    floor_change_per_s: float = 0.01
+    vpr_temperature: float = 0.05
+    vpr_floor_floor: float = 0.2
+    text_strength: float = 3.0
+    belief_weight: float = 1.0
+    text_memory_s: float = 10.0
+    text_half_life_s: float = 5.0
+    place_radius_m: float = 10.0
+    sequence_weight: float = 0.0
+    sequence_radius_m: float = 15.0
+    frame_interval_s: float = 1.0
+    max_frames: int = 16
 
 
 @dataclass(frozen=True)

@@ -30,21 +30,32 @@ def rerank(
     candidate_texts: Sequence[Sequence[str]],
     score: Score,
     bonus: np.ndarray | None = None,
+    carried: Sequence[tuple[float, Sequence[str]]] = (),
 ) -> Reranked:
     """Sort candidates by text score, highest first; a stable sort, so ties keep the VPR order.
 
     Args:
-        query_texts: the query's filtered, normalised texts. Empty: the VPR order is kept.
+        query_texts: the query's filtered, normalised texts. Empty (and nothing carried, no bonus): the
+            VPR order is kept.
         candidate_texts: each VPR candidate's filtered texts, in VPR order.
         score: a function from :mod:`textinplace.text.scores`.
         bonus: (K,) added to the text scores (e.g. the map-learned floor evidence), or None.
+        carried: (weight, texts) of earlier frames of a stream; each adds ``weight`` times its score.
     """
     count = len(candidate_texts)
-    if not query_texts:
+    sets = [(w, t) for w, t in [(1.0, query_texts), *carried] if t]
+    if not sets and bonus is None:
         return Reranked(np.arange(count), np.zeros(count), [[] for _ in range(count)])
-    results = [score(query_texts, texts) for texts in candidate_texts]
-    scores = np.array([s for s, _ in results], dtype=np.float64)
+    scores = np.zeros(count, dtype=np.float64)
+    matched: list[list[str]] = [[] for _ in range(count)]
+    for weight, texts in sets:
+        for i, database in enumerate(candidate_texts):
+            if not database:  # every score is 0 against no text
+                continue
+            value, shared = score(texts, database)
+            scores[i] += weight * value
+            matched[i] += [t for t in shared if t not in matched[i]]
     if bonus is not None:
         scores = scores + bonus
     order = np.argsort(-scores, kind="stable")
-    return Reranked(order, scores[order], [results[i][1] for i in order])
+    return Reranked(order, scores[order], [matched[i] for i in order])

@@ -1,0 +1,148 @@
+"""The streaming localiser: floor belief and texts carried across frames."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from scenes import draw_place, write_two_floor_dataset
+
+from textinplace.api import FloorView, Localizer, Reranker, Retrieval, build_map
+from textinplace.config import ModelConfig, RerankConfig, StreamConfig
+from textinplace.datasets.layout import Pose
+from textinplace.fusion import predict, similarity_weights, update
+from textinplace.mapstore import MapRecord
+from textinplace.stream import Stream, StreamFusion
+from textinplace.text.spotter import TextBox
+
+QUAD = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
+
+
+def text(value: str) -> TextBox:
+    return TextBox(value, 0.99, QUAD)
+
+
+def twin_map() -> tuple[Reranker, FloorView]:
+    """Three places on floors 4 and 5 that look alike; only place 0 shows its floor's door plate."""
+    records = []
+    for floor in (4, 5):
+        for place in range(3):
+            texts = [text(f"{floor}01")] if place == 0 else []
+            pose = Pose(30.0 * place, 0.0, floor, 0.0)
+            records.append(MapRecord(f"f{floor}p{place}", "", pose, texts))
+    return Reranker(RerankConfig(), records), FloorView.of([r.pose for r in records])
+
+
+def retrieval(place: int, favour_floor: int, margin: float = 0.02) -> Retrieval:
+    """The top-K of a frame at ``place``: both floors' twins, the one on ``favour_floor`` slightly nearer."""
+    index = {4: place, 5: 3 + place}
+    near, far = index[favour_floor], index[9 - favour_floor]
+    others = [i for i in range(6) if i not in (near, far)]
+    distances = np.array([0.30, 0.30 + margin] + [1.2] * len(others))
+    return Retrieval(np.array([near, far, *others]), distances)
+
+
+def test_fusion_functions():
+    weights = similarity_weights(np.array([0.2, 0.4, 1.6]), 0.05)
+    assert weights.sum() == pytest.approx(1.0) and weights[0] > weights[1] > weights[2]
+    belief = np.array([0.9, 0.1])
+    assert predict(belief, 0.0, 0.5).tolist() == belief.tolist()
+    moved = predict(belief, 10.0, 0.5)
+    assert moved.sum() == pytest.approx(1.0) and moved[0] < 0.9 and moved[1] > 0.1
+    assert update(np.array([0.5, 0.5]), np.array([3.0, 1.0])) == pytest.approx([0.75, 0.25])
+    assert update(np.array([1.0, 0.0]), np.array([0.0, 2.0])) == pytest.approx([0.0, 1.0])  # never all zero
+
+
+def test_a_floor_sign_keeps_the_floor_after_it_leaves_the_view():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view)
+    fusion.observe("sign", 0.0, retrieval(0, favour_floor=5), [text("401")])
+    for t, place in ((1.0, 1), (2.0, 1), (3.0, 2)):
+        fused = fusion.observe(f"t{t}", t, retrieval(place, favour_floor=5), [])  # VPR alone says floor 5
+        top = int(retrieval(place, 5).indices[fused.reranked.order[0]])
+        assert view.image_floors[top] == 4
+        assert fused.posterior[view.floors.index(4)] > 0.8
+    single = StreamFusion(reranker, view).observe("alone", 0.0, retrieval(2, favour_floor=5), [])
+    assert view.image_floors[int(retrieval(2, 5).indices[single.reranked.order[0]])] == 5
+
+
+def test_carried_texts_match_and_support_the_answer():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view)
+    fusion.observe("plate", 0.0, retrieval(1, favour_floor=5), [text("401")])
+    fused = fusion.observe("next", 1.0, retrieval(0, favour_floor=5), [])
+    assert fused.reranked.matched[0] == ["401"]
+    assert fused.support == [{"frame": "plate", "age_s": 1.0, "texts": ["401"]}]
+    late = StreamFusion(reranker, view, StreamConfig(text_memory_s=5.0, belief_weight=0.0))
+    late.observe("plate", 0.0, retrieval(1, favour_floor=5), [text("401")])
+    assert late.observe("much later", 60.0, retrieval(0, favour_floor=5), []).support == []
+
+
+def test_a_lift_ride_changes_the_belief():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view)
+    for t in range(5):
+        fusion.observe(f"floor4-{t}", float(t), retrieval(1, favour_floor=4, margin=0.1), [])
+    assert fusion.belief[view.floors.index(4)] > 0.9
+    posterior = []
+    for t in range(5, 40):  # after the lift: floor 5 views, every frame a little more on floor 5
+        fused = fusion.observe(f"floor5-{t}", float(t), retrieval(1, favour_floor=5, margin=0.1), [])
+        posterior.append(fused.posterior[view.floors.index(5)])
+    assert posterior[-1] > 0.9 and posterior[0] < posterior[-1]
+    assert fusion.nbytes < 1_000_000
+
+
+def test_timestamps_must_not_go_back():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view)
+    fusion.observe("a", 5.0, retrieval(0, 4), [])
+    with pytest.raises(ValueError, match="earlier"):
+        fusion.observe("b", 4.0, retrieval(0, 4), [])
+
+
+@pytest.fixture(scope="module")
+def localizer(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stream_map")
+    dataset = write_two_floor_dataset(root / "data")
+    build_map(dataset / "database", root / "map", ModelConfig(backbone="effnet"), progress=False)
+    return Localizer(root / "map")
+
+
+def without_plate(place: int, floor: int) -> np.ndarray:
+    """The view of ``place`` with its door plate painted over (the camera has turned away from it)."""
+    image = draw_place(place, floor, jitter=6).copy()
+    image[30:115, 240:400] = image[20, 20]
+    return image
+
+
+def test_an_empty_stream_answers_like_a_single_frame(localizer):
+    frame = draw_place(1, 2, jitter=6)
+    single = localizer.localize(frame)
+    streamed = Stream(localizer).push(frame, 0.0)
+    assert [c.key for c in streamed.candidates] == [c.key for c in single.candidates]
+    assert streamed.floor == single.floor == 2
+    assert streamed.floor_posterior == pytest.approx(single.floor_posterior)
+    assert 0.0 <= single.confidence <= 1.0
+
+
+def test_a_stream_keeps_the_floor_it_read_and_skips_bad_frames(localizer, tmp_path):
+    stream = Stream(localizer)
+    first = stream.push(draw_place(0, 2, jitter=6), 0.0, name="plate")
+    assert first.floor == 2 and "201" in first.query_texts
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"not a jpeg")
+    with pytest.warns(UserWarning, match="skipped"):
+        assert stream.push(broken, 0.5) is None
+    with pytest.warns(UserWarning, match="skipped"):
+        assert stream.push(np.zeros((4, 4), np.uint8), 0.6) is None
+    belief = stream.fusion.belief.copy()
+    for t, place in ((1.0, 1), (2.0, 2)):
+        answer = stream.push(without_plate(place, 2), t)
+        assert not answer.query_texts
+        assert answer.floor == 2 and answer.floor_posterior[2] > 0.9
+    assert belief[localizer.floor_view.floors.index(2)] > 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stream.reset()
+    assert stream.fusion.last_timestamp is None and not stream.fusion.memory

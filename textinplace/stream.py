@@ -1,0 +1,227 @@
+"""A robot's stream, not one frame: texts and floor belief carried across the recent frames.
+
+A door plate passed two seconds ago still tells the floor. Per stream this keeps:
+
+- a floor belief, a discrete Bayes filter over the map's floors: between frames each floor keeps most
+  of its mass and leaks a little to the others (``floor_change_per_s``); each frame multiplies in its
+  VPR evidence (similarity mass of its top-K per floor) and its texts' map-learned floor evidence;
+- the texts read in the last seconds, which join the current frame's for re-ranking, weighted down
+  with age;
+- the recent frames' top-K, for place consistency along the stream (optional, ``sequence_weight``).
+
+The fused score of a candidate is its text score (current and carried texts), the frame's own floor
+votes (as one frame), the belief before this frame in the candidate's floor times ``belief_weight``
+and the place consistency. The belief *before* the frame is used so that a stream's first frame is
+answered exactly as :meth:`Localizer.localize` answers it; the frame's own VPR evidence is already in
+its VPR order.
+
+:class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
+adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections import deque
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from textinplace.api import Extraction, FloorView, Localization, Localizer, Reranker, Retrieval
+from textinplace.config import StreamConfig
+from textinplace.fusion import predict, similarity_weights, update
+from textinplace.images import ImageLoadError, load_image
+from textinplace.rerank import Reranked, rerank
+from textinplace.text.spotter import TextBox
+
+
+@dataclass(frozen=True)
+class FrameMemory:
+    """What a stream keeps of one past frame: its name, time, filtered texts and (K,) top-K indices
+    with their (K,) similarity weights."""
+
+    name: str
+    timestamp: float
+    texts: tuple[str, ...]
+    indices: np.ndarray
+    weights: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return self.indices.nbytes + self.weights.nbytes + sum(len(t) for t in self.texts) + len(self.name) + 64
+
+
+@dataclass(frozen=True)
+class Fused:
+    """One frame's fused result: its filtered texts, the re-ranked top-K, the (F,) floor posterior and
+    the earlier frames whose texts the top answer matched."""
+
+    query_texts: list[str]
+    reranked: Reranked
+    posterior: np.ndarray
+    support: list[dict]
+
+
+class StreamFusion:
+    """The fusion state of one stream over one map (no networks: feed it each frame's retrieval).
+
+    Args:
+        reranker: the map's :class:`~textinplace.api.Reranker` (texts, filters, score, floor evidence).
+        view: the map's floors, image floors and positions.
+        config: the fusion's settings.
+    """
+
+    def __init__(self, reranker: Reranker, view: FloorView, config: StreamConfig | None = None):
+        self.reranker = reranker
+        self.view = view
+        self.config = config or StreamConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: a new stream, or a ride the belief should not survive."""
+        self.belief = np.full(len(self.view.floors), 1.0 / max(1, len(self.view.floors)))
+        self.memory: deque[FrameMemory] = deque(maxlen=self.config.max_frames)
+        self.last_timestamp: float | None = None
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by this stream's state (the belief and the remembered frames)."""
+        return self.belief.nbytes + sum(m.nbytes for m in self.memory)
+
+    def next_timestamp(self) -> float:
+        """The time of a frame pushed without one: one ``frame_interval_s`` after the last."""
+        return 0.0 if self.last_timestamp is None else self.last_timestamp + self.config.frame_interval_s
+
+    def observe(self, name: str, timestamp: float, retrieval: Retrieval, texts: Sequence[TextBox]) -> Fused:
+        """Fuse one frame: its retrieval (top-K, best first) and the texts read in it.
+
+        Raises:
+            ValueError: a timestamp earlier than the last frame's (the state is left as it was).
+        """
+        if self.last_timestamp is not None and timestamp < self.last_timestamp:
+            raise ValueError(f"{name}: timestamp {timestamp} is earlier than the last frame's ({self.last_timestamp})")
+        config, view = self.config, self.view
+        elapsed = 0.0 if self.last_timestamp is None else timestamp - self.last_timestamp
+        prior = predict(self.belief, elapsed, config.floor_change_per_s)
+        query = self.reranker.query_texts(texts)
+        likelihood = view.frame_likelihood(retrieval, self.reranker.floor_evidence.votes(query), config)
+        posterior = update(prior, likelihood)
+
+        indices = retrieval.indices
+        recent = [m for m in self.memory if timestamp - m.timestamp <= config.text_memory_s]
+        carried = [(0.5 ** ((timestamp - m.timestamp) / config.text_half_life_s), m.texts) for m in recent]
+        floor_position = np.searchsorted(np.array(view.floors), view.image_floors[indices])
+        bonus = config.belief_weight * prior[floor_position]
+        votes = self.reranker.floor_bonus(query, indices)
+        if votes is not None:
+            bonus = bonus + votes
+        if config.sequence_weight > 0 and recent:
+            bonus = bonus + config.sequence_weight * self._place_consistency(indices, recent, timestamp)
+        database_texts = [self.reranker.database_texts[i] for i in indices]
+        reranked = rerank(query, database_texts, self.reranker.score, bonus, [(w, t) for w, t in carried if t])
+
+        support = []
+        if len(reranked.order):
+            top_texts = database_texts[reranked.order[0]]
+            for memory in recent:
+                shared = [t for t in memory.texts if self.reranker.score([t], top_texts)[0] > 0]
+                if shared:
+                    support.append(
+                        {"frame": memory.name, "age_s": round(timestamp - memory.timestamp, 3), "texts": shared}
+                    )
+        weights = similarity_weights(retrieval.distances, config.vpr_temperature)
+        self.memory.append(FrameMemory(name, timestamp, tuple(query), indices.copy(), weights))
+        self.belief, self.last_timestamp = posterior, timestamp
+        return Fused(query, reranked, posterior, support)
+
+    def _place_consistency(self, indices: np.ndarray, recent: Sequence[FrameMemory], timestamp: float) -> np.ndarray:
+        """(K,) for each candidate, the age-weighted share of the recent frames' top-K similarity mass
+        within ``sequence_radius_m`` of it on its floor: a stream that walked here saw this place's
+        neighbourhood (a pose-based stand-in for SeqSLAM's matching along the mapping run's order)."""
+        view, config = self.view, self.config
+        xy, floors = view.image_xy[indices], view.image_floors[indices]
+        total = np.zeros(len(indices))
+        norm = 0.0
+        for memory in recent:
+            weight = 0.5 ** ((timestamp - memory.timestamp) / config.text_half_life_s)
+            past_xy, past_floors = view.image_xy[memory.indices], view.image_floors[memory.indices]
+            near = (floors[:, None] == past_floors[None, :]) & (
+                np.hypot(*(xy[:, None, :] - past_xy[None, :, :]).transpose(2, 0, 1)) <= config.sequence_radius_m
+            )
+            total += weight * (near * memory.weights[None, :]).sum(axis=1)
+            norm += weight
+        return total / norm
+
+
+class Stream:
+    """A streaming localiser: push frames in order, get each frame's fused answer.
+
+    Args:
+        localizer: the map and its networks (shared by any number of streams).
+        config: the fusion's settings; default: the localizer's.
+    """
+
+    def __init__(self, localizer: Localizer, config: StreamConfig | None = None):
+        self.localizer = localizer
+        self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config or localizer.stream_config)
+
+    def reset(self) -> None:
+        """Start over (a new stream, a lift ride the belief should not survive); cheap."""
+        self.fusion.reset()
+
+    @property
+    def nbytes(self) -> int:
+        return self.fusion.nbytes
+
+    def push(
+        self,
+        frame: np.ndarray | str | Path | Extraction,
+        timestamp: float | None = None,
+        name: str | None = None,
+        top: int | None = 10,
+        exclude: Collection[int] = (),
+    ) -> Localization | None:
+        """Localise the next frame (an RGB uint8 (H, W, 3) array, an image file or an extraction).
+
+        Args:
+            timestamp: seconds; default one ``frame_interval_s`` after the last frame.
+            exclude: database indices this frame may not retrieve (evaluation protocols).
+
+        Returns:
+            The fused answer, or None for a frame that cannot be used (unreadable, or older than the
+            last): it is skipped with a warning and the stream goes on unchanged.
+        """
+        name = name or (str(frame) if isinstance(frame, str | Path) else "<frame>")
+        timestamp = self.fusion.next_timestamp() if timestamp is None else float(timestamp)
+        if self.fusion.last_timestamp is not None and timestamp < self.fusion.last_timestamp:
+            warnings.warn(f"{name}: skipped, its timestamp {timestamp} is before the last frame's", stacklevel=2)
+            return None
+        try:
+            extraction = frame if isinstance(frame, Extraction) else self.localizer.extractor(_image(frame))
+        except (ImageLoadError, ValueError) as error:
+            warnings.warn(f"{name}: skipped ({error}); the stream goes on", stacklevel=2)
+            return None
+        start = time.perf_counter()
+        retrieval = self.localizer.retrieve(extraction.descriptor, exclude)
+        retrieved = time.perf_counter()
+        fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts)
+        seconds = {"retrieval": retrieved - start, "fusion": time.perf_counter() - retrieved}
+        return self.localizer.answer(
+            name, extraction, retrieval, fused.query_texts, fused.reranked, fused.posterior, top, seconds, fused.support
+        )
+
+
+def _image(frame: np.ndarray | str | Path) -> np.ndarray:
+    """An RGB uint8 (H, W, 3) array from an array or a file.
+
+    Raises:
+        ImageLoadError: an unreadable file; ValueError: an array that is not (H, W, 3) uint8.
+    """
+    if isinstance(frame, np.ndarray):
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise ValueError(f"expected an RGB uint8 (H, W, 3) array, got {frame.dtype} {frame.shape}")
+        return frame
+    return load_image(frame)
