@@ -135,6 +135,28 @@ def test_each_kind_of_bad_input_gets_its_status_and_one_line(client):
     assert client.delete("/v1/streams/nobody").status_code == 404
 
 
+def test_a_stream_carries_its_floor_belief_until_it_is_dropped(client):
+    def push(timestamp: float, place: int = 0, floor: int = 2):
+        return client.post(
+            "/v1/localize",
+            params={"stream": "robot-1", "timestamp": timestamp, "top": 3},
+            files={"image": (f"t{timestamp}.jpg", query_jpeg(place, floor))},
+        )
+
+    first, second = push(10.0).json(), push(11.0).json()
+    assert first["stream"] == "robot-1" and first["floor"] == second["floor"] == 2
+    assert second["floor_posterior"]["2"] > first["floor_posterior"]["2"]
+    assert first["support"] == [] and second["support"][0]["frame"] == "t10.0.jpg"
+    assert second["support"][0]["texts"] == ["201"] and second["pose"]["header"]["stamp"]["sec"] == 11
+    late = push(10.5)
+    assert late.status_code == 422 and "DELETE /v1/streams/robot-1" in late.json()["detail"]
+    assert client.delete("/v1/streams/robot-1").status_code == 204
+    assert client.delete("/v1/streams/robot-1").status_code == 404
+    fresh = push(0.0).json()  # a new stream: no memory, the single-frame answer
+    assert fresh["support"] == [] and fresh["floor_posterior"] == pytest.approx(first["floor_posterior"])
+    assert client.post("/v1/localize", params={"stream": "../x"}, files={"image": query_jpeg(0, 1)}).status_code == 422
+
+
 def test_metrics_count_requests_stages_and_the_map(client):
     client.post("/v1/localize", files={"image": ("q.jpg", query_jpeg(0, 2))})
     text = client.get("/metrics").text

@@ -60,8 +60,10 @@ def test_mixed_load_loses_no_write_and_leaves_a_clean_map(service):
                     name = f"@{number}.00@{request}.00@1@0.0@c{number}r{request}@.jpg"
                     response = client.post("/v1/images", files={"image": (name, queries[number % 6])})
                     results.append(("add", response.status_code, response.json()))
-                else:
-                    response = client.post("/v1/localize", files={"image": ("q.jpg", queries[request % 6])})
+                else:  # client 0 is a robot's stream, the others single frames
+                    params = {"stream": "robot", "timestamp": request} if number == 0 else {}
+                    image = ("q.jpg", queries[request % 6])
+                    response = client.post("/v1/localize", params=params, files={"image": image})
                     results.append(("localize", response.status_code, response.json()))
 
     began = time.monotonic()

@@ -401,11 +401,14 @@ def serve(
     floor_height: Annotated[float, typer.Option(help="metres per floor (the pose's z)")] = SERVICE.floor_height_m,
 ) -> None:
     """Serve MAP_DIR over HTTP: POST /v1/localize, POST /v1/images, GET /v1/map, /metrics, a page at /."""
-    from textinplace.service import serve as serve_map
-    from textinplace.service.auth import read_token
+    from textinplace.service.auth import check_binding, read_token
 
     token = _run(read_token, token_file)
     config = ServiceConfig(
         host=host, port=port, workers=workers, queue=queue, max_upload_mb=max_upload_mb, floor_height_m=floor_height
     )
+    _run(check_binding, config.host, token)  # before the networks are imported
+
+    from textinplace.service.app import serve as serve_map
+
     _run(serve_map, map_dir, config, token)

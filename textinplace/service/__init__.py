@@ -1,5 +1,4 @@
-"""The localisation service: ``textinplace serve MAP_DIR`` (FastAPI on uvicorn over :mod:`textinplace.api`)."""
+"""The localisation service: ``textinplace serve MAP_DIR``, FastAPI on uvicorn over :mod:`textinplace.api`.
 
-from textinplace.service.app import create_app, serve
-
-__all__ = ["create_app", "serve"]
+``textinplace.service.app.create_app`` makes the app, ``textinplace.service.app.serve`` runs it.
+"""

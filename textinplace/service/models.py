@@ -28,8 +28,15 @@ class LocalizeOptions(BaseModel):
         ",".join(RERANK.filters), description="text filters, in order ('none': every text takes part)"
     )
     score: Literal["paper", "chars", "fuzzy"] = Field(RERANK.score, description="text score")
-    stream: str | None = Field(None, pattern=STREAM_ID, description="a stream id: frames of one camera, in order")
-    timestamp: float | None = Field(None, ge=0, description="the frame's time (s); the pose's stamp")
+    stream: str | None = Field(
+        None,
+        pattern=STREAM_ID,
+        description="a stream id (one camera's frames, in time order): the floor belief and the texts of the "
+        "last seconds carry over; re-ranking then uses the service's filters, score and k",
+    )
+    timestamp: float | None = Field(
+        None, ge=0, le=1e11, description="the frame's time (s): the pose's stamp and, in a stream, the fusion's clock"
+    )
 
     def rerank(self) -> RerankConfig:
         filters = () if self.filters == "none" else tuple(self.filters.split(","))
@@ -123,6 +130,7 @@ class LocalizeAnswer(BaseModel):
     pose: PoseWithCovarianceStamped | None = Field(description="None when the map has no candidate")
     seconds: dict[str, float] = Field(description="seconds per stage")
     stream: str | None = None
+    support: list[dict] = Field(description="in a stream: earlier frames whose texts support the answer")
 
 
 class AddedImage(BaseModel):

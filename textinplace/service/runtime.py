@@ -35,6 +35,7 @@ from textinplace.service.pose import pose_message
 from textinplace.service.streams import Streams
 from textinplace.service.uploads import DecodedImage, Upload, decode_upload
 from textinplace.service.workers import WorkerPool
+from textinplace.stream import Stream
 from textinplace.text.spotter import TextBox
 
 ADDED = "added"  # MAP_DIR/added/ holds the images added through the service
@@ -53,7 +54,7 @@ class Runtime:
         self.writer = writer
         self.pool = WorkerPool("workers", config.workers, config.queue)
         self.metrics = metrics
-        self.streams: Streams[None] = Streams(lambda: None, config.max_streams)
+        self.streams: Streams[Stream] = Streams(lambda: Stream(self.localizer), config.max_streams)
         self.metrics.watch(lambda: len(self.localizer.records), {p.name: self._pending(p) for p in self.pools})
 
     @classmethod
@@ -136,13 +137,22 @@ class Runtime:
 
     def _localize(self, upload: Upload, options: LocalizeOptions, stamp: float) -> LocalizeAnswer:
         _, extraction = self._extract(upload)
-        if options.stream:
-            self.streams.get(options.stream)
         if not self.localizer.records:
             raise HTTPException(status.HTTP_409_CONFLICT, "the map is empty; add images with POST /v1/images first")
-        localization = self.localizer.localize_extraction(
-            upload.filename or "<upload>", extraction, options.top, options.rerank()
-        )
+        name = upload.filename or "<upload>"
+        if options.stream is None:
+            localization = self.localizer.localize_extraction(name, extraction, options.top, options.rerank())
+        else:
+            lock, stream = self.streams.get(options.stream)
+            with lock:
+                pushed = stream.push(extraction, options.timestamp, name, options.top)
+            if pushed is None:
+                raise HTTPException(
+                    status.HTTP_422_UNPROCESSABLE_CONTENT,
+                    f"timestamp {options.timestamp} is before this stream's last frame; send frames in order "
+                    f"or reset the stream (DELETE /v1/streams/{options.stream})",
+                )
+            localization = pushed
         self.metrics.observe_stages(localization.seconds)
         return self._answer(localization, options, stamp)
 
@@ -173,6 +183,7 @@ class Runtime:
             pose=pose_message(candidates, localization.floor, stamp, self.config),
             seconds={k: round(v, 5) for k, v in localization.seconds.items()},
             stream=options.stream,
+            support=localization.support,
         )
 
     def _matched_boxes(self, key: str, matched: list[str]) -> list[TextBox]:
