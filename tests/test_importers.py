@@ -16,7 +16,7 @@ from textinplace.datasets.importers import (
     safe_token,
     video_and_frame,
 )
-from textinplace.datasets.layout import LayoutError, load_eval_dataset, parse_pose
+from textinplace.datasets.layout import LayoutError, load_eval_dataset, parse_pose, read_streams
 from textinplace.evaluation.recall import read_exclusion_pairs
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -81,16 +81,37 @@ def test_fake_ie_tower(tmp_path: Path) -> None:
     assert query.resolve() == (src / "processed_frames/floor3/f03_hallway_main_frame_000006.jpg").resolve()
 
     # +-2 frames of its own video: hallway 6 -> 4, 5, 7, 8; hallway 11 -> 9, 10, 12; lift 6 -> 4, 5, 7.
-    pairs = set(read_exclusion_pairs(out / "exclude_window2.csv"))
+    rows = set(read_exclusion_pairs(out / "exclude_window2.csv"))
+    query_names = {p.name for p in dataset.queries}
+    pairs = {(q, db) for q, db in rows if q in query_names}
     assert counts["excluded_pairs"] == len(pairs) == 10
     hallway_11 = {db for q, db in pairs if "f03_hallway_main_frame_000011" in q}
     assert {parse_pose(db).floor for db in hallway_11} == {3}
     assert sorted(db.split("_frame_")[1][:6] for db in hallway_11) == ["000009", "000010", "000012"]
     database_names = {p.name for p in dataset.database}
-    query_names = {p.name for p in dataset.queries}
     assert all(q in query_names and db in database_names for q, db in pairs)
     assert not any("stairs" in db for _, db in pairs)
     assert counts["queries_without_positive"] == 0
+
+    # streams: the 4 frames before each query, of its own video; each stream frame's own +-2 window excluded
+    streams = read_streams(out)
+    hallway_11 = next(k for k in streams if "hallway_main_frame_000011" in k)
+    assert [k.split("_frame_")[1][:6] for _, k in streams[hallway_11].frames] == [
+        "000007",
+        "000008",
+        "000009",
+        "000010",
+    ]
+    assert streams[hallway_11].seconds == (4.0, 3.0, 2.0, 1.0)
+    assert all(side == "database" for s in streams.values() for side, _ in s.frames)
+    frame_7 = next(k for _, k in streams[hallway_11].frames if "000007" in k)
+    assert sorted(db.split("_frame_")[1][:6] for f, db in rows if f == frame_7) == [
+        "000005",
+        "000007",
+        "000008",
+        "000009",
+    ]
+    assert counts["stream_frames"] == sum(len(s.frames) for s in streams.values()) == 4 + 4 + 4
 
 
 def test_fake_ie_tower_copies_and_window_leaving_no_positive(tmp_path: Path) -> None:
@@ -165,6 +186,11 @@ def test_fake_vpr_bench(tmp_path: Path) -> None:
     dataset = load_eval_dataset(tmp_path / "eval")
     assert sorted(p.x for p in dataset.query_poses) == [4.0 * i for i in range(8)]
     assert {p.floor for p in dataset.database_poses} == {0}
+    streams = read_streams(tmp_path / "eval")
+    by_x = {parse_pose(q).x: s for q, s in streams.items()}
+    assert [parse_pose(k).x for _, k in by_x[24.0].frames] == [8.0, 12.0, 16.0, 20.0]
+    assert by_x[24.0].seconds == (4.0, 3.0, 2.0, 1.0) and by_x[0.0].frames == ()
+    assert all(side == "queries" for s in streams.values() for side, _ in s.frames)
 
     narrower = import_vpr_bench(src, tmp_path / "eval1", positives_window=1)
     assert narrower["extra_pairs"] == 0 and narrower["missing_pairs"] == 2 * 6  # the pairs two frames apart

@@ -9,8 +9,10 @@ import pytest
 from scenes import draw_place, write_two_floor_dataset
 
 from textinplace.api import FloorView, Localizer, Reranker, Retrieval, build_map
-from textinplace.config import ModelConfig, RerankConfig, StreamConfig
-from textinplace.datasets.layout import Pose
+from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
+from textinplace.datasets.layout import Pose, parse_pose, write_streams
+from textinplace.evaluation.report import write_report
+from textinplace.evaluation.run import evaluate
 from textinplace.fusion import predict, similarity_weights, update
 from textinplace.mapstore import MapRecord
 from textinplace.stream import Stream, StreamFusion
@@ -146,3 +148,61 @@ def test_a_stream_keeps_the_floor_it_read_and_skips_bad_frames(localizer, tmp_pa
         warnings.simplefilter("error")
         stream.reset()
     assert stream.fusion.last_timestamp is None and not stream.fusion.memory
+
+
+@pytest.fixture(scope="module")
+def stream_dataset(tmp_path_factory):
+    """The two-floor places; queries with their plate painted over; each query's stream one frame
+    under stream/ that still shows the plate (the robot passed it a second before)."""
+    from PIL import Image
+
+    from textinplace.datasets.layout import format_name
+
+    root = write_two_floor_dataset(tmp_path_factory.mktemp("stream_eval"))
+    (root / "stream").mkdir()
+    for query in sorted((root / "queries").iterdir()):
+        pose = parse_pose(query)
+        place, floor = int(round(pose.x / 30.0)), pose.floor
+        Image.fromarray(without_plate(place, floor)).save(query, quality=95)
+        name = format_name(Pose(pose.x - 1.0, 0.0, floor, 0.0), f"f{floor}p{place}-before")
+        Image.fromarray(draw_place(place, floor, jitter=3)).save(root / "stream" / name, quality=95)
+    return root
+
+
+def write_streams_to(root, frame_for):
+    queries = sorted(p.name for p in (root / "queries").iterdir())
+    write_streams(root / "streams.csv", [(q, [frame_for(q)], [1.0]) for q in queries])
+
+
+def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
+    stream_names = {
+        parse_pose(p).floor * 100 + int(round(parse_pose(p).x + 1.0)): p.name
+        for p in (stream_dataset / "stream").iterdir()
+    }
+    write_streams_to(stream_dataset, lambda q: stream_names[parse_pose(q).floor * 100 + int(round(parse_pose(q).x))])
+    result = evaluate(
+        stream_dataset, Config(ModelConfig(backbone="effnet")), recall_values=(1,), progress=False, stream=True
+    )
+    overall = result["results"]["all"]
+    assert result["queries_with_text"] == 0  # the queries themselves show no plate
+    assert overall["stream"]["R@1"] == 100.0 >= overall["rerank"]["R@1"]
+    assert all(q["stream_frames"] and q["stream_support"] for q in result["per_query"])
+    assert set(result["calibration"]) == {"rerank", "stream"}
+    assert "fusion" in result["latency_ms"]
+    page = write_report(result, stream_dataset / "report.html").read_text()
+    assert 'id="streams"' in page and 'id="calibration"' in page and page.count('alt="floor posterior"') == 4
+
+
+def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):
+    # each query's stream is the database image of its own place: its only positive (places are 30 m apart)
+    own = {(parse_pose(p).floor, round(parse_pose(p).x)): p.name for p in (stream_dataset / "database").iterdir()}
+    write_streams_to(stream_dataset, lambda q: own[parse_pose(q).floor, round(parse_pose(q).x)])
+    result = evaluate(
+        stream_dataset, Config(ModelConfig(backbone="effnet")), recall_values=(1, 5), progress=False, stream=True
+    )
+    overall = result["results"]["all"]
+    assert overall["stream"] == {"R@1": 0.0, "R@5": 0.0}  # had the frame been allowed, it would be the answer
+    assert overall["vpr"]["R@5"] == 100.0  # the single-frame protocol still finds it
+    for query in result["per_query"]:
+        assert query["stream_excluded"] == query["stream_frames"]
+        assert query["stream_top1"] not in query["stream_frames"]

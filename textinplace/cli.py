@@ -103,12 +103,22 @@ def localize(
     filters: Filters = DEFAULT_FILTERS,
     score: ScoreOpt = RERANK.score,
     fix_confusions: Confusions = RERANK.fix_confusions,
+    stream: Annotated[
+        bool, typer.Option("--stream", help="IMAGES is one stream: an ordered folder or a video; fuse its frames")
+    ] = False,
+    step: Annotated[float, typer.Option(help="--stream: seconds between frames (folder) or sampled (video)")] = 1.0,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] = False,
 ) -> None:
-    """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts."""
+    """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts.
+
+    With --stream, IMAGES is one folder of frames (in name order) or one video file, and each frame is
+    answered with the floor belief and texts carried over from the frames before it."""
     from textinplace.api import Localizer
 
     localizer = _run(Localizer, map_dir, _rerank(k, filters, score, fix_confusions))
+    if stream:
+        _localize_stream(localizer, images, top, step, as_json)
+        return
     answers = [_run(localizer.localize, image, top) for image in images]
     if as_json:
         print(json.dumps([a.to_dict() for a in answers], indent=2))
@@ -133,20 +143,64 @@ def localize(
         console.print(table)
 
 
+def _localize_stream(localizer, sources: list[Path], top: int, step: float, as_json: bool) -> None:
+    """One fused answer per frame of the stream in ``sources`` (one folder or one video)."""
+    from textinplace.images import read_frames
+    from textinplace.stream import Stream
+
+    if len(sources) != 1:
+        _fail(ValueError(f"--stream takes one folder or video, got {len(sources)} paths"))
+    stream = Stream(localizer)
+    table = Table(title=f"{sources[0]}: one answer per frame, fused over the stream")
+    for column in ("frame", "t (s)", "floor", "belief", "confidence", "texts", "carried from", "top image"):
+        table.add_column(column)
+    answers = []
+    for name, seconds, frame in _run(lambda: list(read_frames(sources[0], step))):
+        answer = stream.push(frame, seconds, name=name, top=top)
+        if answer is None:  # skipped with a warning
+            continue
+        answers.append({"t": round(seconds, 3), **answer.to_dict()})
+        belief = answer.floor_posterior.get(answer.floor, 0.0) if answer.floor is not None else 0.0
+        table.add_row(
+            name,
+            f"{seconds:.1f}",
+            str(answer.floor),
+            f"{belief:.2f}",
+            f"{answer.confidence:.2f}",
+            ", ".join(answer.query_texts) or "-",
+            ", ".join(s["frame"] for s in answer.support) or "-",
+            answer.candidates[0].key if answer.candidates else "-",
+        )
+    if as_json:
+        print(json.dumps(answers, indent=2))
+    else:
+        console.print(table)
+
+
 def print_results(result: dict) -> None:
     """Table II (recall per floor, VPR alone and re-ranked) and Table V (latency per stage)."""
     names = list(next(iter(result["results"].values()))["vpr"])
     table = Table(title=f"{result['dataset']}: {result['num_queries']} queries, {result['num_database']} database")
     table.add_column("floor")
     table.add_column("queries", justify="right")
-    for method in ("VPR", "re-ranked"):
+    methods = [m for m in ("vpr", "rerank", "stream") if m in next(iter(result["results"].values()))]
+    labels = {"vpr": "VPR", "rerank": "re-ranked", "stream": "stream"}
+    for method in methods:
         for name in names:
-            table.add_column(f"{method} {name}", justify="right")
+            table.add_column(f"{labels[method]} {name}", justify="right")
     for group, values in result["results"].items():
         row = [group, str(values["num_queries"])]
-        row += [f"{values['vpr'][n]:.1f}" for n in names] + [f"{values['rerank'][n]:.1f}" for n in names]
+        row += [f"{values[m][n]:.1f}" for m in methods for n in names]
         table.add_row(*row)
     console.print(table)
+    for method, calibration in result.get("calibration", {}).items():
+        best = calibration["at_95_precision"]
+        console.print(
+            f"{labels[method]}: at 95 % precision {best['answered']} of {result['num_queries']} queries answered "
+            f"(confidence >= {best['threshold']})"
+            if best
+            else f"{labels[method]}: no confidence threshold reaches 95 % precision"
+        )
     latency = result["latency_ms"]
     console.print(
         "latency per query (ms): "
@@ -173,15 +227,21 @@ def evaluate_command(
     cache: Annotated[Path | None, typer.Option(help="where the maps of both sides are kept")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results as JSON")] = None,
     report: Annotated[Path | None, typer.Option(help="write an HTML report with figures")] = None,
+    stream: Annotated[
+        bool, typer.Option("--stream", help="also answer each query after its stream (DATASET_DIR/streams.csv)")
+    ] = False,
 ) -> None:
-    """Recall@K per floor, VPR alone and re-ranked, and latency per stage, on DATASET_DIR/{database,queries}."""
+    """Recall@K per floor, VPR alone and re-ranked, and latency per stage, on DATASET_DIR/{database,queries}.
+
+    With --stream, each query is also answered after the frames before it (streams.csv: query, frames,
+    seconds); none of a query's stream frames can answer it."""
     from textinplace.evaluation.run import evaluate
 
     config = Config(
         _model(backbone, aggregator, checkpoint, det_side, vpr_side), _rerank(k, filters, score, fix_confusions)
     )
     ks = _run(lambda: [int(v) for v in recall.split(",") if v.strip()])
-    result = _run(evaluate, dataset_dir, config, threshold, ks, exclude, cache)
+    result = _run(evaluate, dataset_dir, config, threshold, ks, exclude, cache, stream=stream)
     print_results(result)
     if json_path:
         json_path.write_text(json.dumps(result, indent=1))
@@ -198,15 +258,17 @@ def import_ie_tower_command(
     src: Path,
     out: Path,
     window: Annotated[int, typer.Option(help="each query ignores its own video's frames within +-N")] = 5,
+    stream_length: Annotated[int, typer.Option(help="frames of its own video before each query in streams.csv")] = 4,
     copy: Annotated[bool, typer.Option(help="copy the images instead of linking them")] = False,
 ) -> None:
-    """IE Tower (dataset.csv + processed_frames/) -> the evaluation layout, floors from labels."""
+    """IE Tower (dataset.csv + processed_frames/) -> the evaluation layout, floors from labels, and streams.csv."""
     from textinplace.datasets.importers import import_ie_tower
 
-    counts = _run(import_ie_tower, src, out, window=window, link=not copy)
+    counts = _run(import_ie_tower, src, out, window=window, link=not copy, stream_length=stream_length)
     console.print(
         f"{out}: {counts['queries']} queries, {counts['database']} database images, "
-        f"{counts['excluded_pairs']} excluded pairs in exclude_window{window}.csv"
+        f"{counts['excluded_pairs']} excluded pairs in exclude_window{window}.csv, "
+        f"{counts['stream_frames']} stream frames in streams.csv"
     )
 
 

@@ -193,10 +193,11 @@ class StreamConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """The whole pipeline: the model (fixed for a map) and the re-ranking (chosen per query)."""
+    """The whole pipeline: the model (fixed for a map), the re-ranking and the stream fusion (per query)."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
     rerank: RerankConfig = field(default_factory=RerankConfig)
+    stream: StreamConfig = field(default_factory=StreamConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

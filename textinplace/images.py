@@ -89,3 +89,49 @@ def resize_long_side(image: np.ndarray, long_side: int, multiple: int = 1) -> np
         return image
     shrinking = width < image.shape[1]
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
+
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+
+
+def read_frames(source: str | Path, step_s: float = 1.0):
+    """The frames of a stream, in order, as ``(name, seconds, frame)``: the images of a folder sorted by
+    name, ``step_s`` apart, or a video file's frames every ``step_s`` seconds of its own time (OpenCV).
+    ``frame`` is an RGB uint8 (H, W, 3) array, or the image's path for a folder (loaded by the caller, so
+    that an unreadable file is one skipped frame, not the end of the stream).
+
+    Raises:
+        ImageLoadError: a source that is neither a folder of images nor a readable video.
+    """
+    import cv2
+
+    from textinplace.datasets.layout import IMAGE_SUFFIXES
+
+    source = Path(source)
+    if step_s <= 0:
+        raise ValueError(f"step must be positive, got {step_s}")
+    if source.is_dir():
+        images = sorted(p for p in source.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            raise ImageLoadError(f"{source}: no images in this folder (looked for {', '.join(IMAGE_SUFFIXES)})")
+        for i, path in enumerate(images):
+            yield path.name, i * step_s, path
+        return
+    if source.suffix.lower() not in VIDEO_SUFFIXES or not source.is_file():
+        raise ImageLoadError(f"{source}: expected a folder of images or a video file ({', '.join(VIDEO_SUFFIXES)})")
+    capture = cv2.VideoCapture(str(source))
+    if not capture.isOpened():
+        raise ImageLoadError(f"{source}: OpenCV cannot open this video")
+    next_s, index = 0.0, 0
+    try:
+        while True:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            seconds = capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
+            if seconds + 1e-6 >= next_s:
+                yield f"{source.name}#{index}", seconds, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+                next_s = seconds + step_s
+            index += 1
+    finally:
+        capture.release()

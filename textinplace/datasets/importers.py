@@ -27,10 +27,12 @@ import numpy as np
 
 from textinplace.datasets.layout import (
     IMAGE_SUFFIXES,
+    STREAMS_FILE,
     LayoutError,
     Pose,
     format_name,
     parse_pose,
+    write_streams,
 )
 
 DEFAULT_THRESHOLD_M = 10.0
@@ -153,8 +155,12 @@ def _write_side(folder: Path, pairs: list[tuple[Path, str]], link: bool) -> None
         _place(source, folder / name, link)
 
 
-def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True) -> dict:
-    """Write IE Tower (``src/dataset.csv``) to ``out`` in the evaluation layout, plus ``exclude_window{window}.csv``.
+def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True, stream_length: int = 4) -> dict:
+    """Write IE Tower (``src/dataset.csv``) to ``out`` in the evaluation layout, plus ``exclude_window{window}.csv``
+    and ``streams.csv``: each query's stream is the ``stream_length`` frames of its own video that precede it
+    (1 s apart; gallery frames, or queries where a preceding frame is one). The exclusion file also lists, for
+    each stream frame, its own video's gallery frames within +-``window``, so that in a stream's evaluation no
+    frame finds its own neighbours either.
 
     Gallery rows go to ``database/``, query rows to ``queries/``, named ``@0.00@0.00@floor@0.0@token@.jpg``
     (token from :func:`safe_token`). Images are symlinked (``link``) or copied; ``out`` appears only when complete.
@@ -197,9 +203,21 @@ def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True) ->
             (src / p, format_name(Pose(0.0, 0.0, f, 0.0), safe_token(p), Path(p).suffix.lower())) for p, f, _ in entries
         ]
 
+    if stream_length < 0:
+        raise ValueError(f"stream length must be >= 0, got {stream_length}")
     database, queries = named(sides["gallery"]), named(sides["query"])
     _check_unique([n for _, n in database + queries], "image names after making them safe")
-    pairs = window_exclusions([e[2] for e in sides["query"]], [e[2] for e in sides["gallery"]], window)
+    gallery_frames = [e[2] for e in sides["gallery"]]
+    pairs = window_exclusions([e[2] for e in sides["query"]], gallery_frames, window)
+    name_of = {e[2]: n for e, (_, n) in zip(sides["gallery"] + sides["query"], database + queries)}
+    streams = []
+    for (_, _, (video, frame)), (_, name) in zip(sides["query"], queries):
+        before = [f for f in range(frame - stream_length, frame) if (video, f) in name_of]
+        streams.append((name, [name_of[video, f] for f in before], [float(frame - f) for f in before]))
+    stream_frames = sorted(
+        {(v, f) for (_, _, (v, frame)) in sides["query"] for f in range(frame - stream_length, frame)} & set(name_of)
+    )
+    stream_pairs = window_exclusions(stream_frames, gallery_frames, window)
 
     def fill(tmp: Path) -> None:
         _write_side(tmp / "database", database, link)
@@ -208,6 +226,8 @@ def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True) ->
             writer = csv.writer(f)
             writer.writerow(EXCLUSION_HEADER)
             writer.writerows((queries[i][1], database[j][1]) for i, j in pairs)
+            writer.writerows((name_of[stream_frames[i]], database[j][1]) for i, j in stream_pairs)
+        write_streams(tmp / STREAMS_FILE, streams)
 
     _write_atomically(out, fill)
     q_floors = np.array([f for _, f, _ in sides["query"]])
@@ -220,6 +240,8 @@ def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True) ->
         "database": len(database),
         "excluded_pairs": len(pairs),
         "window": window,
+        "stream_length": stream_length,
+        "stream_frames": sum(len(frames) for _, frames, _ in streams),
         "videos": len({e[2][0] for entries in sides.values() for e in entries}),
         "queries_without_positive": int((~positives.any(axis=1)).sum()),
         "floors": {
@@ -279,8 +301,10 @@ def import_vpr_bench(
     positives_window: int = 2,
     link: bool = True,
     threshold_m: float = DEFAULT_THRESHOLD_M,
+    stream_length: int = 4,
 ) -> dict:
-    """Write a VPR-Bench dataset (``query/``, ``ref/``, ``ground_truth_new.npy``) to ``out`` in the evaluation layout.
+    """Write a VPR-Bench dataset (``query/``, ``ref/``, ``ground_truth_new.npy``) to ``out`` in the evaluation layout,
+    with ``streams.csv``: each query's stream is the ``stream_length`` query frames before it (one second apart).
 
     Frame i (its file stem) goes to x = i * threshold_m / (positives_window + 0.5), y = 0, floor 0, so at
     ``threshold_m`` the positives of query i are references i - window ... i + window. The pairs that this
@@ -309,10 +333,18 @@ def import_vpr_bench(
         return [(p, format_name(Pose(i * spacing, 0.0, 0, 0.0), p.stem, p.suffix.lower())) for i, p in images.items()]
 
     database, query_names = named(references), named(queries)
+    if stream_length < 0:
+        raise ValueError(f"stream length must be >= 0, got {stream_length}")
+    name_of = {i: n for i, (_, n) in zip(queries, query_names)}
+    streams = []
+    for i in queries:  # the same names are in database/: say the side
+        before = [j for j in range(i - stream_length, i) if j in name_of]
+        streams.append((name_of[i], [f"queries/{name_of[j]}" for j in before], [float(i - j) for j in before]))
 
     def fill(tmp: Path) -> None:
         _write_side(tmp / "database", database, link)
         _write_side(tmp / "queries", query_names, link)
+        write_streams(tmp / STREAMS_FILE, streams)
 
     q_x = np.array([parse_pose(n).x for _, n in query_names])
     db_x = np.array([parse_pose(n).x for _, n in database])

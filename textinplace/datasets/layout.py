@@ -6,6 +6,8 @@ VPR-methods-evaluation (``@east@north@zone@letter@...@``) are read too, with flo
 
 from __future__ import annotations
 
+import csv
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,3 +118,95 @@ def load_eval_dataset(root: str | Path) -> EvalDataset:
         database_poses=[parse_pose(p) for p in sides["database"]],
         query_poses=[parse_pose(p) for p in sides["queries"]],
     )
+
+
+STREAMS_FILE = "streams.csv"
+STREAM_SIDES = ("database", "queries", "stream")
+
+
+@dataclass(frozen=True)
+class StreamFrames:
+    """The frames that precede one query in its stream, oldest first.
+
+    Attributes:
+        frames: (side, key) of each frame: its folder (``database``, ``queries`` or ``stream``) and its
+            path relative to that folder (the key of its map).
+        seconds: how long before the query each frame was taken (positive, decreasing).
+    """
+
+    frames: tuple[tuple[str, str], ...]
+    seconds: tuple[float, ...]
+
+
+def read_streams(root: str | Path) -> dict[str, StreamFrames]:
+    """``root/streams.csv`` (columns ``query``, ``frames`` and optionally ``seconds``): query key ->
+    its :class:`StreamFrames`. ``frames`` and ``seconds`` are space-separated; a frame is its file name
+    (or ``SIDE/name`` where the name is under two sides); without ``seconds`` the frames are taken one
+    second apart.
+
+    Raises:
+        LayoutError: a missing file or column, a query not under ``queries/``, a frame under none of
+            ``database/``, ``queries/``, ``stream/``, a query in its own stream, bad or unordered seconds.
+    """
+    root = Path(root)
+    path = root / STREAMS_FILE
+    if not path.is_file():
+        raise LayoutError(f"{path}: no streams file; write one with columns query,frames[,seconds]")
+    keys = {
+        side: {p.relative_to(root / side).as_posix() for p in list_images(root / side)}
+        for side in STREAM_SIDES
+        if (root / side).is_dir()
+    }
+    streams: dict[str, StreamFrames] = {}
+    with path.open(newline="", encoding="utf-8-sig") as handle:
+        reader = csv.DictReader(handle)
+        missing = {"query", "frames"} - set(reader.fieldnames or ())
+        if missing:
+            raise LayoutError(f"{path}: columns {sorted(missing)} are missing; expected query,frames[,seconds]")
+        for line, row in enumerate(reader, start=2):
+            where = f"{path}:{line}"
+            query, names = row["query"].strip(), row["frames"].split()
+            if query not in keys.get("queries", ()):
+                raise LayoutError(f"{where}: query '{query}' is not under {root / 'queries'}")
+            if query in names:
+                raise LayoutError(f"{where}: query '{query}' is listed in its own stream")
+            frames = []
+            for name in names:
+                side, _, key = name.partition("/")
+                if side in STREAM_SIDES and key in keys.get(side, ()):
+                    frames.append((side, key))
+                    continue
+                found = [s for s in STREAM_SIDES if name in keys.get(s, ())]
+                if not found:
+                    raise LayoutError(f"{where}: frame '{name}' is under none of database/, queries/, stream/")
+                if len(found) > 1:
+                    raise LayoutError(
+                        f"{where}: frame '{name}' is under {' and '.join(found)}; write it as SIDE/{name}"
+                    )
+                frames.append((found[0], name))
+            text = (row.get("seconds") or "").split()
+            try:
+                seconds = (
+                    tuple(float(v) for v in text) if text else tuple(float(len(names) - i) for i in range(len(names)))
+                )
+            except ValueError:
+                raise LayoutError(f"{where}: seconds must be numbers, got '{row['seconds']}'") from None
+            if (
+                len(seconds) != len(names)
+                or any(s <= 0 for s in seconds)
+                or list(seconds) != sorted(seconds, reverse=True)
+            ):
+                raise LayoutError(
+                    f"{where}: expected {len(names)} positive seconds before the query, oldest (largest) first"
+                )
+            streams[query] = StreamFrames(tuple(frames), seconds)
+    return streams
+
+
+def write_streams(path: str | Path, rows: Iterable[tuple[str, Sequence[str], Sequence[float]]]) -> None:
+    """Write a streams file: (query key, frame keys oldest first, seconds before the query) per row."""
+    with Path(path).open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(("query", "frames", "seconds"))
+        for query, frames, seconds in rows:
+            writer.writerow((query, " ".join(frames), " ".join(f"{s:g}" for s in seconds)))

@@ -63,17 +63,51 @@ def read_exclusion_pairs(path: str | Path) -> list[tuple[str, str]]:
     return pairs
 
 
-def read_exclusions(path: str | Path, query_names: Sequence[str], database_names: Sequence[str]) -> list[set[int]]:
-    """Per query, the database indices an exclusion CSV tells to ignore.
+def read_exclusion_table(path: str | Path, names: set[str], database_names: Sequence[str]) -> dict[str, set[int]]:
+    """Image name -> the database indices an exclusion CSV tells it to ignore. The first column may
+    name any image of the dataset (a query, or a frame of a query's stream), the second a database image.
 
     Raises:
         LayoutError: as :func:`read_exclusion_pairs`, or a row naming an image the dataset does not have.
     """
-    query_index = {name: i for i, name in enumerate(query_names)}
     db_index = {name: i for i, name in enumerate(database_names)}
-    excluded: list[set[int]] = [set() for _ in query_names]
-    for query, database in read_exclusion_pairs(path):
-        if query not in query_index or database not in db_index:
-            raise LayoutError(f"{path}: ({query}, {database}) does not name a query and a database image here")
-        excluded[query_index[query]].add(db_index[database])
-    return excluded
+    table: dict[str, set[int]] = {}
+    for image, database in read_exclusion_pairs(path):
+        if image not in names or database not in db_index:
+            raise LayoutError(f"{path}: ({image}, {database}) does not name an image and a database image here")
+        table.setdefault(image, set()).add(db_index[database])
+    return table
+
+
+def read_exclusions(path: str | Path, query_names: Sequence[str], database_names: Sequence[str]) -> list[set[int]]:
+    """Per query, the database indices an exclusion CSV tells to ignore (every row must name a query).
+
+    Raises:
+        LayoutError: as :func:`read_exclusion_table`.
+    """
+    table = read_exclusion_table(path, set(query_names), database_names)
+    return [table.get(name, set()) for name in query_names]
+
+
+def precision_recall(confidences: Sequence[float], correct: Sequence[bool], thresholds: Sequence[float]) -> dict:
+    """Answers with confidence >= t count as given: per threshold their precision (share correct) and
+    recall (correct given answers over all queries, in percent), and the most queries answered at 95 %
+    precision (the lowest threshold that still reaches it)."""
+    confidence, hit = np.asarray(confidences, dtype=np.float64), np.asarray(correct, dtype=bool)
+    total = max(1, len(hit))
+
+    def at(t: float) -> dict:
+        given = confidence >= t
+        return {
+            "threshold": round(float(t), 4),
+            "answered": int(given.sum()),
+            "precision": round(100.0 * float(hit[given].mean()), 2) if given.any() else None,
+            "recall": round(100.0 * float((hit & given).sum()) / total, 2),
+        }
+
+    best = None
+    for t in np.unique(confidence)[::-1]:  # from the most confident down
+        point = at(t)
+        if point["precision"] is not None and point["precision"] >= 95.0:
+            best = point
+    return {"curve": [at(t) for t in thresholds], "at_95_precision": best}

@@ -47,6 +47,70 @@ def recall_plot(result: dict) -> str:
     return uri
 
 
+def posterior_plot(query: dict, floors: list[int]) -> str:
+    """A stream's floor posterior after each of its frames and the query (stacked areas): a PNG data URI."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    posteriors = np.array(query["stream_posteriors"]).T  # (F, frames + 1)
+    steps = np.arange(posteriors.shape[1])
+    figure, axis = plt.subplots(figsize=(4.2, 2.4))
+    axis.stackplot(steps, posteriors, labels=[f"floor {f}" for f in floors])
+    axis.set_xticks(steps, [f"-{len(steps) - 1 - i}" if i < len(steps) - 1 else "query" for i in steps])
+    axis.set_ylim(0, 1)
+    axis.set_ylabel("P(floor)")
+    axis.set_title(f"true floor {query['floor']}", fontsize=9)
+    axis.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    uri = _png_data_uri(figure)
+    plt.close(figure)
+    return uri
+
+
+def stream_section(result: dict, root: Path, count: int = 4) -> str:
+    """The streams a fused answer got right and one frame got wrong (then others): the query, the two
+    answers and the floor posterior over the stream's frames."""
+    with_stream = [q for q in result["per_query"] if q.get("stream_posteriors")]
+    fixed = [q for q in with_stream if q["stream_correct"] and not q["rerank_correct"]]
+    rest = [q for q in with_stream if q not in fixed]
+    rows = []
+    for query in (fixed + rest)[:count]:
+        rerank_colour = GREEN if query["rerank_correct"] else RED
+        stream_colour = GREEN if query["stream_correct"] else RED
+        carried = [t for s in query["stream_support"] for t in s["texts"]]
+        rows.append(
+            "<tr>"
+            + _cell(
+                thumbnail(root / "queries" / query["query"], None),
+                f"query (floor {query['floor']})",
+                query["query_texts"],
+            )
+            + _cell(
+                thumbnail(root / "database" / query["rerank_top1"], rerank_colour),
+                "one frame",
+                query["rerank_top1_texts"],
+            )
+            + _cell(thumbnail(root / "database" / query["stream_top1"], stream_colour), "stream", carried)
+            + f'<td><img alt="floor posterior" src="{posterior_plot(query, result["floors"])}"></td>'
+            + "</tr>"
+        )
+    calibration = "".join(
+        f"<tr><td>{html.escape(method)}</td><td>{point['threshold']}</td><td>{point['answered']}</td>"
+        f"<td>{point['precision']}</td><td>{point['recall']}</td></tr>"
+        for method, values in result["calibration"].items()
+        for point in values["curve"]
+    )
+    return f"""<h2>Streams</h2>
+<p>Each query answered after the frames before it: one frame's answer, the stream's (the texts carried from
+earlier frames under it) and the floor belief over the stream's frames.</p>
+<table class="fig" id="streams">{"".join(rows)}</table>
+<h3>Confidence</h3>
+<table id="calibration"><tr><th>answers</th><th>confidence &ge;</th><th>answered</th><th>precision (%)</th>
+<th>recall (%)</th></tr>{calibration}</table>"""
+
+
 def thumbnail(path: Path, colour: tuple[int, int, int] | None, width: int = 260) -> str:
     """An image scaled to ``width`` with a coloured border: a JPEG data URI."""
     image = Image.fromarray(load_image(path))
@@ -80,10 +144,12 @@ def write_report(result: dict, path: str | Path, examples: int = 8) -> Path:
     """Write the report of :func:`textinplace.evaluation.run.evaluate`'s result to ``path``."""
     root = Path(result["dataset"])
     names = list(result["results"]["all"]["vpr"])
-    header = "".join(f"<th>VPR {n}</th>" for n in names) + "".join(f"<th>re-ranked {n}</th>" for n in names)
+    methods = [m for m in ("vpr", "rerank", "stream") if m in result["results"]["all"]]
+    labels = {"vpr": "VPR", "rerank": "re-ranked", "stream": "stream"}
+    header = "".join(f"<th>{labels[m]} {n}</th>" for m in methods for n in names)
     rows = []
     for group, values in result["results"].items():
-        cells = [f"{values['vpr'][n]:.1f}" for n in names] + [f"{values['rerank'][n]:.1f}" for n in names]
+        cells = [f"{values[m][n]:.1f}" for m in methods for n in names]
         rows.append(
             f"<tr><td>{html.escape(group)}</td><td>{values['num_queries']}</td>"
             + "".join(f"<td>{c}</td>" for c in cells)
@@ -132,6 +198,7 @@ positives on the same floor within {result["threshold_m"]} m.</p>
 <h2>Examples</h2>
 <p>Green border: a correct place (same floor, within the threshold); red: wrong.</p>
 <table class="fig" id="examples">{"".join(figures)}</table>
+{stream_section(result, root) if result.get("stream") else ""}
 </body></html>
 """
     path = Path(path)

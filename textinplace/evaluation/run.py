@@ -15,11 +15,21 @@ from pathlib import Path
 
 import numpy as np
 
-from textinplace.api import Extractor, Reranker, image_entries, index_images, known_extractions
+from textinplace.api import (
+    Extractor,
+    FloorView,
+    Reranker,
+    Retrieval,
+    image_entries,
+    index_images,
+    known_extractions,
+)
 from textinplace.config import Config
-from textinplace.datasets.layout import load_eval_dataset
-from textinplace.evaluation.recall import positives, read_exclusions, recall_at
-from textinplace.mapstore import MapStore
+from textinplace.datasets.layout import load_eval_dataset, read_streams
+from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
+from textinplace.fusion import update
+from textinplace.mapstore import DB_FILE, MapStore
+from textinplace.stream import StreamFusion
 
 
 def default_cache_dir(dataset_dir: Path) -> Path:
@@ -31,6 +41,9 @@ def default_cache_dir(dataset_dir: Path) -> Path:
     return Path.home() / ".cache" / "textinplace" / f"{dataset_dir.name}-{digest}"
 
 
+CONFIDENCE_THRESHOLDS = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95)
+
+
 def evaluate(
     dataset_dir: str | Path,
     config: Config | None = None,
@@ -39,109 +52,206 @@ def evaluate(
     exclude: str | Path | None = None,
     cache_dir: str | Path | None = None,
     progress: bool = True,
+    stream: bool = False,
 ) -> dict:
     """Recall@K per floor and overall, VPR alone and re-ranked, and the latency per stage.
 
+    With ``stream``, each query is also answered after the frames of its stream (``DATASET/streams.csv``,
+    :func:`~textinplace.datasets.layout.read_streams`) through :class:`~textinplace.stream.StreamFusion`
+    (``results[group]["stream"]``). No frame of a query's stream may answer it: every retrieval in that
+    stream (its frames' and the query's) leaves out the stream's database frames, the query's exclusions
+    and each frame's own rows of the ``exclude`` CSV.
+
     Returns the dictionary written by ``textinplace eval --json`` (recalls in percent, latency in ms
-    per query), with a ``per_query`` list for reports.
+    per query), with a ``per_query`` list for reports and ``calibration`` (precision and recall of the
+    answers by confidence).
     """
     config = config or Config()
     dataset_dir = Path(dataset_dir)
     dataset = load_eval_dataset(dataset_dir)
-    entries = {side: image_entries(dataset_dir / side) for side in ("database", "queries")}
+    streams = read_streams(dataset_dir) if stream else {}
+    sides = ["database", "queries"] + (
+        ["stream"] if any(s == "stream" for f in streams.values() for s, _ in f.frames) else []
+    )
+    entries = {side: image_entries(dataset_dir / side) for side in sides}
+    if "stream" in entries:  # only the frames some stream uses
+        used = {k for f in streams.values() for s, k in f.frames if s == "stream"}
+        entries["stream"] = [e for e in entries["stream"] if e.key in used]
     cache = Path(cache_dir) if cache_dir else default_cache_dir(dataset_dir)
-    extractor = Extractor(config.model)
     fingerprint = config.model.fingerprint()
+    extractor: list[Extractor] = []  # the networks load only when an image must be indexed
+
+    def networks() -> Extractor:
+        if not extractor:
+            extractor.append(Extractor(config.model))
+        return extractor[0]
+
     stores = {}
     for side, side_entries in entries.items():
-        store = MapStore.create(cache / f"{side}-{fingerprint}", extractor.model, extractor.descriptor_dim)
+        folder = cache / f"{side}-{fingerprint}"
+        dim = 0 if (folder / DB_FILE).is_file() else networks().descriptor_dim  # an existing map knows its own
+        store = MapStore.create(folder, config.model, dim)
         todo = [e for e in side_entries if e.key not in store]
-        known = known_extractions(sorted(cache.glob(f"{side}-*")), config.model) if todo else None
-        index_images(store, extractor, todo, progress=progress, desc=f"indexing {side}", known=known)
+        if todo:
+            known = known_extractions(sorted(cache.glob(f"{side}-*")), config.model)
+            index_images(store, networks(), todo, progress=progress, desc=f"indexing {side}", known=known)
         stores[side] = store
-    db_records = stores["database"].records()
-    query_records = stores["queries"].records()
-    db_position = {r.key: i for i, r in enumerate(db_records)}
-    query_position = {r.key: i for i, r in enumerate(query_records)}
+    records = {side: store.records() for side, store in stores.items()}
+    position = {side: {r.key: i for i, r in enumerate(side_records)} for side, side_records in records.items()}
     db_keys = [e.key for e in entries["database"]]
     query_keys = [e.key for e in entries["queries"]]
     # map positions of this dataset's images (a cache may hold more, from an earlier, larger folder)
-    db_rows = np.array([db_position[k] for k in db_keys])
+    db_rows = np.array([position["database"][k] for k in db_keys])
     row_to_db = {row: i for i, row in enumerate(db_rows)}
-    excluded = (
-        read_exclusions(exclude, [Path(k).name for k in query_keys], [Path(k).name for k in db_keys])
-        if exclude
-        else [set() for _ in query_keys]
-    )
+    db_index = {k: i for i, k in enumerate(db_keys)}
+    all_names = {Path(e.key).name for side_entries in entries.values() for e in side_entries}
+    table = read_exclusion_table(exclude, all_names, [Path(k).name for k in db_keys]) if exclude else {}
+    excluded = [table.get(Path(k).name, set()) for k in query_keys]
     positive_sets = positives(dataset.database_poses, dataset.query_poses, threshold_m)
-    reranker = Reranker(config.rerank, [db_records[r] for r in db_rows], cache)
-    query_descriptors = stores["queries"].descriptors()[[query_position[k] for k in query_keys]]
+    db_records = [records["database"][r] for r in db_rows]
+    reranker = Reranker(config.rerank, db_records, cache)
+    view = FloorView.of([r.pose for r in db_records])
+    descriptors = {side: store.descriptors() for side, store in stores.items()}
+
+    def describe(side: str, key: str) -> tuple[np.ndarray, list]:
+        """A cached image's (D,) descriptor and texts."""
+        row = position[side][key]
+        return descriptors[side][row], records[side][row].texts
+
+    stream_excluded = []
+    for q, key in enumerate(query_keys):
+        frames = streams[key].frames if key in streams else ()
+        widened = set(excluded[q]) | {db_index[k] for s, k in frames if s == "database"}
+        for _, frame_key in frames:
+            widened |= table.get(Path(frame_key).name, set())
+        stream_excluded.append(widened)
 
     top_k = max(config.rerank.top_k, max(recall_values))
-    widest = max((len(e) for e in excluded), default=0)
+    widest = max((len(e) for e in stream_excluded + excluded), default=0)
+    search_k = top_k + widest + (len(records["database"]) - len(db_rows))
+
+    def retrieve(vectors: np.ndarray, leave_out: list[set[int]]) -> list[Retrieval]:
+        """Per (Q, D) row, the top-K in this dataset's database, leaving out ``leave_out[q]``."""
+        found, distances = stores["database"].search(vectors, search_k)
+        out = []
+        for row, dist, drop in zip(found, distances, leave_out):
+            keep = [(row_to_db[r], d) for r, d in zip(row, dist) if r in row_to_db and row_to_db[r] not in drop]
+            keep = keep[:top_k]
+            out.append(Retrieval(np.array([i for i, _ in keep], np.int64), np.array([d for _, d in keep])))
+        return out
+
+    query_descriptors = descriptors["queries"][[position["queries"][k] for k in query_keys]]
     start = time.perf_counter()
-    found, _ = stores["database"].search(query_descriptors, top_k + widest + (len(db_records) - len(db_rows)))
+    retrievals = retrieve(query_descriptors, excluded)
     retrieval_s = (time.perf_counter() - start) / max(1, len(query_keys))
 
-    vpr_rankings, rerank_rankings, per_query, rerank_s = [], [], [], []
+    vpr_rankings, rerank_rankings, stream_rankings, per_query, rerank_s, fusion_s = [], [], [], [], [], []
     for q, key in enumerate(query_keys):
-        ranking = [row_to_db[r] for r in found[q] if r in row_to_db and row_to_db[r] not in excluded[q]]
-        ranking = np.array(ranking[:top_k], dtype=np.int64)
-        record = query_records[query_position[key]]
+        ranking = retrievals[q].indices
+        record = records["queries"][position["queries"][key]]
         tick = time.perf_counter()
         query_texts, reranked = reranker(record.texts, ranking)
         rerank_s.append(time.perf_counter() - tick)
         new_ranking = ranking[reranked.order]
         vpr_rankings.append(ranking)
         rerank_rankings.append(new_ranking)
-        per_query.append(
-            {
-                "query": key,
-                "floor": dataset.query_poses[q].floor,
-                "query_texts": query_texts,
-                "vpr_top1": db_keys[ranking[0]],
-                "rerank_top1": db_keys[new_ranking[0]],
-                "vpr_correct": bool(np.isin(ranking[:1], positive_sets[q]).any()),
-                "rerank_correct": bool(np.isin(new_ranking[:1], positive_sets[q]).any()),
-                "matched_texts": reranked.matched[0] if len(reranked.matched) else [],
-                "vpr_top1_texts": reranker.database_texts[ranking[0]],
-                "rerank_top1_texts": reranker.database_texts[new_ranking[0]],
-            }
-        )
+        likelihood = view.frame_likelihood(retrievals[q], reranker.floor_evidence.votes(query_texts), config.stream)
+        single_posterior = update(np.full(len(view.floors), 1.0 / len(view.floors)), likelihood)
+        entry = {
+            "query": key,
+            "floor": dataset.query_poses[q].floor,
+            "query_texts": query_texts,
+            "vpr_top1": db_keys[ranking[0]],
+            "rerank_top1": db_keys[new_ranking[0]],
+            "vpr_correct": bool(np.isin(ranking[:1], positive_sets[q]).any()),
+            "rerank_correct": bool(np.isin(new_ranking[:1], positive_sets[q]).any()),
+            "rerank_confidence": view.confidence(retrievals[q], int(new_ranking[0]), single_posterior, config.stream),
+            "matched_texts": reranked.matched[0] if len(reranked.matched) else [],
+            "vpr_top1_texts": reranker.database_texts[ranking[0]],
+            "rerank_top1_texts": reranker.database_texts[new_ranking[0]],
+        }
+        if stream:
+            tick = time.perf_counter()
+            fused_ranking, entry["stream_frames"], entry["stream_posteriors"], confidence, support = _run_stream(
+                key, streams.get(key), stream_excluded[q], describe, retrieve, reranker, view, config
+            )
+            fusion_s.append((time.perf_counter() - tick) / (1 + len(entry["stream_frames"])))
+            stream_rankings.append(fused_ranking)
+            entry.update(
+                stream_top1=db_keys[fused_ranking[0]],
+                stream_correct=bool(np.isin(fused_ranking[:1], positive_sets[q]).any()),
+                stream_confidence=confidence,
+                stream_support=support,
+                stream_excluded=sorted(db_keys[i] for i in stream_excluded[q]),
+            )
+        per_query.append(entry)
 
     results = {}
     floors = sorted({p.floor for p in dataset.query_poses})
     groups = [("all", np.arange(len(query_keys)))]
     groups += [(f"floor {f}", np.flatnonzero([p.floor == f for p in dataset.query_poses])) for f in floors]
+    methods = {"vpr": vpr_rankings, "rerank": rerank_rankings} | ({"stream": stream_rankings} if stream else {})
     for name, members in groups:
-        results[name] = {
-            "num_queries": int(len(members)),
-            "vpr": recall_at([vpr_rankings[i] for i in members], [positive_sets[i] for i in members], recall_values),
-            "rerank": recall_at(
-                [rerank_rankings[i] for i in members], [positive_sets[i] for i in members], recall_values
-            ),
+        results[name] = {"num_queries": int(len(members))} | {
+            method: recall_at([rankings[i] for i in members], [positive_sets[i] for i in members], recall_values)
+            for method, rankings in methods.items()
         }
+    calibration = {
+        method: precision_recall(
+            [p[f"{method}_confidence"] for p in per_query],
+            [p[f"{method}_correct"] for p in per_query],
+            CONFIDENCE_THRESHOLDS,
+        )
+        for method in ("rerank", "stream")
+        if method != "stream" or stream
+    }
     stage_ms = {
-        stage: 1000.0 * float(np.mean([query_records[query_position[k]].seconds.get(stage, 0.0) for k in query_keys]))
+        stage: 1000.0
+        * float(np.mean([records["queries"][position["queries"][k]].seconds.get(stage, 0.0) for k in query_keys]))
         for stage in ("extraction", "sts")
     }
     for store in stores.values():
         store.close()
+    latency = {
+        "extraction": round(stage_ms["extraction"], 2),
+        "retrieval": round(1000.0 * retrieval_s, 3),
+        "sts": round(stage_ms["sts"], 2),
+        "rerank": round(1000.0 * float(np.mean(rerank_s)) if rerank_s else 0.0, 3),
+    }
+    if stream:
+        latency["fusion"] = round(1000.0 * float(np.mean(fusion_s)) if fusion_s else 0.0, 3)
     return {
         "dataset": str(dataset_dir),
         "num_queries": len(query_keys),
         "num_database": len(db_keys),
         "threshold_m": threshold_m,
         "exclude": str(exclude) if exclude else None,
+        "stream": stream,
+        "floors": list(view.floors),
         "queries_with_text": int(sum(bool(p["query_texts"]) for p in per_query)),
         "queries_without_positive": int(sum(len(p) == 0 for p in positive_sets)),
         "config": config.to_dict(),
         "results": results,
-        "latency_ms": {
-            "extraction": round(stage_ms["extraction"], 2),
-            "retrieval": round(1000.0 * retrieval_s, 3),
-            "sts": round(stage_ms["sts"], 2),
-            "rerank": round(1000.0 * float(np.mean(rerank_s)) if rerank_s else 0.0, 3),
-        },
+        "calibration": calibration,
+        "latency_ms": latency,
         "per_query": per_query,
     }
+
+
+def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config):
+    """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion`.
+
+    Returns (the query's fused ranking (K,), the frame keys, the floor posterior after each frame and
+    the query, the answer's confidence, the frames that supported it)."""
+    fusion = StreamFusion(reranker, view, config.stream)
+    items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
+    items.append(("queries", key, 0.0))
+    vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
+    retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
+    posteriors = []
+    for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, texts):
+        fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts)
+        posteriors.append([round(float(p), 4) for p in fused.posterior])
+    ranking = retrievals[-1].indices[fused.reranked.order]
+    confidence = view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream)
+    return ranking, [k for _, k, _ in items[:-1]], posteriors, confidence, fused.support
