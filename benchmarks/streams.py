@@ -75,7 +75,13 @@ def floor_subset(full: Path, out: Path, floors: set[int]) -> Path:
 
 def run(dataset: Path, stream: StreamConfig, exclude: Path | None, cache: Path) -> dict:
     return evaluate(
-        dataset, Config(stream=stream), recall_values=(1, 5), exclude=exclude, cache_dir=cache, progress=True, stream=True
+        dataset,
+        Config(stream=stream),
+        recall_values=(1, 5),
+        exclude=exclude,
+        cache_dir=cache,
+        progress=True,
+        stream=True,
     )
 
 
@@ -127,9 +133,18 @@ def main() -> None:
             at95 = result["answered_at_95_precision"]
             rows.append(
                 [
-                    set_name, protocol, result["queries"], label, result["vpr"]["R@1"], result["rerank"]["R@1"],
-                    result["stream"]["R@1"], result["stream"]["R@5"], result["queries_with_text"],
-                    result["stream_answers_supported_by_earlier_texts"], at95.get("rerank"), at95.get("stream"),
+                    set_name,
+                    protocol,
+                    result["queries"],
+                    label,
+                    result["vpr"]["R@1"],
+                    result["rerank"]["R@1"],
+                    result["stream"]["R@1"],
+                    result["stream"]["R@5"],
+                    result["queries_with_text"],
+                    result["stream_answers_supported_by_earlier_texts"],
+                    at95.get("rerank"),
+                    at95.get("stream"),
                     result["fusion_ms"],
                 ]
             )
@@ -160,9 +175,19 @@ def main() -> None:
     if "synthetic" in args.sets and args.synthetic:
         add(f"synthetic {args.synthetic.name}", "trajectories", args.synthetic, None, args.synthetic / ".textinplace")
     header = [
-        "set", "protocol", "queries", "fusion", "VPR R@1", "single re-ranked R@1", "stream R@1", "stream R@5",
-        "queries with text", "answers with earlier texts", "answered at 95 % precision (single)",
-        "answered at 95 % precision (stream)", "fusion ms/frame",
+        "set",
+        "protocol",
+        "queries",
+        "fusion",
+        "VPR R@1",
+        "single re-ranked R@1",
+        "stream R@1",
+        "stream R@5",
+        "queries with text",
+        "answers with earlier texts",
+        "answered at 95 % precision (single)",
+        "answered at 95 % precision (stream)",
+        "fusion ms/frame",
     ]
     write(args.name, {"stream_config": vars(base), "runs": runs}, markdown_table(header, rows))
 
