@@ -206,3 +206,30 @@ def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):
     for query in result["per_query"]:
         assert query["stream_excluded"] == query["stream_frames"]
         assert query["stream_top1"] not in query["stream_frames"]
+
+
+def test_streams_file_errors_name_the_line(tmp_path):
+    from textinplace.datasets.layout import LayoutError, read_streams
+
+    for side, names in (("database", ["a.jpg", "b.jpg"]), ("queries", ["q.jpg", "b.jpg"]), ("stream", ["s.jpg"])):
+        (tmp_path / side).mkdir()
+        for name in names:
+            (tmp_path / side / name).write_bytes(b"")
+    with pytest.raises(LayoutError, match="no streams file"):
+        read_streams(tmp_path)
+
+    def check(body: str, message: str) -> None:
+        (tmp_path / "streams.csv").write_text("query,frames,seconds\n" + body)
+        with pytest.raises(LayoutError, match=message):
+            read_streams(tmp_path)
+
+    check("x.jpg,a.jpg,1\n", "query 'x.jpg' is not under")
+    check("q.jpg,zz.jpg,1\n", "streams.csv:2: frame 'zz.jpg' is under none")
+    check("q.jpg,b.jpg,1\n", "under database and queries; write it as SIDE/b.jpg")
+    check("q.jpg,q.jpg,1\n", "in its own stream")
+    check("q.jpg,a.jpg s.jpg,1 2\n", "oldest \\(largest\\) first")
+    check("q.jpg,a.jpg,soon\n", "seconds must be numbers")
+    (tmp_path / "streams.csv").write_text("query,frames\nq.jpg,a.jpg queries/b.jpg s.jpg\n")
+    streams = read_streams(tmp_path)
+    assert streams["q.jpg"].frames == (("database", "a.jpg"), ("queries", "b.jpg"), ("stream", "s.jpg"))
+    assert streams["q.jpg"].seconds == (3.0, 2.0, 1.0)
