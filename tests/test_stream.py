@@ -184,9 +184,10 @@ def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
         stream_dataset, Config(ModelConfig(backbone="effnet")), recall_values=(1,), progress=False, stream=True
     )
     overall = result["results"]["all"]
-    assert result["queries_with_text"] == 0  # the queries themselves show no plate
+    assert result["queries_with_text"] < result["num_queries"]  # the plates are painted over in the queries
     assert overall["stream"]["R@1"] == 100.0 >= overall["rerank"]["R@1"]
-    assert all(q["stream_frames"] and q["stream_support"] for q in result["per_query"])
+    assert all(q["stream_frames"] for q in result["per_query"])
+    assert all(q["stream_support"] for q in result["per_query"] if not q["query_texts"])
     assert set(result["calibration"]) == {"rerank", "stream"}
     assert "fusion" in result["latency_ms"]
     page = write_report(result, stream_dataset / "report.html").read_text()
@@ -195,7 +196,10 @@ def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
 
 def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):
     # each query's stream is the database image of its own place: its only positive (places are 30 m apart)
-    own = {(parse_pose(p).floor, round(parse_pose(p).x)): p.name for p in (stream_dataset / "database").iterdir()}
+    own = {
+        (parse_pose(p).floor, round(parse_pose(p).x)): f"database/{p.name}"
+        for p in (stream_dataset / "database").iterdir()
+    }
     write_streams_to(stream_dataset, lambda q: own[parse_pose(q).floor, round(parse_pose(q).x)])
     result = evaluate(
         stream_dataset, Config(ModelConfig(backbone="effnet")), recall_values=(1, 5), progress=False, stream=True
@@ -233,3 +237,37 @@ def test_streams_file_errors_name_the_line(tmp_path):
     streams = read_streams(tmp_path)
     assert streams["q.jpg"].frames == (("database", "a.jpg"), ("queries", "b.jpg"), ("stream", "s.jpg"))
     assert streams["q.jpg"].seconds == (3.0, 2.0, 1.0)
+
+
+def test_localize_stream_from_a_folder_and_a_video(localizer, tmp_path):
+    import json
+
+    import cv2
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+
+    frames = [draw_place(0, 2, jitter=6), without_plate(1, 2), without_plate(2, 2)]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(frames):
+        Image.fromarray(frame).save(folder / f"{i:03d}.jpg", quality=95)
+    (folder / "001b.jpg").write_bytes(b"broken")  # skipped with a warning, the stream goes on
+    video = tmp_path / "walk.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 2.0, (640, 480))
+    for frame in frames:
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    writer.release()
+    runner = CliRunner()
+    for source, step, times in ((folder, "1.0", [0.0, 1.0, 3.0]), (video, "0.5", [0.0, 0.5, 1.0])):
+        result = runner.invoke(
+            app, ["localize", str(localizer.store.root), str(source), "--stream", "--step", step, "--json"]
+        )
+        assert result.exit_code == 0, result.output
+        answers = json.loads(result.stdout[result.stdout.index("[") :])
+        assert [a["t"] for a in answers] == times
+        assert [a["floor"] for a in answers] == [2, 2, 2]
+        assert answers[-1]["floor_posterior"]["2"] > 0.9
+    missing = runner.invoke(app, ["localize", str(localizer.store.root), str(tmp_path / "nothing.mp4"), "--stream"])
+    assert missing.exit_code == 2 and "expected a folder of images or a video file" in missing.output

@@ -155,22 +155,25 @@ def _localize_stream(localizer, sources: list[Path], top: int, step: float, as_j
     for column in ("frame", "t (s)", "floor", "belief", "confidence", "texts", "carried from", "top image"):
         table.add_column(column)
     answers = []
-    for name, seconds, frame in _run(lambda: list(read_frames(sources[0], step))):
-        answer = stream.push(frame, seconds, name=name, top=top)
-        if answer is None:  # skipped with a warning
-            continue
-        answers.append({"t": round(seconds, 3), **answer.to_dict()})
-        belief = answer.floor_posterior.get(answer.floor, 0.0) if answer.floor is not None else 0.0
-        table.add_row(
-            name,
-            f"{seconds:.1f}",
-            str(answer.floor),
-            f"{belief:.2f}",
-            f"{answer.confidence:.2f}",
-            ", ".join(answer.query_texts) or "-",
-            ", ".join(s["frame"] for s in answer.support) or "-",
-            answer.candidates[0].key if answer.candidates else "-",
-        )
+    try:
+        for name, seconds, frame in read_frames(sources[0], step):  # lazily: a video is never held whole
+            answer = stream.push(frame, seconds, name=name, top=top)
+            if answer is None:  # skipped with a warning
+                continue
+            answers.append({"t": round(seconds, 3), **answer.to_dict()})
+            belief = answer.floor_posterior.get(answer.floor, 0.0) if answer.floor is not None else 0.0
+            table.add_row(
+                name,
+                f"{seconds:.1f}",
+                str(answer.floor),
+                f"{belief:.2f}",
+                f"{answer.confidence:.2f}",
+                ", ".join(answer.query_texts) or "-",
+                ", ".join(s["frame"] for s in answer.support) or "-",
+                answer.candidates[0].key if answer.candidates else "-",
+            )
+    except (ValueError, FileNotFoundError) as error:
+        _fail(error)
     if as_json:
         print(json.dumps(answers, indent=2))
     else:

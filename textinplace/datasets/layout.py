@@ -168,8 +168,6 @@ def read_streams(root: str | Path) -> dict[str, StreamFrames]:
             query, names = row["query"].strip(), row["frames"].split()
             if query not in keys.get("queries", ()):
                 raise LayoutError(f"{where}: query '{query}' is not under {root / 'queries'}")
-            if query in names:
-                raise LayoutError(f"{where}: query '{query}' is listed in its own stream")
             frames = []
             for name in names:
                 side, _, key = name.partition("/")
@@ -184,6 +182,8 @@ def read_streams(root: str | Path) -> dict[str, StreamFrames]:
                         f"{where}: frame '{name}' is under {' and '.join(found)}; write it as SIDE/{name}"
                     )
                 frames.append((found[0], name))
+            if ("queries", query) in frames:
+                raise LayoutError(f"{where}: query '{query}' is listed in its own stream")
             text = (row.get("seconds") or "").split()
             try:
                 seconds = (
