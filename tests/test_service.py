@@ -14,7 +14,12 @@ from PIL import Image
 from scenes import draw_place
 from serving import build_test_map, copy_map, encode, running_service, serve_command
 
+from textinplace.api import Candidate, Localizer
+from textinplace.config import ServiceConfig
+from textinplace.datasets.layout import Pose
 from textinplace.mapstore import MapStore
+from textinplace.service.pose import pose_message
+from textinplace.stream import Stream
 
 TOKEN = "s3cret-token-for-tests"
 
@@ -67,6 +72,24 @@ def test_localize_answers_the_floor_with_a_ros_pose(client):
     assert np.allclose(covariance, covariance.T) and (np.diag(covariance) > 0).all()
     raw = client.post("/v1/localize", content=query_jpeg(2, 1), headers={"Content-Type": "image/jpeg"})
     assert raw.status_code == 200 and raw.json()["candidates"][0]["matched_texts"] == ["103"]
+
+
+def test_pose_covariance_is_the_spread_of_the_agreeing_candidates():
+    def candidate(x: float, floor: int, heading: float) -> Candidate:
+        return Candidate(0, 0, f"{x}", "", Pose(x, 0.0, floor, heading), 0.0, 0.0, [], [])
+
+    config = ServiceConfig()
+    message = pose_message([candidate(10, 2, 90), candidate(12, 2, 100), candidate(50, 1, 0)], 2, 3.5, config)
+    covariance = np.array(message.pose.covariance).reshape(6, 6)
+    floor_var = config.min_position_std_m**2
+    assert covariance[0, 0] == pytest.approx((0 + 2**2) / 2 + floor_var)  # the floor-1 candidate does not agree
+    assert covariance[1, 1] == pytest.approx(floor_var) and covariance[0, 1] == 0
+    assert covariance[5, 5] == pytest.approx(np.radians(10) ** 2 / 2 + np.radians(config.min_yaw_std_deg) ** 2)
+    assert covariance[3, 3] == covariance[4, 4] == config.unknown_variance
+    assert message.pose.pose.position.z == 2 * config.floor_height_m and message.pose.pose.position.x == 10
+    assert message.pose.pose.orientation.z == pytest.approx(np.sin(np.radians(45)))
+    assert message.header.stamp.sec == 3 and message.header.stamp.nanosec == 500_000_000
+    assert pose_message([], None, 0.0, config) is None
 
 
 def test_timestamp_is_the_pose_stamp(client):
@@ -155,6 +178,19 @@ def test_a_stream_carries_its_floor_belief_until_it_is_dropped(client):
     fresh = push(0.0).json()  # a new stream: no memory, the single-frame answer
     assert fresh["support"] == [] and fresh["floor_posterior"] == pytest.approx(first["floor_posterior"])
     assert client.post("/v1/localize", params={"stream": "../x"}, files={"image": query_jpeg(0, 1)}).status_code == 422
+
+
+def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path):
+    localizer = Localizer(copy_map(built[1], tmp_path / "map"))
+    stream = Stream(localizer)
+    before = stream.push(draw_place(0, 1, jitter=6), 0.0, "t0")
+    assert before.floor == 1 and set(before.floor_posterior) == {1, 2}
+    image = draw_place(0, 3)
+    added = localizer.add_image(image, "f3p0.jpg", Pose(0.0, 0.0, 3, 0.0), str(tmp_path / "f3p0.jpg"))
+    assert localizer.record("f3p0.jpg") == added and len(localizer.records) == 7
+    after = stream.push(draw_place(0, 3, jitter=6), 1.0, "t1")
+    assert after.floor == 3 and after.candidates[0].key == "f3p0.jpg" and set(after.floor_posterior) == {1, 2, 3}
+    assert sum(after.floor_posterior.values()) == pytest.approx(1.0)
 
 
 def test_metrics_count_requests_stages_and_the_map(client):
