@@ -40,7 +40,9 @@ def test_generated_requests_get_no_server_error(service):
     for operation in operations:
 
         @given(case=operation.as_strategy())
-        @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=12, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck)
+        )
         def call(case):
             case.call_and_validate(checks=[not_a_server_error])
 
