@@ -177,6 +177,7 @@ def test_a_stream_carries_its_floor_belief_until_it_is_dropped(client):
     assert client.delete("/v1/streams/robot-1").status_code == 404
     fresh = push(0.0).json()  # a new stream: no memory, the single-frame answer
     assert fresh["support"] == [] and fresh["floor_posterior"] == pytest.approx(first["floor_posterior"])
+    assert fresh["pose"]["header"]["stamp"] == {"sec": 0, "nanosec": 0}
     assert client.post("/v1/localize", params={"stream": "../x"}, files={"image": query_jpeg(0, 1)}).status_code == 422
 
 

@@ -55,7 +55,8 @@ class Runtime:
         self.pool = WorkerPool("workers", config.workers, config.queue)
         self.metrics = metrics
         self.streams: Streams[Stream] = Streams(lambda: Stream(self.localizer), config.max_streams)
-        self.metrics.watch(lambda: len(self.localizer.records), {p.name: self._pending(p) for p in self.pools})
+        pending = {pool.name: (lambda pool=pool: pool.pending) for pool in (self.pool, self.writer)}
+        self.metrics.watch(lambda: len(self.localizer.records), pending)
 
     @classmethod
     async def start(cls, map_dir: Path, config: ServiceConfig, metrics: Metrics) -> Runtime:
@@ -63,21 +64,14 @@ class Runtime:
         localizer = await writer.run(Localizer, map_dir)
         return cls(map_dir, localizer, config, writer, metrics)
 
-    @property
-    def pools(self) -> tuple[WorkerPool, WorkerPool]:
-        return self.pool, self.writer
-
-    @staticmethod
-    def _pending(pool: WorkerPool):
-        return lambda: pool.pending
-
     async def stop(self) -> None:
         self.pool.shutdown()
         await self.writer.run(self.localizer.store.close)
         self.writer.shutdown()
 
     async def localize(self, upload: Upload, options: LocalizeOptions) -> LocalizeAnswer:
-        return await self.pool.run(self._localize, upload, options, options.timestamp or time.time())
+        stamp = time.time() if options.timestamp is None else options.timestamp
+        return await self.pool.run(self._localize, upload, options, stamp)
 
     async def add(self, upload: Upload, options: AddImageOptions) -> AddedImage:
         name, pose = requested_pose(options, upload.filename)

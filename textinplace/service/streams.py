@@ -33,6 +33,3 @@ class Streams(Generic[S]):
         """Forget ``stream_id``; False when it was not kept."""
         with self._lock:
             return self._entries.pop(stream_id, None) is not None
-
-    def __len__(self) -> int:
-        return len(self._entries)
