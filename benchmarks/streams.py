@@ -41,10 +41,10 @@ ABLATION = {
     "both + place consistency": {"sequence_weight": 1.0},
 }
 GRID = {
-    "vpr_temperature": (0.02, 0.05, 0.1),
-    "text_strength": (2.0, 4.0),
-    "belief_weight": (0.5, 1.0, 2.0),
-    "floor_change_per_s": (0.01, 0.05),
+    "vpr_temperature": (0.01, 0.02, 0.05),
+    "text_strength": (4.0, 8.0),
+    "vpr_floor_floor": (0.2, 0.5),
+    "belief_weight": (0.5, 1.0),
 }
 
 
@@ -94,6 +94,7 @@ def summary(result: dict) -> dict:
         "queries": result["num_queries"],
         "vpr": overall["vpr"],
         "rerank": overall["rerank"],
+        "rerank_stream_exclusions": overall["rerank_stream_exclusions"],
         "stream": overall["stream"],
         "queries_with_text": result["queries_with_text"],
         "stream_answers_supported_by_earlier_texts": pooled,
@@ -104,14 +105,14 @@ def summary(result: dict) -> dict:
 
 
 def tune(dataset: Path, exclude: Path, cache: Path) -> StreamConfig:
-    """The grid point with the best stream R@1 on ``dataset`` (ties: the first, i.e. the smaller values)."""
-    best, best_r1 = StreamConfig(), -1.0
+    """The grid point with the best sum of stream R@1 over both protocols on ``dataset`` (ties: the first)."""
+    best, best_score = StreamConfig(), -1.0
     for values in itertools.product(*GRID.values()):
         config = StreamConfig(**dict(zip(GRID, values)))
-        r1 = run(dataset, config, exclude, cache)["results"]["all"]["stream"]["R@1"]
-        print("tune", dict(zip(GRID, values)), r1, flush=True)
-        if r1 > best_r1:
-            best, best_r1 = config, r1
+        scores = [run(dataset, config, e, cache)["results"]["all"]["stream"]["R@1"] for e in (None, exclude)]
+        print("tune", dict(zip(GRID, values)), scores, flush=True)
+        if sum(scores) > best_score:
+            best, best_score = config, sum(scores)
     return best
 
 

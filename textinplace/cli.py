@@ -182,15 +182,16 @@ def _localize_stream(localizer, sources: list[Path], top: int, step: float, as_j
 
 def print_results(result: dict) -> None:
     """Table II (recall per floor, VPR alone and re-ranked) and Table V (latency per stage)."""
+    from textinplace.evaluation.recall import METHODS
+
     names = list(next(iter(result["results"].values()))["vpr"])
     table = Table(title=f"{result['dataset']}: {result['num_queries']} queries, {result['num_database']} database")
     table.add_column("floor")
     table.add_column("queries", justify="right")
-    methods = [m for m in ("vpr", "rerank", "stream") if m in next(iter(result["results"].values()))]
-    labels = {"vpr": "VPR", "rerank": "re-ranked", "stream": "stream"}
+    methods = [m for m in METHODS if m in next(iter(result["results"].values()))]
     for method in methods:
         for name in names:
-            table.add_column(f"{labels[method]} {name}", justify="right")
+            table.add_column(f"{METHODS[method]} {name}", justify="right")
     for group, values in result["results"].items():
         row = [group, str(values["num_queries"])]
         row += [f"{values[m][n]:.1f}" for m in methods for n in names]
@@ -199,10 +200,10 @@ def print_results(result: dict) -> None:
     for method, calibration in result.get("calibration", {}).items():
         best = calibration["at_95_precision"]
         console.print(
-            f"{labels[method]}: at 95 % precision {best['answered']} of {result['num_queries']} queries answered "
+            f"{METHODS[method]}: at 95 % precision {best['answered']} of {result['num_queries']} queries answered "
             f"(confidence >= {best['threshold']})"
             if best
-            else f"{labels[method]}: no confidence threshold reaches 95 % precision"
+            else f"{METHODS[method]}: no confidence threshold reaches 95 % precision"
         )
     latency = result["latency_ms"]
     console.print(

@@ -165,8 +165,8 @@ class StreamConfig:
             single confusing frame cannot rule a floor out.
         text_strength: how strongly the map-learned floor evidence of a frame's texts moves the belief
             (likelihood ``exp(text_strength * vote)``).
-        belief_weight: weight of the floor belief (before the current frame) added to each candidate's
-            score; 0 switches the belief out of the ranking.
+        belief_weight: weight of the floor belief (after the current frame; for a stream's first frame,
+            before it) added to each candidate's score; 0 switches the belief out of the ranking.
         text_memory_s: texts read in the last this many seconds join the current frame's texts.
         text_half_life_s: a carried text's weight halves every this many seconds (the current frame's is 1).
         place_radius_m: for the confidence, candidates within this distance of the top answer agree with it.
@@ -178,9 +178,9 @@ class StreamConfig:
     """
 
     floor_change_per_s: float = 0.01
-    vpr_temperature: float = 0.05
-    vpr_floor_floor: float = 0.2
-    text_strength: float = 3.0
+    vpr_temperature: float = 0.01
+    vpr_floor_floor: float = 0.5
+    text_strength: float = 4.0
     belief_weight: float = 1.0
     text_memory_s: float = 10.0
     text_half_life_s: float = 5.0

@@ -10,10 +10,10 @@ A door plate passed two seconds ago still tells the floor. Per stream this keeps
 - the recent frames' top-K, for place consistency along the stream (optional, ``sequence_weight``).
 
 The fused score of a candidate is its text score (current and carried texts), the frame's own floor
-votes (as one frame), the belief before this frame in the candidate's floor times ``belief_weight``
-and the place consistency. The belief *before* the frame is used so that a stream's first frame is
-answered exactly as :meth:`Localizer.localize` answers it; the frame's own VPR evidence is already in
-its VPR order.
+votes (as one frame), ``belief_weight`` times the floor belief in the candidate's floor and the place
+consistency. A stream's first frame is ranked with the belief before it (uniform), so that it is
+answered exactly as :meth:`Localizer.localize` answers it. Only texts that tell a floor in this map
+are carried ("0" misread on texture, "EXIT 2" seen on every floor are not).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
 adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
@@ -114,7 +114,8 @@ class StreamFusion:
         recent = [m for m in self.memory if timestamp - m.timestamp <= config.text_memory_s]
         carried = [(0.5 ** ((timestamp - m.timestamp) / config.text_half_life_s), m.texts) for m in recent]
         floor_position = np.searchsorted(np.array(view.floors), view.image_floors[indices])
-        bonus = config.belief_weight * prior[floor_position]
+        belief = posterior if self.memory else prior  # a first frame is answered as one frame
+        bonus = config.belief_weight * belief[floor_position]
         votes = self.reranker.floor_bonus(query, indices)
         if votes is not None:
             bonus = bonus + votes
@@ -133,7 +134,8 @@ class StreamFusion:
                         {"frame": memory.name, "age_s": round(timestamp - memory.timestamp, 3), "texts": shared}
                     )
         weights = similarity_weights(retrieval.distances, config.vpr_temperature)
-        self.memory.append(FrameMemory(name, timestamp, tuple(query), indices.copy(), weights))
+        telling = tuple(t for t in query if self.reranker.floor_evidence.tells_floor(t))  # not "0", "EXIT 2"
+        self.memory.append(FrameMemory(name, timestamp, telling, indices.copy(), weights))
         self.belief, self.last_timestamp = posterior, timestamp
         return Fused(query, reranked, posterior, support)
 

@@ -10,6 +10,13 @@ import numpy as np
 
 from textinplace.datasets.layout import LayoutError, Pose
 
+METHODS = {  # the rankings an evaluation reports: result key -> what it is
+    "vpr": "VPR",
+    "rerank": "re-ranked",
+    "rerank_stream_exclusions": "re-ranked, stream's exclusions",
+    "stream": "stream",
+}
+
 
 def positives(database: Sequence[Pose], queries: Sequence[Pose], threshold_m: float = 10.0) -> list[np.ndarray]:
     """For each query, the database indices on its floor within ``threshold_m`` metres."""

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from PIL import Image, ImageOps
 
+from textinplace.evaluation.recall import METHODS
 from textinplace.images import load_image
 
 GREEN, RED = (40, 170, 60), (210, 40, 40)
@@ -144,9 +145,8 @@ def write_report(result: dict, path: str | Path, examples: int = 8) -> Path:
     """Write the report of :func:`textinplace.evaluation.run.evaluate`'s result to ``path``."""
     root = Path(result["dataset"])
     names = list(result["results"]["all"]["vpr"])
-    methods = [m for m in ("vpr", "rerank", "stream") if m in result["results"]["all"]]
-    labels = {"vpr": "VPR", "rerank": "re-ranked", "stream": "stream"}
-    header = "".join(f"<th>{labels[m]} {n}</th>" for m in methods for n in names)
+    methods = [m for m in METHODS if m in result["results"]["all"]]
+    header = "".join(f"<th>{METHODS[m]} {n}</th>" for m in methods for n in names)
     rows = []
     for group, values in result["results"].items():
         cells = [f"{values[m][n]:.1f}" for m in methods for n in names]

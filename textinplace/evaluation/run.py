@@ -145,7 +145,8 @@ def evaluate(
     retrievals = retrieve(query_descriptors, excluded)
     retrieval_s = (time.perf_counter() - start) / max(1, len(query_keys))
 
-    vpr_rankings, rerank_rankings, stream_rankings, per_query, rerank_s, fusion_s = [], [], [], [], [], []
+    vpr_rankings, rerank_rankings, stream_rankings, single_rankings = [], [], [], []
+    per_query, rerank_s, fusion_s = [], [], []
     for q, key in enumerate(query_keys):
         ranking = retrievals[q].indices
         record = records["queries"][position["queries"][key]]
@@ -172,11 +173,12 @@ def evaluate(
         }
         if stream:
             tick = time.perf_counter()
-            fused_ranking, entry["stream_frames"], entry["stream_posteriors"], confidence, support = _run_stream(
-                key, streams.get(key), stream_excluded[q], describe, retrieve, reranker, view, config
+            fused_ranking, single_ranking, entry["stream_frames"], entry["stream_posteriors"], confidence, support = (
+                _run_stream(key, streams.get(key), stream_excluded[q], describe, retrieve, reranker, view, config)
             )
             fusion_s.append((time.perf_counter() - tick) / (1 + len(entry["stream_frames"])))
             stream_rankings.append(fused_ranking)
+            single_rankings.append(single_ranking)
             entry.update(
                 stream_top1=db_keys[fused_ranking[0]],
                 stream_correct=bool(np.isin(fused_ranking[:1], positive_sets[q]).any()),
@@ -190,7 +192,9 @@ def evaluate(
     floors = sorted({p.floor for p in dataset.query_poses})
     groups = [("all", np.arange(len(query_keys)))]
     groups += [(f"floor {f}", np.flatnonzero([p.floor == f for p in dataset.query_poses])) for f in floors]
-    methods = {"vpr": vpr_rankings, "rerank": rerank_rankings} | ({"stream": stream_rankings} if stream else {})
+    methods = {"vpr": vpr_rankings, "rerank": rerank_rankings}
+    if stream:  # and one frame re-ranked under the stream's exclusions, to tell the fusion's gain from the protocol's
+        methods |= {"stream": stream_rankings, "rerank_stream_exclusions": single_rankings}
     for name, members in groups:
         results[name] = {"num_queries": int(len(members))} | {
             method: recall_at([rankings[i] for i in members], [positive_sets[i] for i in members], recall_values)
@@ -241,8 +245,9 @@ def evaluate(
 def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config):
     """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion`.
 
-    Returns (the query's fused ranking (K,), the frame keys, the floor posterior after each frame and
-    the query, the answer's confidence, the frames that supported it)."""
+    Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
+    exclusions, the frame keys, the floor posterior after each frame and the query, the answer's
+    confidence, the frames that supported it)."""
     fusion = StreamFusion(reranker, view, config.stream)
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
@@ -253,5 +258,6 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts)
         posteriors.append([round(float(p), 4) for p in fused.posterior])
     ranking = retrievals[-1].indices[fused.reranked.order]
+    single = retrievals[-1].indices[reranker(texts[-1], retrievals[-1].indices)[1].order]
     confidence = view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream)
-    return ranking, [k for _, k, _ in items[:-1]], posteriors, confidence, fused.support
+    return ranking, single, [k for _, k, _ in items[:-1]], posteriors, confidence, fused.support

@@ -60,6 +60,10 @@ class FloorEvidence:
         stats = text_statistics(images, fragments)
         self.floor_of = {key: (s.floor, s.purity) for key, s in stats.items() if s.purity >= min_purity}
 
+    def tells_floor(self, text: str) -> bool:
+        """Whether ``text`` (or a fragment of it) points to one floor of the map."""
+        return any(fragment in self.floor_of for fragment in fragments(text))
+
     def votes(self, query_texts: Sequence[str]) -> dict[int, float]:
         """Per floor, the share of the query's floor-telling fragments that point to it (sums to 1 or 0)."""
         tally: Counter = Counter()
