@@ -140,6 +140,7 @@ def main() -> None:
                     label,
                     result["vpr"]["R@1"],
                     result["rerank"]["R@1"],
+                    result["rerank_stream_exclusions"]["R@1"],
                     result["stream"]["R@1"],
                     result["stream"]["R@5"],
                     result["queries_with_text"],

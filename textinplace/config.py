@@ -181,7 +181,7 @@ class StreamConfig:
     vpr_temperature: float = 0.01
     vpr_floor_floor: float = 0.5
     text_strength: float = 4.0
-    belief_weight: float = 1.0
+    belief_weight: float = 0.5
     text_memory_s: float = 10.0
     text_half_life_s: float = 5.0
     place_radius_m: float = 10.0

@@ -172,11 +172,16 @@ def evaluate(
             "rerank_top1_texts": reranker.database_texts[new_ranking[0]],
         }
         if stream:
-            tick = time.perf_counter()
-            fused_ranking, single_ranking, entry["stream_frames"], entry["stream_posteriors"], confidence, support = (
-                _run_stream(key, streams.get(key), stream_excluded[q], describe, retrieve, reranker, view, config)
-            )
-            fusion_s.append((time.perf_counter() - tick) / (1 + len(entry["stream_frames"])))
+            (
+                fused_ranking,
+                single_ranking,
+                entry["stream_frames"],
+                entry["stream_posteriors"],
+                confidence,
+                support,
+                s,
+            ) = _run_stream(key, streams.get(key), stream_excluded[q], describe, retrieve, reranker, view, config)
+            fusion_s.append(s)
             stream_rankings.append(fused_ranking)
             single_rankings.append(single_ranking)
             entry.update(
@@ -247,17 +252,20 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
     exclusions, the frame keys, the floor posterior after each frame and the query, the answer's
-    confidence, the frames that supported it)."""
+    confidence, the frames that supported it, the fusion's seconds per frame)."""
     fusion = StreamFusion(reranker, view, config.stream)
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
     vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
-    posteriors = []
+    posteriors, seconds = [], 0.0
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, texts):
+        tick = time.perf_counter()
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts)
+        seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
     ranking = retrievals[-1].indices[fused.reranked.order]
     single = retrievals[-1].indices[reranker(texts[-1], retrievals[-1].indices)[1].order]
     confidence = view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream)
-    return ranking, single, [k for _, k, _ in items[:-1]], posteriors, confidence, fused.support
+    frames = [k for _, k, _ in items[:-1]]
+    return ranking, single, frames, posteriors, confidence, fused.support, seconds / len(items)
