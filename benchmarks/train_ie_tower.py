@@ -32,13 +32,13 @@ import numpy as np
 import torch
 from common import RESULTS
 
-from textinplace.config import Config, ModelConfig
+from textinplace.config import WEIGHTS_DIR, Config, ModelConfig
 from textinplace.datasets.importers import import_ie_tower
 from textinplace.datasets.layout import parse_pose
 from textinplace.training import FeatureCache, RetrievalSet, TrainConfig, train
 from textinplace.training.heads import aggregator_name, trainable_backbone
 from textinplace.training.loop import val_score
-from textinplace.vpr.checkpoint import WEIGHTS_DIR, load_checkpoint, save_checkpoint
+from textinplace.vpr.checkpoint import load_checkpoint, save_checkpoint
 
 IE_TOWER = Path(__file__).resolve().parents[2] / "shared" / "data" / "ie-tower-dev"
 TRAIN = ("floor3", "floor5", "floor9", "basement2")

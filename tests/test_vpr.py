@@ -85,7 +85,7 @@ def test_own_format_round_trip_and_refusals(tmp_path):
 def test_shipped_head_loads_by_name():
     """The shipped shared-backbone head (benchmarks/train_ie_tower.py --ship): a name, not a path."""
     from textinplace.api import Extractor
-    from textinplace.vpr.checkpoint import WEIGHTS_DIR
+    from textinplace.config import WEIGHTS_DIR
 
     card = json.loads((WEIGHTS_DIR / "ppocr-boq-small-ietower.json").read_text())
     model = ModelConfig(backbone="ppocr", aggregator="boq", checkpoint="ppocr-boq-small-ietower")

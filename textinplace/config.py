@@ -61,13 +61,9 @@ class ModelConfig:
         """A short hash of every field and of the checkpoint's and text weights' bytes."""
         payload = asdict(self)
         if self.checkpoint:
-            from textinplace.vpr.checkpoint import resolve_checkpoint  # a path or a shipped name
-
-            payload["checkpoint"] = _file_digest(resolve_checkpoint(self.checkpoint))
+            payload["checkpoint"] = _file_digest(checkpoint_file(self.checkpoint))
         del payload["text_branch"], payload["text_weights"]  # maps made before the text branch keep their hash
         if self.text_branch != "off":
-            from textinplace.text.bridge import text_weights_path
-
             payload["text_branch"] = [
                 self.text_branch,
                 _file_digest(text_weights_path(self.text_branch, self.text_weights)),
@@ -169,6 +165,42 @@ def num_threads() -> int:
     if not value.isdigit() or int(value) < 1:
         raise ValueError(f"TEXTINPLACE_THREADS={value!r}: expected a positive number of threads")
     return int(value)
+
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"  # trained weights shipped inside the package
+
+
+def checkpoint_file(name_or_path: str) -> Path:
+    """A VPR checkpoint by path, or by the name of one shipped in :data:`WEIGHTS_DIR`.
+
+    Raises:
+        FileNotFoundError: neither (the message lists the shipped names).
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped = WEIGHTS_DIR / f"{name_or_path}.pt"
+    if shipped.is_file():
+        return shipped
+    names = sorted(p.stem for p in WEIGHTS_DIR.glob("*.pt")) if WEIGHTS_DIR.is_dir() else []
+    raise FileNotFoundError(
+        f"{name_or_path}: no such checkpoint file, nor a shipped one (shipped: {', '.join(names) or 'none'})"
+    )
+
+
+def text_weights_path(mode: str, path: str | Path | None = None) -> Path:
+    """The weights file of a text branch: ``path``, else ``textinplace/weights/text_<mode>.pt``.
+
+    Raises:
+        FileNotFoundError: no such file (the message says how to train one).
+    """
+    resolved = Path(path) if path else WEIGHTS_DIR / f"text_{mode}.pt"
+    if not resolved.is_file():
+        raise FileNotFoundError(
+            f"{resolved}: no text-branch weights for {mode!r}; train them with `textinplace train-text` "
+            "and pass the file as text_weights, or use text_branch='off'"
+        )
+    return resolved
 
 
 def _file_digest(path: Path) -> str:

@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from textinplace.config import text_weights_path
 from textinplace.text.recognizer import FEATURE_DIM, STRIDE, head_logits
 
 CROP_ROWS = 4  # rows of the rectified feature crop
@@ -243,21 +244,6 @@ def branch_probabilities(branch: TextBranch, maps: list[torch.Tensor] | None, re
             return torch.softmax(branch(BranchInput(features, valid, crop)), -1).numpy()
 
     return probabilities
-
-
-def text_weights_path(mode: str, path: str | Path | None = None) -> Path:
-    """The weights file of a text branch: ``path``, else ``textinplace/weights/text_<mode>.pt``.
-
-    Raises:
-        FileNotFoundError: no such file (the message says how to train one).
-    """
-    resolved = Path(path) if path else Path(__file__).resolve().parents[1] / "weights" / f"text_{mode}.pt"
-    if not resolved.is_file():
-        raise FileNotFoundError(
-            f"{resolved}: no text-branch weights for {mode!r}; train them with `textinplace train-text` "
-            "and pass the file as text_weights, or use text_branch='off'"
-        )
-    return resolved
 
 
 def load_text_branch(mode: str, path: str | Path | None = None) -> TextBranch | None:

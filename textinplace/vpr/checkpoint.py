@@ -15,9 +15,9 @@ import torch
 
 from textinplace.atomic import write_atomically
 from textinplace.backbones.base import Backbone
+from textinplace.config import checkpoint_file
 
 FORMAT = "textinplace-vpr/1"
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
 
 class CheckpointError(ValueError):
@@ -26,16 +26,10 @@ class CheckpointError(ValueError):
 
 def resolve_checkpoint(name_or_path: str) -> Path:
     """A checkpoint by path, or by the name of one shipped in ``textinplace/weights/``."""
-    path = Path(name_or_path)
-    if path.is_file():
-        return path
-    shipped = WEIGHTS_DIR / f"{name_or_path}.pt"
-    if shipped.is_file():
-        return shipped
-    names = sorted(p.stem for p in WEIGHTS_DIR.glob("*.pt")) if WEIGHTS_DIR.is_dir() else []
-    raise CheckpointError(
-        f"{name_or_path}: no such checkpoint file, nor a shipped one (shipped: {', '.join(names) or 'none'})"
-    )
+    try:
+        return checkpoint_file(name_or_path)
+    except FileNotFoundError as error:
+        raise CheckpointError(str(error)) from error
 
 
 def save_checkpoint(path: str | Path, backbone: Backbone, aggregator: str, card: dict[str, Any]) -> Path:
