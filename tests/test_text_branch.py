@@ -19,7 +19,7 @@ from textinplace.text.bridge import (
     rectify,
     step_columns,
 )
-from textinplace.text.spotter import _session
+from textinplace.text.onnx_models import session
 
 FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"
 
@@ -55,7 +55,7 @@ def test_prepare_is_rapidocr_resize_norm_img(drawn_batch):
 
 def test_torch_recognizer_equals_onnx(torch_recognizer, drawn_batch):
     batch, _ = drawn_batch
-    reference = _session(rec.recognizer_model()).run(None, {"x": batch})[0]
+    reference = session(rec.recognizer_model()).run(None, {"x": batch})[0]
     with torch.no_grad():
         features, logits = torch_recognizer(torch.from_numpy(batch))
     probabilities = torch.softmax(logits, -1).numpy()
@@ -87,7 +87,7 @@ def test_read_crops_with_onnx_probabilities_equals_rapidocr():
 
     crops = [word_image("Room 402"), word_image("EXIT", (90, 36))]
     quads = np.array([[[0, 0], [c.shape[1], 0], [c.shape[1], c.shape[0]], [0, c.shape[0]]] for c in crops], np.float32)
-    full = _session(rec.recognizer_model())
+    full = session(rec.recognizer_model())
     texts, scores, words = rec.read_crops(crops, quads, True, lambda b, i, w: full.run(None, {"x": b})[0])
     expected = _recognizer()(TextRecInput(img=crops, return_word_box=True))
     assert texts == tuple(expected.txts) and np.allclose(scores, expected.scores, atol=1e-4)

@@ -25,9 +25,9 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
+from textinplace.text.onnx_models import RECOGNIZER_FILE, session, shipped_model
 from textinplace.text.onnx_torch import OnnxModule
 
-RECOGNIZER_FILE = "PP-OCRv6_rec_small.onnx"
 FEATURES = "p2o.pd_op.transpose.8.0"  # (N, T, 120): the sequence features before the CTC head
 LOGITS = "p2o.pd_op.add.79.0"  # (N, T, 18710): before the softmax
 HEAD_WEIGHT, HEAD_BIAS = "linear_8.w_0", "linear_8.b_0"
@@ -43,9 +43,7 @@ ProbabilityFn = Callable[[np.ndarray, list[int], list[int]], np.ndarray]
 
 @cache
 def recognizer_model() -> onnx.ModelProto:
-    from textinplace.text.spotter import rapidocr_models_dir
-
-    return onnx.load(str(rapidocr_models_dir() / RECOGNIZER_FILE))
+    return shipped_model(RECOGNIZER_FILE)
 
 
 @cache
@@ -167,11 +165,9 @@ def head_logits(features: torch.Tensor) -> torch.Tensor:
 @cache
 def feature_session() -> ort.InferenceSession:
     """onnxruntime session of the recogniser cut at :data:`FEATURES`: input ``x`` -> (N, T, 120)."""
-    from textinplace.text.spotter import _session
-
     model = recognizer_model()
     cut = onnx.utils.Extractor(model).extract_model([model.graph.input[0].name], [FEATURES])
-    return _session(cut)
+    return session(cut)
 
 
 def frozen_features(batch: np.ndarray) -> np.ndarray:

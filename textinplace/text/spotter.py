@@ -3,7 +3,8 @@
 The detector ONNX file shipped by rapidocr is cut with ``onnx`` into the backbone (input -> four stage
 outputs, strides 4/8/16/32) and the head (stages -> text probability map). The backbone is the shared
 part M1 of the ``ppocr`` configuration; the head, the DB post-processing and the recogniser form the
-rest of the branch. Nothing is downloaded: every weight comes inside the rapidocr package.
+rest of the branch. The file's subnormal weights are flushed first (:mod:`textinplace.text.onnx_models`).
+Nothing is downloaded: every weight comes inside the rapidocr package.
 """
 
 from __future__ import annotations
@@ -11,18 +12,17 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 
-from textinplace.config import ModelConfig, num_threads
+from textinplace.config import ModelConfig
 from textinplace.images import resize_long_side
+from textinplace.text.onnx_models import DETECTOR_FILE, session, shipped_model
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
 STAGE_CHANNELS = (48, 96, 192, 384)
-DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
 
 
 @dataclass(frozen=True)
@@ -41,31 +41,16 @@ class TextBox:
         return cls(str(data["text"]), float(data["score"]), tuple(tuple(map(float, p)) for p in data["quad"]))
 
 
-def rapidocr_models_dir() -> Path:
-    import rapidocr
-
-    return Path(rapidocr.__file__).resolve().parent / "models"
-
-
-def _session(model: onnx.ModelProto | str) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = num_threads()
-    options.log_severity_level = 3
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-waiting beside other work
-    payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
-    return ort.InferenceSession(payload, sess_options=options, providers=["CPUExecutionProvider"])
-
-
 @cache
 def _detector_parts() -> tuple[ort.InferenceSession, ort.InferenceSession]:
-    """The detector cut in two, in memory: (backbone session, head session)."""
-    model = onnx.load(str(rapidocr_models_dir() / DETECTOR_FILE))
+    """The detector (subnormal weights flushed) cut in two, in memory: (backbone session, head session)."""
+    model = shipped_model(DETECTOR_FILE)
     extractor = onnx.utils.Extractor(model)
     input_name = model.graph.input[0].name
     output_name = model.graph.output[0].name
     backbone = extractor.extract_model([input_name], list(STAGE_OUTPUTS))
     head = extractor.extract_model(list(STAGE_OUTPUTS), [output_name])
-    return _session(backbone), _session(head)
+    return session(backbone), session(head)
 
 
 class PPOCRDetector:
