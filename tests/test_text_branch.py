@@ -38,18 +38,27 @@ def torch_recognizer():
 
 
 @pytest.fixture(scope="module")
+def rapidocr_recognizer():
+    """rapidocr's own PP-OCRv6 recogniser (its file, its session, its loop): the reference."""
+    import logging
+
+    from rapidocr import RapidOCR
+
+    logging.getLogger("RapidOCR").setLevel(logging.ERROR)
+    return RapidOCR(params={"Global.log_level": "error"})._load_rec_model()  # rapidocr is pinned to 3.10.0
+
+
+@pytest.fixture(scope="module")
 def drawn_batch():
     crops = [word_image("Room 402"), word_image("EXIT", (90, 36)), word_image("B1", (60, 40))]
     return rec.prepare(crops)
 
 
-def test_prepare_is_rapidocr_resize_norm_img(drawn_batch):
-    from textinplace.text.spotter import _recognizer
-
+def test_prepare_is_rapidocr_resize_norm_img(drawn_batch, rapidocr_recognizer):
     batch, widths = drawn_batch
     ratio = max(320 / 48, 160 / 40)
     crop = word_image("EXIT", (90, 36))
-    assert np.array_equal(batch[1], _recognizer().resize_norm_img(crop, ratio))
+    assert np.array_equal(batch[1], rapidocr_recognizer.resize_norm_img(crop, ratio))
     assert batch.shape == (3, 3, 48, 320) and widths == [192, 120, 72]
 
 
@@ -80,18 +89,49 @@ def test_encode_and_decode_roundtrip():
     assert rec.encode("") is None
 
 
-def test_read_crops_with_onnx_probabilities_equals_rapidocr():
+def whole_quads(crops: list[np.ndarray]) -> np.ndarray:
+    return np.array([[[0, 0], [c.shape[1], 0], [c.shape[1], c.shape[0]], [0, c.shape[0]]] for c in crops], np.float32)
+
+
+def test_read_crops_equals_rapidocr(rapidocr_recognizer):
+    from rapidocr.cal_rec_boxes import CalRecBoxes
     from rapidocr.ch_ppocr_rec import TextRecInput
 
-    from textinplace.text.spotter import _recognizer
-
     crops = [word_image("Room 402"), word_image("EXIT", (90, 36))]
-    quads = np.array([[[0, 0], [c.shape[1], 0], [c.shape[1], c.shape[0]], [0, c.shape[0]]] for c in crops], np.float32)
-    full = session(rec.recognizer_model())
-    texts, scores, words = rec.read_crops(crops, quads, True, lambda b, i, w: full.run(None, {"x": b})[0])
-    expected = _recognizer()(TextRecInput(img=crops, return_word_box=True))
+    texts, scores, words = rec.read_crops(crops, whole_quads(crops), True, rec.shipped_probabilities)
+    expected = rapidocr_recognizer(TextRecInput(img=crops, return_word_box=True))
     assert texts == tuple(expected.txts) and np.allclose(scores, expected.scores, atol=1e-4)
     assert [w[0] for w in words[0]] == ["Room", "402"]
+    for crop, line in zip(crops, words):  # the same word boxes as rapidocr's for each crop alone
+        alone = rapidocr_recognizer(TextRecInput(img=[crop], return_word_box=True))
+        boxes = CalRecBoxes()([crop], whole_quads([crop]), alone).word_results[0]
+        assert [w for w, _, _ in line] == [w for w, _, _ in boxes]
+        assert np.allclose([b for _, _, b in line], [b for _, _, b in boxes])
+
+
+def test_batched_reading_equals_one_crop_at_a_time():
+    """Eight crops of four input widths, four wider than 320 (two of them of one width), read in batches."""
+    crops = [
+        word_image("Room 402"), word_image("EXIT", (90, 36)), word_image("B1", (60, 40)),
+        word_image("Stairs to 3F", (330, 40)), word_image("Stairs to 4F", (330, 40)),
+        word_image("Lift lobby 5", (360, 40)), word_image("402", (70, 40)), word_image("Way out 12", (400, 40)),
+    ]
+    assert len({rec.input_width(c.shape) for c in crops}) == 4
+    calls = []
+
+    def counted(batch, indices, widths):
+        calls.append(len(indices))
+        return rec.shipped_probabilities(batch, indices, widths)
+
+    texts, scores, words = rec.read_crops(crops, whole_quads(crops), True, counted)
+    assert sorted(calls) == [1, 1, 2, 4]  # width 320 (four crops), 396 (two), 432 and 480 (one each)
+    for index, crop in enumerate(crops):
+        one_text, one_score, one_words = rec.read_crops([crop], whole_quads([crop]), True, rec.shipped_probabilities)
+        assert texts[index] == one_text[0]
+        assert abs(scores[index] - one_score[0]) <= 1e-5
+        assert [w for w, _, _ in words[index]] == [w for w, _, _ in one_words[0]]
+        assert np.allclose([b for _, _, b in words[index]], [b for _, _, b in one_words[0]])
+    assert texts[:2] == ("Room 402", "EXIT") and texts[3] == "Stairs to 3F"
 
 
 def test_homography_maps_the_unit_square_to_the_quad():

@@ -7,9 +7,10 @@ then a softmax) turns into character probabilities. Class 0 is the CTC blank and
 
 :class:`TorchRecognizer` runs the whole graph in torch (:class:`textinplace.text.onnx_torch.OnnxModule`)
 and returns both the features and the logits; :func:`feature_session` is the same body cut at the
-features and run by onnxruntime, for caching and fast frozen inference. :func:`read_crops` is
-rapidocr's recognition loop (sorting by aspect ratio, batches of 6, CTC decoding, word boxes) with the
-probabilities supplied by any function, so the adapter and bridge plug in without changing the rest.
+features and run by onnxruntime, for caching and fast frozen inference. :func:`read_crops` is the
+recognition loop (crops of one input width batched, rapidocr's CTC decoding and word boxes) with the
+probabilities supplied by any function: the shipped recogniser's session by default
+(:func:`shipped_probabilities`), the adapter and bridge plug in without changing the rest.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ HEIGHT = 48
 MIN_WIDTH = 320  # rapidocr pads every batch to at least 48 x 320 (rec_img_shape)
 STRIDE = 8  # input columns per time step
 FEATURE_DIM = 120
-BATCH = 6  # rapidocr's rec_batch_num
+MAX_BATCH = 16  # crops per recogniser call
 
 # probabilities for one batch: (network input (B, 3, 48, W), indices of its crops, their resized widths) -> (B, T, V)
 ProbabilityFn = Callable[[np.ndarray, list[int], list[int]], np.ndarray]
@@ -89,22 +90,27 @@ def resize_width(crop_shape: tuple[int, ...], width: int) -> int:
     return min(width, int(math.ceil(HEIGHT * w / float(h))))
 
 
-def prepare(crops: list[np.ndarray], max_wh_ratio: float | None = None) -> tuple[np.ndarray, list[int]]:
+def input_width(crop_shape: tuple[int, ...]) -> int:
+    """The network input width of a crop of (h, w, ...) read alone: int(48 * w / h), at least 320."""
+    h, w = crop_shape[:2]
+    return int(HEIGHT * max(MIN_WIDTH / HEIGHT, w / float(h)))
+
+
+def prepare(crops: list[np.ndarray], width: int | None = None) -> tuple[np.ndarray, list[int]]:
     """BGR uint8 crops (h, w, 3) -> the network input (N, 3, 48, W) and each crop's resized width.
 
-    Exactly rapidocr's ``resize_norm_img``: W = int(48 * r) for r the largest width/height ratio of the
-    batch (at least 320/48), bilinear resize to height 48, (v/255 - 0.5)/0.5, zeros on the right.
+    Exactly rapidocr's ``resize_norm_img``: W = ``width``, by default the widest :func:`input_width` of
+    the batch (rapidocr's batch width), bilinear resize to height 48, (v/255 - 0.5)/0.5, zeros on the right.
     """
     if not crops:
         raise ValueError("no crops to prepare")
-    ratio = max([MIN_WIDTH / HEIGHT] + [c.shape[1] / float(c.shape[0]) for c in crops])
-    ratio = max(ratio, max_wh_ratio or 0.0)
-    width = int(HEIGHT * ratio)
-    batch = np.zeros((len(crops), 3, HEIGHT, width), np.float32)
-    widths = []
     for row, crop in enumerate(crops):
         if crop.ndim != 3 or crop.shape[2] != 3:
             raise ValueError(f"crop {row}: expected (h, w, 3) BGR, got shape {crop.shape}")
+    width = width or max(input_width(c.shape) for c in crops)
+    batch = np.zeros((len(crops), 3, HEIGHT, width), np.float32)
+    widths = []
+    for row, crop in enumerate(crops):
         resized_w = resize_width(crop.shape, width)
         resized = cv2.resize(crop, (resized_w, HEIGHT)).astype(np.float32).transpose(2, 0, 1) / 255
         batch[row, :, :, :resized_w] = (resized - 0.5) / 0.5
@@ -175,11 +181,30 @@ def frozen_features(batch: np.ndarray) -> np.ndarray:
     return feature_session().run(None, {"x": batch})[0]
 
 
-def read_crops(crops: list[np.ndarray], quads: np.ndarray, split_words: bool, probabilities: ProbabilityFn):
-    """rapidocr's recognition loop with the probabilities from ``probabilities``.
+@cache
+def recognizer_session() -> ort.InferenceSession:
+    """onnxruntime session of the whole recogniser: input ``x`` (N, 3, 48, W) -> probabilities (N, W/8, V)."""
+    return session(recognizer_model())
 
-    Crops sorted by aspect ratio, batches of :data:`BATCH`, decoding and word boxes exactly as
-    ``rapidocr.ch_ppocr_rec.TextRecognizer`` and ``CalRecBoxes`` do.
+
+def shipped_probabilities(batch: np.ndarray, indices: list[int], widths: list[int]) -> np.ndarray:
+    """The :data:`ProbabilityFn` of the recogniser as shipped (the default, no text branch)."""
+    return recognizer_session().run(None, {"x": batch})[0]
+
+
+@cache
+def _decoder():
+    from rapidocr.ch_ppocr_rec.utils import CTCLabelDecode
+
+    return CTCLabelDecode(character=list(characters()[1:-1]))  # it adds the blank and the space back
+
+
+def read_crops(crops: list[np.ndarray], quads: np.ndarray, split_words: bool, probabilities: ProbabilityFn):
+    """Read BGR line crops with the probabilities from ``probabilities``, batched over crops of one width.
+
+    Each crop is read exactly as it would be alone (rapidocr with one crop: :func:`input_width`, zeros to
+    the right up to 320); crops of the same input width (every crop up to 320/48 wide) share one batch
+    of up to :data:`MAX_BATCH`. Decoding and word boxes are rapidocr's (``CTCLabelDecode``, ``CalRecBoxes``).
 
     Returns:
         (texts, scores, word_results): per crop its line text and confidence, and, with ``split_words``,
@@ -188,21 +213,19 @@ def read_crops(crops: list[np.ndarray], quads: np.ndarray, split_words: bool, pr
     from rapidocr.cal_rec_boxes import CalRecBoxes
     from rapidocr.ch_ppocr_rec import TextRecOutput
 
-    from textinplace.text.spotter import _recognizer
-
-    decoder = _recognizer().postprocess_op
-    order = np.argsort(np.array([c.shape[1] / float(c.shape[0]) for c in crops]))
+    input_widths = [input_width(c.shape) for c in crops]
     results: list = [None] * len(crops)
-    for start in range(0, len(crops), BATCH):
-        indices = [int(i) for i in order[start : start + BATCH]]
-        group = [crops[i] for i in indices]
-        ratios = [c.shape[1] / float(c.shape[0]) for c in group]
-        max_ratio = max([MIN_WIDTH / HEIGHT] + ratios)
-        batch, widths = prepare(group, max_ratio)
-        probs = probabilities(batch, indices, widths)
-        lines, words = decoder(probs, split_words, wh_ratio_list=ratios, max_wh_ratio=max_ratio)
-        for row, index in enumerate(indices):
-            results[index] = (lines[row], words[row] if split_words else None)
+    for width in sorted(set(input_widths)):
+        members = [i for i, w in enumerate(input_widths) if w == width]
+        for start in range(0, len(members), MAX_BATCH):
+            indices = members[start : start + MAX_BATCH]
+            batch, widths = prepare([crops[i] for i in indices], width)
+            probs = probabilities(batch, indices, widths)
+            for row, index in enumerate(indices):
+                ratio = crops[index].shape[1] / float(crops[index].shape[0])
+                alone = max(MIN_WIDTH / HEIGHT, ratio)  # rapidocr's max_wh_ratio for this crop alone
+                lines, words = _decoder()(probs[row : row + 1], split_words, wh_ratio_list=[ratio], max_wh_ratio=alone)
+                results[index] = (lines[0], words[0] if split_words else None)
     texts = tuple(str(r[0][0]) for r in results)
     scores = [float(r[0][1]) for r in results]
     if not split_words:

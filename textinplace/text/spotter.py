@@ -9,7 +9,6 @@ Nothing is downloaded: every weight comes inside the rapidocr package.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from functools import cache
 
@@ -20,6 +19,7 @@ import onnxruntime as ort
 from textinplace.config import ModelConfig
 from textinplace.images import resize_long_side
 from textinplace.text.onnx_models import DETECTOR_FILE, session, shipped_model
+from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
 STAGE_CHANNELS = (48, 96, 192, 384)
@@ -101,37 +101,11 @@ class PPOCRDetector:
         return np.asarray(boxes, np.float32), list(scores)
 
 
-@cache
-def _recognizer():
-    from rapidocr import RapidOCR
-
-    logging.getLogger("RapidOCR").setLevel(logging.ERROR)
-    engine = RapidOCR(params={"Global.log_level": "error"})
-    return engine._load_rec_model()  # the PP-OCRv6 recogniser; rapidocr is pinned to 3.10.0
-
-
 def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
     """The rectified crop of a quadrilateral (4, 2) from an (H, W, 3) image; tall crops turned upright."""
     from rapidocr.utils.process_img import get_rotate_crop_image
 
     return get_rotate_crop_image(image, np.asarray(quad, np.float32))
-
-
-def recognise(crops: list[np.ndarray], quads: np.ndarray, split_words: bool) -> list[tuple[float, list[TextBox]]]:
-    """Read each BGR crop of a line quadrilateral (N, 4, 2) with the PP-OCRv6 recogniser.
-
-    Returns, per line, its confidence and one :class:`TextBox` for the line, or one per word (boxes
-    from the CTC character positions, in the image's pixels) when ``split_words``.
-    """
-    if not crops:
-        return []
-    from rapidocr.cal_rec_boxes import CalRecBoxes
-    from rapidocr.ch_ppocr_rec import TextRecInput
-
-    output = _recognizer()(TextRecInput(img=crops, return_word_box=split_words))
-    scores = [float(s) for s in output.scores]
-    words = CalRecBoxes()(crops, quads, output).word_results if split_words else None
-    return _text_boxes(output.txts, scores, words, quads)
 
 
 def _text_boxes(texts, scores: list[float], words, quads: np.ndarray) -> list[tuple[float, list[TextBox]]]:
@@ -178,10 +152,13 @@ class TextSpotter:
         quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
         bgr = np.ascontiguousarray(image[:, :, ::-1])
         crops = [crop_quad(bgr, q) for q in quads]
+        if not crops:
+            return []
         if self.branch is None:
-            lines = recognise(crops, quads, self.split_words)
+            probabilities = shipped_probabilities
         else:
-            lines = self._recognise_with_branch(crops, quads, stages, (image.shape[1], image.shape[0]))
+            probabilities = self._branch_probabilities(quads, stages, (image.shape[1], image.shape[0]))
+        lines = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
         return [
             TextBox(box.text.strip(), box.score, box.quad)
             for line_score, words in lines
@@ -190,20 +167,16 @@ class TextSpotter:
             if box.text.strip()
         ]
 
-    def _recognise_with_branch(self, crops, quads, stages, image_size) -> list[tuple[float, list[TextBox]]]:
-        """:func:`recognise` with the adapter (and bridge) between the recogniser's features and its head."""
-        if not crops:
-            return []
+    def _branch_probabilities(self, quads, stages, image_size) -> ProbabilityFn:
+        """The recogniser's probabilities through the adapter (and the bridge, on the detector's ``stages``)."""
         from textinplace.text.bridge import branch_probabilities, reading_quads, stage_maps
-        from textinplace.text.recognizer import read_crops
 
         maps = reading = None
         if self.branch.bridge is not None:
             maps = stage_maps(stages)
             network_size = (stages[0].shape[3] * 4, stages[0].shape[2] * 4)
             reading = reading_quads(quads, network_size, image_size)
-        probabilities = branch_probabilities(self.branch, maps, reading)
-        return _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
+        return branch_probabilities(self.branch, maps, reading)
 
 
 def finds_text(detector: PPOCRDetector, image: np.ndarray) -> bool:
