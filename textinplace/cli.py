@@ -39,7 +39,7 @@ DEFAULT_FILTERS = ",".join(RERANK.filters)
 def main(
     threads: Annotated[
         int | None,
-        typer.Option(min=1, help="threads for the networks (default: every core; 1 when other jobs share them)"),
+        typer.Option(min=1, help="threads for the networks (default 1: it holds up when other jobs share the cores)"),
     ] = None,
 ) -> None:
     """Indoor place recognition that reads scene text."""

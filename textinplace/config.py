@@ -153,15 +153,20 @@ class Config:
 
 
 def num_threads() -> int:
-    """Threads for torch and onnxruntime: ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``),
-    else every core. One thread is several times faster when other jobs share the cores.
+    """Threads for torch (its OpenMP pool) and for each onnxruntime session's intra-op pool (inter-op is
+    always one): ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``), else one.
+
+    One thread by default because a robot's CPU is never idle: a pool of N threads waits at every layer
+    for its slowest thread, so one competing process slowed the default two-thread query 2.3x here,
+    against 1.2x for one thread, which is within 15 % of two threads on an idle machine (RESULTS.md,
+    "Text branch speed"). Raise it only on a machine that runs nothing else.
 
     Raises:
         ValueError: ``TEXTINPLACE_THREADS`` is not a positive integer.
     """
     value = os.environ.get("TEXTINPLACE_THREADS", "")
     if not value:
-        return os.cpu_count() or 1
+        return 1
     if not value.isdigit() or int(value) < 1:
         raise ValueError(f"TEXTINPLACE_THREADS={value!r}: expected a positive number of threads")
     return int(value)
