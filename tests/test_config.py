@@ -29,3 +29,20 @@ def test_checkpoint_file_names_the_shipped_weights(tmp_path):
     assert checkpoint_file(str(tmp_path / "mine.pt")) == tmp_path / "mine.pt"
     with pytest.raises(FileNotFoundError, match="no such checkpoint file"):
         checkpoint_file(str(tmp_path / "absent.pt"))
+
+
+def test_maps_made_before_the_detector_settings_keep_their_fingerprint_and_settings():
+    import hashlib
+    import json
+    from dataclasses import asdict, replace
+
+    from textinplace.config import BEFORE_DETECTOR_SETTINGS, ModelConfig
+
+    legacy = replace(ModelConfig(), **BEFORE_DETECTOR_SETTINGS)
+    saved = {k: v for k, v in asdict(legacy).items() if k not in BEFORE_DETECTOR_SETTINGS}  # as an old map stored it
+    payload = {k: v for k, v in saved.items() if k not in ("text_branch", "text_weights")}
+    assert legacy.fingerprint() == hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    assert ModelConfig.from_dict(saved) == legacy
+    changed = replace(legacy, det_dilation=False)
+    assert changed.fingerprint() != legacy.fingerprint()
+    assert ModelConfig.from_dict(asdict(changed)) == changed

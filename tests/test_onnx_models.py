@@ -58,3 +58,15 @@ def test_fast_recogniser_gives_rapidocrs_probabilities():
     flushed = session(rec.recognizer_model()).run(None, {"x": batch})[0]
     assert np.abs(flushed - reference).max() <= 1e-5
     assert rec.greedy_decode(flushed) == ["EXIT 2F"]
+
+
+def test_detector_normalisations_and_a_bad_name():
+    image = np.zeros((32, 64, 3), np.uint8)
+    image[..., 0] = 255  # red: the last channel of the BGR input
+    half = PPOCRDetector(64).prepare(image)
+    imagenet = PPOCRDetector(64, normalisation="imagenet").prepare(image)
+    assert half.shape == imagenet.shape == (1, 3, 32, 64)
+    assert np.allclose(half[0, :, 0, 0], [-1, -1, 1])
+    assert np.allclose(imagenet[0, :, 0, 0], [-0.485 / 0.229, -0.456 / 0.224, (1 - 0.406) / 0.225])
+    with pytest.raises(ValueError, match="normalisation 'rgb'"):
+        PPOCRDetector(64, normalisation="rgb")

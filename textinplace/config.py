@@ -14,6 +14,7 @@ AggregatorName = Literal["gem", "boq", "linear", "conv"]
 FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
+NormalisationName = Literal["half", "imagenet"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,9 @@ class ModelConfig:
             on the detector's features), see :mod:`textinplace.text.bridge`.
         text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
             inside the package for ``text_branch``.
+        det_dilation: dilate the detector's text regions before taking boxes (DB post-processing).
+        det_normalisation: the detector input's normalisation, ``half`` ((v/255 - 0.5)/0.5, rapidocr's)
+            or ``imagenet`` (the model's own inference config); it changes the ``ppocr`` backbone's features.
     """
 
     backbone: BackboneName = "effnet"
@@ -51,6 +55,8 @@ class ModelConfig:
     split_words: bool = True
     text_branch: TextBranchName = "off"
     text_weights: str | None = None
+    det_dilation: bool = True
+    det_normalisation: NormalisationName = "half"
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -63,6 +69,9 @@ class ModelConfig:
         if self.checkpoint:
             payload["checkpoint"] = _file_digest(checkpoint_file(self.checkpoint))
         del payload["text_branch"], payload["text_weights"]  # maps made before the text branch keep their hash
+        for name, value in BEFORE_DETECTOR_SETTINGS.items():  # and maps made before these settings keep theirs
+            if payload[name] == value:
+                del payload[name]
         if self.text_branch != "off":
             payload["text_branch"] = [
                 self.text_branch,
@@ -73,18 +82,20 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError."""
+        """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError. A dict saved before the
+        detector's dilation and normalisation were settings gets the values it was made with."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown model settings {unknown}")
-        return cls(**data)
+        return cls(**{**BEFORE_DETECTOR_SETTINGS, **data})
 
 
 TEXT_FIELDS = (
     "backbone", "det_side", "det_thresh", "det_box_thresh", "det_unclip_ratio", "rec_min_score", "split_words",
-    "text_branch", "text_weights",
+    "text_branch", "text_weights", "det_dilation", "det_normalisation",
 )
+BEFORE_DETECTOR_SETTINGS = {"det_dilation": True, "det_normalisation": "half"}  # what maps without them used
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,10 @@ from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_proba
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
 STAGE_CHANNELS = (48, 96, 192, 384)
+NORMALISATIONS = {  # name -> (mean, std) per channel of the BGR input in [0, 1]
+    "half": (np.float32(0.5), np.float32(0.5)),
+    "imagenet": (np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)),
+}
 
 
 @dataclass(frozen=True)
@@ -58,13 +62,28 @@ class PPOCRDetector:
 
     Args:
         long_side: the network input's longer side (pixels, rounded to a multiple of 32).
-        thresh, box_thresh, unclip_ratio: DB post-processing (rapidocr's defaults 0.3, 0.5, 1.6).
+        thresh, box_thresh, unclip_ratio, dilation: DB post-processing (rapidocr's defaults 0.3, 0.5, 1.6,
+            dilated text regions).
+        normalisation: ``half`` ((v/255 - 0.5)/0.5, rapidocr's) or ``imagenet`` ((v/255 - mean)/std with
+            PaddleOCR's ImageNet mean and std applied to the B, G, R channels in that order, as the
+            model's own ``inference.yml`` asks).
     """
 
-    def __init__(self, long_side: int = 960, thresh: float = 0.3, box_thresh: float = 0.5, unclip_ratio: float = 1.6):
+    def __init__(
+        self,
+        long_side: int = 960,
+        thresh: float = 0.3,
+        box_thresh: float = 0.5,
+        unclip_ratio: float = 1.6,
+        dilation: bool = True,
+        normalisation: str = "half",
+    ):
         from rapidocr.ch_ppocr_det.utils import DBPostProcess
 
+        if normalisation not in NORMALISATIONS:
+            raise ValueError(f"detector normalisation {normalisation!r}: expected one of {sorted(NORMALISATIONS)}")
         self.long_side = long_side
+        self._mean, self._std = NORMALISATIONS[normalisation]
         self._backbone, self._head = _detector_parts()
         self._post = DBPostProcess(
             thresh=thresh,
@@ -72,18 +91,21 @@ class PPOCRDetector:
             max_candidates=1000,
             unclip_ratio=unclip_ratio,
             score_mode="fast",
-            use_dilation=True,
+            use_dilation=dilation,
         )
 
     @classmethod
     def for_model(cls, model: ModelConfig) -> PPOCRDetector:
-        """The detector with ``model``'s side and DB settings."""
-        return cls(model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio)
+        """The detector with ``model``'s side, normalisation and DB settings."""
+        return cls(
+            model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio, model.det_dilation,
+            model.det_normalisation,
+        )
 
     def prepare(self, image: np.ndarray) -> np.ndarray:
-        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, (v/255 - 0.5)/0.5."""
+        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, normalised."""
         bgr = resize_long_side(image, self.long_side, multiple=32)[:, :, ::-1].astype(np.float32)
-        return np.ascontiguousarray(((bgr / 255.0 - 0.5) / 0.5).transpose(2, 0, 1)[None])
+        return np.ascontiguousarray(((bgr / 255.0 - self._mean) / self._std).transpose(2, 0, 1)[None])
 
     def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
         """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
