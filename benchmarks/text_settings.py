@@ -1,10 +1,11 @@
-"""Detector settings on ICDAR 2015 dev (images 1-250), one change at a time on top of the previous ones.
+"""Detector settings on ICDAR 2015 dev (images 1-250), one change at a time, kept when it pays.
 
     python benchmarks/text_settings.py [--images 250] [--name text_settings]
 
-Each row adds one change to the row above it, starting from the detector settings of ``ModelConfig``
-before issue 12 (side 960, rapidocr's normalisation and DB settings, dilation). Rows that differ only in
-the DB post-processing share one probability map per image. The direction classifier is not among the
+Starting from the detector settings of ``ModelConfig`` before issue 12 (side 960, rapidocr's
+normalisation and DB settings, dilation), each row tries one change on top of the changes kept so far
+and keeps it when the end-to-end h-mean rises (greedy forward selection). Rows that differ only in the
+DB post-processing share one probability map per image. The direction classifier is not among the
 changes: the project's spotter has never used it (every crop is read as cut, tall ones turned upright).
 """
 
@@ -47,13 +48,11 @@ def main() -> None:
     pairs = load_icdar_folder(require(DATA / "icdar2015-dev"))[: args.images]
     images = [load_image(image_path) for image_path, _ in pairs]
     truths = [read_icdar_gt(gt_path) for _, gt_path in pairs]
-    configs, model = [], BEFORE
-    for name, change in CHANGES:
-        model = replace(model, **change)
-        configs.append((name, model))
     maps: dict[tuple, tuple[list[np.ndarray], list[float]]] = {}
     rows, runs = [], []
-    for name, model in configs:
+    kept, best = BEFORE, -1.0
+    for name, change in CHANGES:
+        model = replace(kept, **change)
         detector = PPOCRDetector.for_model(model)
         spotter = TextSpotter.from_config(model, detector)
         key = (model.det_side, model.det_normalisation)
@@ -63,7 +62,7 @@ def main() -> None:
                 start = time.perf_counter()
                 probabilities.append(detector.probability(detector.backbone(detector.prepare(image))))
                 seconds.append(time.perf_counter() - start)
-            maps = {key: (probabilities, seconds)}  # one set in memory at a time
+            maps[key] = (probabilities, seconds)
         probabilities, map_seconds = maps[key]
         predictions, seconds = [], []
         load = os.getloadavg()[0]
@@ -74,15 +73,21 @@ def main() -> None:
             predictions.append([(np.asarray(b.quad, np.float32), b.text) for b in boxes])
         result = evaluate_spotting(predictions, truths)
         ms = round(1000 * (float(np.mean(map_seconds)) + float(np.mean(seconds))), 1)
-        run = {"change": name, "model": model.text_settings(), "ms_per_image": ms, "load_average": round(load, 2)}
-        run.update({k: result[k] for k in METRICS})
+        keep = result["e2e_hmean"] > best
+        if keep:
+            kept, best = model, result["e2e_hmean"]
+        run = {"change": name, "kept": keep, "model": model.text_settings(), "ms_per_image": ms}
+        run.update({k: result[k] for k in METRICS}, load_average=round(load, 2))
         runs.append(run)
-        rows.append([name] + [round(100 * result[k], 1) for k in METRICS] + [ms, run["load_average"]])
+        scores = [round(100 * result[k], 1) for k in METRICS]
+        rows.append([name, "yes" if keep else "no", *scores, ms, run["load_average"]])
         print(rows[-1], flush=True)
-    header = ["change (cumulative)", "det P", "det R", "det H", "e2e P", "e2e R", "e2e H", "ms/img", "load avg"]
+    header = ["change (on the kept ones)", "kept", "det P", "det R", "det H", "e2e P", "e2e R", "e2e H", "ms/img"]
+    header.append("load avg")
     table = markdown_table(header, rows) + (
         f"\n\nICDAR 2015 dev images 1-{len(images)}, words (split at the recogniser's CTC positions), IoU >= 0.5, "
-        f"no lexicon; one thread. Command: `python benchmarks/text_settings.py {' '.join(sys.argv[1:])}`"
+        f"no lexicon; one thread. Kept: {kept.text_settings()}.\n\n"
+        f"Command: `python benchmarks/text_settings.py {' '.join(sys.argv[1:])}`"
     )
     write(args.name, {"command": " ".join(sys.argv), "runs": runs}, table)
 
