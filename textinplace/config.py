@@ -217,9 +217,10 @@ def num_threads() -> int:
     always one): ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``), else one.
 
     One thread by default because a robot's CPU is never idle: a pool of N threads waits at every layer
-    for its slowest thread, so one competing process slowed the default two-thread query 2.3x here,
-    against 1.2x for one thread, which is within 15 % of two threads on an idle machine (RESULTS.md,
-    "Text branch speed"). Raise it only on a machine that runs nothing else.
+    for its slowest thread. Issue 12 measured one competing process slowing a two-thread query 2.3x and
+    a one-thread query 1.2x, one thread being 13 % slower than two on an idle machine; at load 15-20,
+    two threads took 5.4x as long as one (RESULTS.md, "Text branch speed"). Raise it only on a machine
+    that runs nothing else.
 
     Raises:
         ValueError: ``TEXTINPLACE_THREADS`` is not a positive integer.
