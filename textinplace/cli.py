@@ -271,11 +271,14 @@ def synth(
     out: Path,
     preset: Annotated[str, typer.Option(help="tiny, demo or full")] = "demo",
     seed: Annotated[int, typer.Option(help="layout and runs are deterministic for a seed")] = 0,
+    trajectories: Annotated[
+        bool, typer.Option(help="walk the query run: stream/ frames, streams.csv, some walks change floors")
+    ] = False,
 ) -> None:
     """Render a synthetic multi-floor building with scene text into OUT (the evaluation layout)."""
     from textinplace.demo import ensure_building
 
-    _run(ensure_building, out, preset, seed)
+    _run(ensure_building, out, preset, seed, trajectories)
 
 
 @app.command()

@@ -12,15 +12,17 @@ from textinplace.evaluation.run import evaluate
 DEMO_RECALLS = (1, 2, 3, 5, 10, 20)
 
 
-def ensure_building(out: Path, preset: str, seed: int) -> Path:
-    """The synthetic building at ``out`` (rendered unless a complete one is already there)."""
+def ensure_building(out: Path, preset: str, seed: int, trajectories: bool = False) -> Path:
+    """The synthetic building at ``out`` (rendered unless a complete one is already there); with
+    ``trajectories`` its query run is walked (stream/ frames and streams.csv)."""
     if (out / "meta.json").is_file():
         return out
-    from textinplace.synth import generate
+    from textinplace.synth import generate, with_trajectories
     from textinplace.text.spotter import PPOCRDetector, finds_text
 
     detector = PPOCRDetector(Config().model.det_side)
-    generate(out, preset=preset, seed=seed, has_text=lambda image: finds_text(detector, image))
+    config = with_trajectories(preset) if trajectories else preset
+    generate(out, preset=config, seed=seed, has_text=lambda image: finds_text(detector, image))
     return out
 
 

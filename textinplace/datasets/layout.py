@@ -2,14 +2,21 @@
 
 Coordinates are metres, the floor an integer, the heading degrees. The two-field names of
 VPR-methods-evaluation (``@east@north@zone@letter@...@``) are read too, with floor 0 and no heading.
+A dataset may carry ``streams.csv`` (``query,frames,seconds``): the frames that precede each query.
 """
 
 from __future__ import annotations
 
+import csv
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from textinplace.atomic import write_atomically
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+STREAMS_FILE = "streams.csv"
+STREAM_SIDES = ("database", "queries", "stream")
 
 
 class LayoutError(ValueError):
@@ -116,3 +123,89 @@ def load_eval_dataset(root: str | Path) -> EvalDataset:
         database_poses=[parse_pose(p) for p in sides["database"]],
         query_poses=[parse_pose(p) for p in sides["queries"]],
     )
+
+
+@dataclass(frozen=True)
+class StreamFrames:
+    """The frames that precede a query, oldest first (file names under ``database/``, ``queries/`` or
+    ``stream/``), and how many seconds before the query each was taken (positive, decreasing)."""
+
+    frames: tuple[str, ...]
+    seconds: tuple[float, ...]
+
+
+def stream_frame_path(root: str | Path, name: str) -> Path | None:
+    """Where a stream frame ``name`` lies: ``root/<side>/name`` for the first side that holds it, else None."""
+    for side in STREAM_SIDES:
+        path = Path(root) / side / name
+        if path.is_file():
+            return path
+    return None
+
+
+def write_streams(path: str | Path, rows: Mapping[str, StreamFrames]) -> Path:
+    """Write ``rows`` (query file name -> its stream) as ``streams.csv``, atomically, sorted by query."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(["query", "frames", "seconds"])
+            for query in sorted(rows):
+                stream = rows[query]
+                seconds = " ".join(repr(round(float(s), 3)) for s in stream.seconds)
+                writer.writerow([query, " ".join(stream.frames), seconds])
+
+    return write_atomically(path, write)
+
+
+def _stream_row(root: Path, where: str, row: dict[str, str | None], has_seconds: bool) -> tuple[str, StreamFrames]:
+    query, frames = (row.get("query") or "").strip(), (row.get("frames") or "").split()
+    if not query:
+        raise LayoutError(f"{where}: the query column is empty")
+    if not (root / "queries" / query).is_file():
+        raise LayoutError(f"{where}: query '{query}' is not a file under {root / 'queries'}")
+    for frame in frames:
+        if stream_frame_path(root, frame) is None:
+            raise LayoutError(
+                f"{where}: frame '{frame}' of query '{query}' is in none of {', '.join(f'{s}/' for s in STREAM_SIDES)}"
+            )
+    if not has_seconds:
+        return query, StreamFrames(tuple(frames), tuple(float(len(frames) - k) for k in range(len(frames))))
+    try:
+        seconds = tuple(float(s) for s in (row.get("seconds") or "").split())
+    except ValueError as error:
+        raise LayoutError(f"{where}: seconds must be numbers ({error})") from None
+    if len(seconds) != len(frames):
+        raise LayoutError(f"{where}: {len(frames)} frames but {len(seconds)} seconds; give one time per frame")
+    if any(s <= 0 for s in seconds) or any(a <= b for a, b in zip(seconds, seconds[1:])):
+        raise LayoutError(
+            f"{where}: seconds must be positive and decreasing (seconds before the query, oldest frame first)"
+        )
+    return query, StreamFrames(tuple(frames), seconds)
+
+
+def read_streams(dataset_dir: str | Path) -> dict[str, StreamFrames]:
+    """``dataset_dir/streams.csv`` as query file name -> its stream; without a ``seconds`` column the
+    frames are taken 1 s apart (the newest 1 s before the query).
+
+    Raises:
+        LayoutError: no streams.csv, no ``query``/``frames`` column, a query or frame that is not in the
+            dataset, a query listed twice, or seconds that do not fit; the message names the file and line.
+    """
+    root = Path(dataset_dir)
+    path = root / STREAMS_FILE
+    if not path.is_file():
+        raise LayoutError(f"{path}: no such file; a stream dataset lists each query's preceding frames there")
+    streams: dict[str, StreamFrames] = {}
+    with open(path, newline="") as handle:
+        reader = csv.DictReader(handle)
+        columns = reader.fieldnames or []
+        if not {"query", "frames"} <= set(columns):
+            raise LayoutError(f"{path}: the header must hold 'query' and 'frames' (and 'seconds'); found {columns}")
+        for row in reader:
+            where = f"{path}:{reader.line_num}"
+            query, stream = _stream_row(root, where, row, "seconds" in columns)
+            if query in streams:
+                raise LayoutError(f"{where}: query '{query}' is listed twice")
+            streams[query] = stream
+    return streams

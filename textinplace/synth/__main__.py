@@ -1,10 +1,11 @@
-"""``python -m textinplace.synth OUT [--preset demo] [--seed 0] [--overwrite]``: render a synthetic dataset."""
+"""``python -m textinplace.synth OUT [--preset demo] [--seed 0] [--trajectories] [--overwrite]``: render a
+synthetic dataset."""
 
 from __future__ import annotations
 
 import argparse
 
-from textinplace.synth.config import PRESETS
+from textinplace.synth.config import PRESETS, with_trajectories
 from textinplace.synth.dataset import generate
 
 
@@ -13,9 +14,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out_dir", help="folder to create (database/, queries/, gts/, counts.csv, meta.json)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="demo")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--trajectories", action="store_true", help="walk the query run (stream/, streams.csv)")
     parser.add_argument("--overwrite", action="store_true", help="replace out_dir if it holds files")
     args = parser.parse_args(argv)
-    generate(args.out_dir, preset=args.preset, seed=args.seed, overwrite=args.overwrite)
+    preset = with_trajectories(args.preset) if args.trajectories else args.preset
+    generate(args.out_dir, preset=preset, seed=args.seed, overwrite=args.overwrite)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,34 @@ GENERATOR_VERSION = "textinplace.synth/1"
 
 
 @dataclass(frozen=True)
+class TrajectoryConfig:
+    """The query run rendered as continuous walks along the corridors, one forward-facing view per frame.
+
+    A walk is ``frames_per_walk`` frames ``frame_spacing_m`` apart at ``walk_speed_mps``; the walks cover
+    each floor's paths ``coverage`` times over. A share of them ride a lift or take the stairs halfway.
+    Every ``query_every``-th frame (at least ``stream_length`` frames into its walk) is a query candidate;
+    with ``query_needs_text`` only candidates that show text (the single-frame query selection) are kept.
+    """
+
+    frame_spacing_m: float = 0.75
+    walk_speed_mps: float = 1.0
+    frames_per_walk: int = 40
+    coverage: float = 3.0
+    transition_share: float = 0.4
+    lift_share: float = 0.6
+    lift_wait_s: float = 20.0
+    lift_s_per_floor: float = 3.0
+    stair_s_per_floor: float = 25.0
+    portal_distance_m: float = 1.3
+    yaw_wobble_deg: float = 4.0
+    lateral_drift_m: float = 0.15
+    stream_length: int = 4
+    query_every: int = 5
+    query_needs_text: bool = True
+    people_clearance_m: float = 0.8
+
+
+@dataclass(frozen=True)
 class SynthConfig:
     """Parameters of a Maze-with-Text-like building and its database/query runs.
 
@@ -54,6 +82,8 @@ class SynthConfig:
     illegible_px: float = 6.0
     oblique_ratio: float = 0.35
     query_text_px: float = 8.0
+    # the query run as continuous walks (None: keyframes of four views, as in Maze-with-Text)
+    trajectory: TrajectoryConfig | None = None
 
 
 PRESETS: dict[str, SynthConfig] = {
@@ -101,3 +131,8 @@ def resolve_config(preset: str | SynthConfig, **overrides: object) -> SynthConfi
     else:
         raise ValueError(f"unknown preset '{preset}'; choose one of {', '.join(PRESETS)}")
     return replace(config, **overrides) if overrides else config
+
+
+def with_trajectories(preset: str | SynthConfig, **knobs: object) -> SynthConfig:
+    """The preset with its query run rendered as walks (:class:`TrajectoryConfig` ``knobs`` applied)."""
+    return resolve_config(preset, trajectory=TrajectoryConfig(**knobs))

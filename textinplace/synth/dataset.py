@@ -8,6 +8,11 @@ the views where text is found. Output, in the evaluation layout::
 
     OUT/database/@x@y@floor@heading@name@.jpg   OUT/queries/...   OUT/gts/<side>/<stem>.txt (ICDAR 2015)
     OUT/counts.csv   OUT/meta.json
+
+With ``config.trajectory`` the query run is walked instead (:mod:`textinplace.synth.walks`): one forward
+view per frame; the query candidates that show text go to ``OUT/queries/``, every other frame to
+``OUT/stream/``; ``OUT/streams.csv`` lists each query's preceding frames and ``OUT/walks.csv`` every frame
+of every walk in time order.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from textinplace.datasets.layout import Pose, format_name
+from textinplace.datasets.layout import STREAMS_FILE, Pose, StreamFrames, format_name, write_streams
 from textinplace.synth.building import FloorScene, Layout, build_floor, make_layout
 from textinplace.synth.camera import Camera
 from textinplace.synth.config import GENERATOR_VERSION, SynthConfig, resolve_config
@@ -31,8 +36,11 @@ from textinplace.synth.geometry import Mesh, MeshBuilder
 from textinplace.synth.groundtruth import Box, has_legible_text, icdar_lines, visible_texts
 from textinplace.synth.render import Lighting, Renderer
 from textinplace.synth.textures import string_seed
+from textinplace.synth.walks import WalkFrame, plan_walks
 
 SIDES = ("database", "queries")
+WALKED_SIDES = ("database", "queries", "stream")
+COUNT_COLUMNS = ("database", "query_candidates", "queries")
 VIEW_OFFSETS_DEG = (0.0, 90.0, 180.0, 270.0)
 SKIN = ((0.93, 0.76, 0.62), (0.78, 0.57, 0.42), (0.55, 0.38, 0.26), (0.36, 0.25, 0.18))
 
@@ -172,11 +180,21 @@ def _clutter(builder: MeshBuilder, layout: Layout, rng: np.random.Generator, avo
     return Box((x - half, y - half, 0.0), (x + half, y + half, size[2]))
 
 
-def plan_run(layout: Layout, config: SynthConfig, floor: int, side: str, seed: int) -> RunPlan:
-    """Keyframes, people, clutter and lighting of one run; the same for the same seed, floor and side."""
+def plan_run(
+    layout: Layout, config: SynthConfig, floor: int, side: str, seed: int, walked: np.ndarray | None = None
+) -> RunPlan:
+    """Keyframes, people, clutter and lighting of one run; the same for the same seed, floor and side.
+
+    ``walked`` (F, 2): the positions of the walk frames on this floor when the run is walked; the run then
+    has no keyframes, and people stand ``config.trajectory.people_clearance_m`` clear of the frames.
+    """
     rng = np.random.default_rng(string_seed("run", seed, floor, side))
-    keyframes = plan_keyframes(layout, config, side, rng)
-    positions = np.array([[k.x, k.y] for k in keyframes]).reshape(-1, 2)
+    if walked is None:
+        keyframes = plan_keyframes(layout, config, side, rng)
+        positions = np.array([[k.x, k.y] for k in keyframes]).reshape(-1, 2)
+        clearance = 1.2
+    else:
+        keyframes, positions, clearance = [], walked, config.trajectory.people_clearance_m
     builder = MeshBuilder()
     boxes: list[Box] = []
     path_length = sum(float(np.linalg.norm(np.subtract(b, a))) for a, b in layout.paths)
@@ -188,7 +206,7 @@ def plan_run(layout: Layout, config: SynthConfig, floor: int, side: str, seed: i
             point = point + rng.uniform(-1, 1, 2) * (layout.corridor_width_m / 2 - 0.35)
             if (
                 layout.walkable(*point, 0.3)
-                and _far_from(point, positions, 1.2)
+                and _far_from(point, positions, clearance)
                 and _far_from(point, np.array(people).reshape(-1, 2), 0.7)
             ):
                 people.append(point)
@@ -248,11 +266,12 @@ def _save_jpeg(path: Path, image: np.ndarray, quality: int) -> None:
 
 def counts_table(counts: dict) -> str:
     """The per-floor counts as a text table (like the paper's Table I)."""
-    rows = [(str(f), c["database"], c["query_candidates"], c["queries"]) for f, c in counts["per_floor"].items()]
-    total = counts["total"]
-    rows.append(("total", total["database"], total["query_candidates"], total["queries"]))
-    header = ("floor", "database", "query candidates", "queries kept")
-    widths = [max(len(header[i]), *(len(str(r[i])) for r in rows)) for i in range(4)]
+    keys = [k for k in (*COUNT_COLUMNS, "stream") if k in counts["total"]]
+    rows = [(str(f), *(c[k] for k in keys)) for f, c in counts["per_floor"].items()]
+    rows.append(("total", *(counts["total"][k] for k in keys)))
+    titles = {"query_candidates": "query candidates", "queries": "queries kept", "stream": "stream frames"}
+    header = ("floor", *(titles.get(k, k) for k in keys))
+    widths = [max(len(header[i]), *(len(str(r[i])) for r in rows)) for i in range(len(header))]
     lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths))]
     lines += ["  ".join(str(v).rjust(w) for v, w in zip(row, widths)) for row in rows]
     return "\n".join(lines)
@@ -270,39 +289,115 @@ def _finish(partial: Path, out_dir: Path) -> None:
         partial.rename(out_dir)
 
 
-def _render_run(
-    renderer: Renderer,
-    scene: FloorScene,
-    plan: RunPlan,
-    walls: np.ndarray,
-    config: SynthConfig,
-    seed: int,
-    has_text: Callable[[np.ndarray], bool] | None,
-    folder: Path,
-    bar: tqdm,
-) -> tuple[int, int]:
-    """Render, select and save the views of one run into ``folder``; returns (views rendered, views kept)."""
-    renderer.set_dynamic(plan.dynamic)
+@dataclass(frozen=True)
+class _Session:
+    """What every run of a dataset is rendered with: the renderer, the building's walls (W, 2, 2), the
+    settings, the query selection, the output folder and the progress bar."""
+
+    renderer: Renderer
+    walls: np.ndarray
+    config: SynthConfig
+    seed: int
+    has_text: Callable[[np.ndarray], bool] | None
+    folder: Path
+    bar: tqdm
+
+
+def _render_run(session: _Session, scene: FloorScene, plan: RunPlan) -> tuple[int, int]:
+    """Render, select and save the views of one run into ``session.folder``; returns (views rendered, views kept)."""
+    config = session.config
+    session.renderer.set_dynamic(plan.dynamic)
     short = "db" if plan.side == "database" else "q"
     rendered = kept = 0
     for k, keyframe in enumerate(plan.keyframes):
         for v, camera in enumerate(keyframe.cameras(config)):
-            rng = np.random.default_rng(string_seed("view", seed, plan.floor, plan.side, k, v))
-            image, quality = degrade(renderer.render(camera, plan.lighting), plan.side, config, rng)
-            texts = visible_texts(camera, scene.words, walls, list(plan.boxes), config)
+            rng = np.random.default_rng(string_seed("view", session.seed, plan.floor, plan.side, k, v))
+            image, quality = degrade(session.renderer.render(camera, plan.lighting), plan.side, config, rng)
+            texts = visible_texts(camera, scene.words, session.walls, list(plan.boxes), config)
             rendered += 1
-            bar.update()
-            if plan.side == "queries":
-                keep = has_text(image) if has_text else has_legible_text(texts, config.query_text_px)
-                if not keep:
-                    continue
+            session.bar.update()
+            if plan.side == "queries" and not _shows_text(image, texts, session.has_text, config):
+                continue
             kept += 1
-            heading = round(camera.yaw_deg, 1) % 360.0
-            pose = Pose(round(keyframe.x, 2), round(keyframe.y, 2), plan.floor, heading)
-            name = format_name(pose, f"f{plan.floor}_{short}_{k:04d}_{v}")
-            _save_jpeg(folder / plan.side / name, image, quality)
-            (folder / "gts" / plan.side / f"{Path(name).stem}.txt").write_text(icdar_lines(texts))
+            name = f"f{plan.floor}_{short}_{k:04d}_{v}"
+            _save_view(
+                session.folder, plan.side, keyframe.x, keyframe.y, plan.floor, camera, name, image, quality, texts
+            )
     return rendered, kept
+
+
+def _shows_text(
+    image: np.ndarray, texts: list, has_text: Callable[[np.ndarray], bool] | None, config: SynthConfig
+) -> bool:
+    """The query selection: ``has_text(image)``, or without it a legible ground-truth word."""
+    return has_text(image) if has_text else has_legible_text(texts, config.query_text_px)
+
+
+def _save_view(
+    folder: Path,
+    side: str,
+    x: float,
+    y: float,
+    floor: int,
+    camera: Camera,
+    name: str,
+    image: np.ndarray,
+    quality: int,
+    texts: list,
+) -> str:
+    """Save a view as ``folder/side/@x@y@floor@heading@name@.jpg`` with its ground truth; returns the file name."""
+    pose = Pose(round(x, 2), round(y, 2), floor, round(camera.yaw_deg, 1) % 360.0)
+    file_name = format_name(pose, name)
+    _save_jpeg(folder / side / file_name, image, quality)
+    (folder / "gts" / side / f"{Path(file_name).stem}.txt").write_text(icdar_lines(texts))
+    return file_name
+
+
+def _render_walked(
+    session: _Session, scene: FloorScene, plan: RunPlan, frames: list[WalkFrame]
+) -> dict[tuple[int, int], str]:
+    """Render the walk ``frames`` on this floor: query candidates that pass the query selection into
+    ``queries/``, every other frame into ``stream/``; returns (walk, index) -> "side/file name"."""
+    config = session.config
+    session.renderer.set_dynamic(plan.dynamic)
+    files = {}
+    for frame in frames:
+        camera = frame.camera(config)
+        rng = np.random.default_rng(string_seed("frame", session.seed, frame.walk, frame.index))
+        image, quality = degrade(session.renderer.render(camera, plan.lighting), "queries", config, rng)
+        texts = visible_texts(camera, scene.words, session.walls, list(plan.boxes), config)
+        session.bar.update()
+        query = frame.candidate and (
+            not config.trajectory.query_needs_text or _shows_text(image, texts, session.has_text, config)
+        )
+        side = "queries" if query else "stream"
+        name = _save_view(
+            session.folder, side, frame.x, frame.y, frame.floor, camera, frame.name, image, quality, texts
+        )
+        files[(frame.walk, frame.index)] = f"{side}/{name}"
+    return files
+
+
+def _write_walks(folder: Path, walks: list[list[WalkFrame]], files: dict[tuple[int, int], str], length: int) -> int:
+    """``streams.csv`` (each query's ``length`` preceding frames) and ``walks.csv`` (every frame in time
+    order: walk, index, seconds since the walk began, "side/file name"); returns the number of queries."""
+    streams = {}
+    for walk in walks:
+        for frame in walk:
+            side, name = files[(frame.walk, frame.index)].split("/", 1)
+            if side == "queries":
+                before = walk[frame.index - length : frame.index]
+                streams[name] = StreamFrames(
+                    tuple(files[(b.walk, b.index)].split("/", 1)[1] for b in before),
+                    tuple(round(frame.seconds - b.seconds, 3) for b in before),
+                )
+    write_streams(folder / STREAMS_FILE, streams)
+    with open(folder / "walks.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["walk", "index", "seconds", "file"])
+        for walk in walks:
+            writer.writerows([f.walk, f.index, f.seconds, files[(f.walk, f.index)]] for f in walk)
+    return len(streams)
 
 
 def generate(
@@ -330,15 +425,22 @@ def generate(
         raise FileExistsError(f"{out_dir} is not empty; pass overwrite=True or choose another folder")
     layout = make_layout(config, seed)
     floors = list(range(config.first_floor, config.first_floor + config.floors))
-    plans = {(f, side): plan_run(layout, config, f, side, seed) for f in floors for side in SIDES}
-    total_views = sum(len(p.keyframes) * len(VIEW_OFFSETS_DEG) for p in plans.values())
+    walks = plan_walks(layout, config, seed) if config.trajectory else []
+    walked = {f: [frame for walk in walks for frame in walk if frame.floor == f] for f in floors}
+    plans = {
+        (f, side): plan_run(layout, config, f, side, seed, _walked_positions(walked[f], side) if walks else None)
+        for f in floors
+        for side in SIDES
+    }
+    total_views = sum(len(p.keyframes) * len(VIEW_OFFSETS_DEG) for p in plans.values()) + sum(map(len, walks))
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     partial = out_dir.with_name(f".{out_dir.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
-    for side in SIDES:
+    for side in WALKED_SIDES if walks else SIDES:
         (partial / side).mkdir(parents=True)
         (partial / "gts" / side).mkdir(parents=True)
+    files: dict[tuple[int, int], str] = {}
     walls = layout.wall_segments()
     per_floor: dict[int, dict[str, int]] = {}
     try:
@@ -346,23 +448,29 @@ def generate(
             Renderer(config.image_size, config.msaa_samples) as renderer,
             tqdm(total=total_views, disable=not progress, desc="rendering", unit="view") as bar,
         ):
+            session = _Session(renderer, walls, config, seed, has_text, partial, bar)
             for floor in floors:
                 scene = build_floor(layout, floor)
                 renderer.load_scene(scene.mesh, scene.textures)
-                runs = {
-                    side: _render_run(
-                        renderer, scene, plans[(floor, side)], walls, config, seed, has_text, partial, bar
-                    )
-                    for side in SIDES
-                }
+                runs = {side: _render_run(session, scene, plans[(floor, side)]) for side in SIDES}
                 per_floor[floor] = {
                     "database": runs["database"][1],
                     "query_candidates": runs["queries"][0],
                     "queries": runs["queries"][1],
                 }
-        totals = {key: sum(c[key] for c in per_floor.values()) for key in ("database", "query_candidates", "queries")}
+                if walks:
+                    floor_files = _render_walked(session, scene, plans[(floor, "queries")], walked[floor])
+                    files.update(floor_files)
+                    sides = [f.split("/", 1)[0] for f in floor_files.values()]
+                    per_floor[floor]["query_candidates"] = sum(frame.candidate for frame in walked[floor])
+                    per_floor[floor]["queries"] = sides.count("queries")
+                    per_floor[floor]["stream"] = sides.count("stream")
+        keys = [*COUNT_COLUMNS, "stream"] if walks else COUNT_COLUMNS
+        totals = {key: sum(c[key] for c in per_floor.values()) for key in keys}
         result = {"per_floor": per_floor, "total": totals}
-        _write_summary(partial, config, seed, layout, result, has_text is not None)
+        if walks:
+            _write_walks(partial, walks, files, config.trajectory.stream_length)
+        _write_summary(partial, config, seed, layout, result, has_text is not None, walks)
         _finish(partial, out_dir)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
@@ -372,19 +480,36 @@ def generate(
     return result
 
 
-def _write_summary(folder: Path, config: SynthConfig, seed: int, layout: Layout, counts: dict, detector: bool) -> None:
+def _walked_positions(frames: list[WalkFrame], side: str) -> np.ndarray | None:
+    """The (x, y) positions (F, 2) of a floor's walk frames for the query run; None for the database."""
+    return np.array([[f.x, f.y] for f in frames]).reshape(-1, 2) if side == "queries" else None
+
+
+def _write_summary(
+    folder: Path,
+    config: SynthConfig,
+    seed: int,
+    layout: Layout,
+    counts: dict,
+    detector: bool,
+    walks: list[list[WalkFrame]],
+) -> None:
     """``counts.csv`` (one row per floor) and ``meta.json`` (how the dataset was made)."""
+    keys = list(counts["total"])
     with open(folder / "counts.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["floor", "database", "query_candidates", "queries"])
+        writer.writerow(["floor", *keys])
         for floor, c in counts["per_floor"].items():
-            writer.writerow([floor, c["database"], c["query_candidates"], c["queries"]])
+            writer.writerow([floor, *(c[k] for k in keys)])
     width, height = config.image_size
+    settings = asdict(config)
+    if config.trajectory is None:
+        del settings["trajectory"]  # a building without walks keeps the meta.json it always had
     meta = {
         "generator": GENERATOR_VERSION,
         "seed": seed,
         "preset": config.name,
-        "config": asdict(config),
+        "config": settings,
         "layout": {
             "shape": layout.shape,
             "corridor_width_m": layout.corridor_width_m,
@@ -408,4 +533,14 @@ def _write_summary(folder: Path, config: SynthConfig, seed: int, layout: Layout,
         },
         "counts": {"per_floor": {str(f): c for f, c in counts["per_floor"].items()}, "total": counts["total"]},
     }
+    if walks:
+        meta["walks"] = {
+            "walks": len(walks),
+            "changing_floors": sum(len({f.floor for f in walk}) > 1 for walk in walks),
+            "frames": sum(map(len, walks)),
+            "queries": "every query_every-th frame from stream_length on"
+            + (", if it shows text (query_selection)" if config.trajectory.query_needs_text else ""),
+            "files": "queries/ and stream/ (the other frames); streams.csv: query, frames (oldest first), seconds "
+            "before the query; walks.csv: every frame in time order",
+        }
     (folder / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
