@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from textinplace.datasets.layout import LayoutError, Pose, format_name, list_images, load_eval_dataset, parse_pose
+from textinplace.datasets.layout import (
+    LayoutError,
+    Pose,
+    StreamFrames,
+    format_name,
+    list_images,
+    load_eval_dataset,
+    parse_pose,
+    read_streams,
+    write_streams,
+)
 from textinplace.images import MAX_SIDE, ImageLoadError, load_image
 
 
@@ -81,3 +91,53 @@ def test_huge_images_are_downscaled_with_a_warning(tmp_path):
     with pytest.warns(UserWarning, match="downscaled"):
         image = load_image(path)
     assert image.shape[1] == MAX_SIDE
+
+
+def stream_dataset(tmp_path):
+    """A dataset folder with one query, two stream frames and one database image (empty files suffice)."""
+    for side, name in (("queries", "q.jpg"), ("stream", "s1.jpg"), ("stream", "s2.jpg"), ("database", "d.jpg")):
+        (tmp_path / side).mkdir(exist_ok=True)
+        (tmp_path / side / name).touch()
+    return tmp_path
+
+
+def test_streams_round_trip_and_default_seconds(tmp_path):
+    root = stream_dataset(tmp_path)
+    rows = {"q.jpg": StreamFrames(("d.jpg", "s1.jpg", "s2.jpg"), (2.25, 1.5, 0.75))}
+    write_streams(root / "streams.csv", rows)
+    assert (root / "streams.csv").read_text().splitlines() == [
+        "query,frames,seconds",
+        "q.jpg,d.jpg s1.jpg s2.jpg,2.25 1.5 0.75",
+    ]
+    assert read_streams(root) == rows
+    (root / "streams.csv").write_text("query,frames\nq.jpg,s1.jpg s2.jpg\n")
+    assert read_streams(root) == {"q.jpg": StreamFrames(("s1.jpg", "s2.jpg"), (2.0, 1.0))}
+    (root / "streams.csv").write_text("query,frames,seconds\nq.jpg,,\n")
+    assert read_streams(root) == {"q.jpg": StreamFrames((), ())}
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ("q.jpg,s1.jpg gone.jpg,2 1\n", r"streams\.csv:2: frame 'gone\.jpg' of query 'q\.jpg' is in none of"),
+        ("nope.jpg,s1.jpg,1\n", r"streams\.csv:2: query 'nope\.jpg' is not a file"),
+        ("q.jpg,s1.jpg s2.jpg,1\n", r"streams\.csv:2: 2 frames but 1 seconds"),
+        ("q.jpg,s1.jpg s2.jpg,1 2\n", r"streams\.csv:2: seconds must be positive and decreasing"),
+        ("q.jpg,s1.jpg,x\n", r"streams\.csv:2: seconds must be numbers"),
+        ("q.jpg,s1.jpg,1\nq.jpg,s2.jpg,1\n", r"streams\.csv:3: query 'q\.jpg' is listed twice"),
+    ],
+)
+def test_bad_streams_name_the_file_and_line(tmp_path, body, message):
+    root = stream_dataset(tmp_path)
+    (root / "streams.csv").write_text("query,frames,seconds\n" + body)
+    with pytest.raises(LayoutError, match=message):
+        read_streams(root)
+
+
+def test_streams_file_and_header_are_checked(tmp_path):
+    root = stream_dataset(tmp_path)
+    with pytest.raises(LayoutError, match="streams.csv: no such file"):
+        read_streams(root)
+    (root / "streams.csv").write_text("image,previous\nq.jpg,s1.jpg\n")
+    with pytest.raises(LayoutError, match="must hold 'query' and 'frames'"):
+        read_streams(root)

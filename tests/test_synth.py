@@ -1,8 +1,9 @@
-"""The synthetic Maze-with-Text generator: layout, text ground truth, determinism, panorama cutting."""
+"""The synthetic Maze-with-Text generator: layout, text ground truth, determinism, panorama cutting, walks."""
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from textinplace.datasets.layout import list_images, load_eval_dataset, parse_pose
+from textinplace.datasets.layout import list_images, load_eval_dataset, parse_pose, read_streams
 from textinplace.synth import (
     GENERATOR_VERSION,
     Renderer,
@@ -21,10 +22,12 @@ from textinplace.synth import (
     generate,
     make_layout,
     resolve_config,
+    with_trajectories,
 )
 from textinplace.synth.building import TextWord
 from textinplace.synth.camera import Camera
 from textinplace.synth.groundtruth import Box, visible_texts
+from textinplace.synth.walks import plan_walks, walk_graph
 
 TINY = resolve_config("tiny")
 GT_LINE = re.compile(r"^(-?\d+,){8}\S+$")
@@ -202,3 +205,107 @@ def test_panorama_files_keep_the_pose_layout(tmp_path):
     assert [p.heading for p in poses] == [90.0, 0.0, 270.0, 180.0]
     assert {(p.x, p.y, p.floor) for p in poses} == {(3, 4, 2)}
     assert [p.name for p in written[4:]] == [f"frame7_h{h:03d}.jpg" for h in (0, 90, 180, 270)]
+
+
+# sha256 of the tiny preset's (seed 0) sorted file names, counts.csv and meta.json as the generator wrote
+# them before the query run could be walked (commit de80c95): the default path must not move.
+TINY_SEED0_DIGEST = "5a11a77a86595278323700dd84605b8e8961b0e28ad34426baf6b2e636e8fa24"
+WALKED_TINY = with_trajectories("tiny", frames_per_walk=24, coverage=1.0, transition_share=0.5)
+
+
+def test_default_output_is_what_it_was_before_walks(tiny_dataset: tuple[Path, dict]) -> None:
+    out, _ = tiny_dataset
+    digest = hashlib.sha256("\n".join(sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())).encode())
+    for name in ("counts.csv", "meta.json"):
+        digest.update((out / name).read_bytes())
+    assert digest.hexdigest() == TINY_SEED0_DIGEST
+    assert not (out / "stream").exists() and not (out / "streams.csv").exists()
+
+
+@pytest.fixture(scope="module")
+def walked_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    require_egl()
+    out = tmp_path_factory.mktemp("synth") / "walked"
+    return out, generate(out, WALKED_TINY, seed=0, progress=False)
+
+
+def test_walked_queries_have_their_streams(walked_dataset: tuple[Path, dict]) -> None:
+    out, counts = walked_dataset
+    dataset = load_eval_dataset(out)
+    streams = read_streams(out)  # checks that every frame exists
+    assert sorted(streams) == sorted(p.name for p in dataset.queries) and len(streams) == counts["total"]["queries"] > 0
+    assert len(dataset.database) == counts["total"]["database"] == 32, "the database side is unchanged"
+    length = WALKED_TINY.trajectory.stream_length
+    step = WALKED_TINY.trajectory.frame_spacing_m / WALKED_TINY.trajectory.walk_speed_mps
+    for query, stream in streams.items():
+        walk, index = re.search(r"_walk(\d+)_(\d+)@", query).groups()
+        assert [re.search(r"_walk(\d+)_(\d+)@", f).groups() for f in stream.frames] == [
+            (walk, f"{int(index) - k:03d}") for k in range(length, 0, -1)
+        ]
+        assert stream.seconds[-1] == pytest.approx(step) and all(
+            a > b > 0 for a, b in zip(stream.seconds, stream.seconds[1:])
+        )
+    stream_files = list_images(out / "stream")
+    assert len(stream_files) == counts["total"]["stream"]
+    assert sorted(g.stem for g in (out / "gts" / "stream").glob("*.txt")) == sorted(p.stem for p in stream_files)
+    with open(out / "walks.csv") as handle:
+        frames = list(csv.DictReader(handle))
+    assert len(frames) == len(stream_files) + len(dataset.queries)
+    assert all((out / f["file"]).is_file() for f in frames)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["config"]["trajectory"]["frames_per_walk"] == 24 and meta["walks"]["changing_floors"] == 1
+
+
+def test_walks_are_deterministic_for_a_seed(walked_dataset: tuple[Path, dict], tmp_path: Path) -> None:
+    out, _ = walked_dataset
+    again = tmp_path / "again"
+    generate(again, WALKED_TINY, seed=0, progress=False)
+    first = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    assert first == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for name in ("streams.csv", "walks.csv", "meta.json", *[str(p) for p in first if "stream/" in str(p)][:3]):
+        assert (out / name).read_bytes() == (again / name).read_bytes(), name
+    other = [(f.x, f.y, f.floor) for walk in plan_walks(make_layout(WALKED_TINY, 0), WALKED_TINY, 1) for f in walk]
+    assert other != [
+        (f.x, f.y, f.floor) for walk in plan_walks(make_layout(WALKED_TINY, 0), WALKED_TINY, 0) for f in walk
+    ]
+
+
+def test_walks_follow_the_corridors_and_ride_between_floors() -> None:
+    config = with_trajectories("demo")
+    layout = make_layout(config, 0)
+    trajectory = config.trajectory
+    walks = plan_walks(layout, config, 0)
+    graph = walk_graph(layout, trajectory.portal_distance_m)
+    riding = [walk for walk in walks if len({f.floor for f in walk}) > 1]
+    assert len(riding) == round(trajectory.transition_share * len(walks)) > 0
+    for walk in walks:
+        assert len(walk) == trajectory.frames_per_walk
+        assert all(layout.walkable(f.x, f.y, config.wall_clearance_m - 1e-9) for f in walk)
+        for a, b in zip(walk, walk[1:]):
+            if a.floor == b.floor:
+                assert np.hypot(b.x - a.x, b.y - a.y) < 2 * trajectory.frame_spacing_m
+                assert b.seconds - a.seconds == pytest.approx(trajectory.frame_spacing_m / trajectory.walk_speed_mps)
+        moving = [(a, b) for a, b in zip(walk, walk[1:]) if a.floor == b.floor]
+        misses = [
+            abs((np.degrees(np.arctan2(b.y - a.y, b.x - a.x)) - a.heading_deg + 180) % 360 - 180) for a, b in moving
+        ]
+        assert np.median(misses) < 15, "the camera looks where the walk goes"
+    for walk in riding:
+        change = next(k for k in range(1, len(walk)) if walk[k].floor != walk[k - 1].floor)
+        assert trajectory.stream_length < change < len(walk) - trajectory.stream_length
+        last, first = walk[change - 1], walk[change]
+        ride_s = min(trajectory.lift_wait_s + trajectory.lift_s_per_floor, trajectory.stair_s_per_floor)
+        assert first.seconds - last.seconds >= ride_s
+        near = [
+            min(np.hypot(f.x - p[0], f.y - p[1]) for p in graph.points[list(graph.portals.values())])
+            for f in (last, first)
+        ]
+        assert max(near) < config.query_offset_m[1] + 3 * trajectory.lateral_drift_m, (
+            "a ride starts and ends at a portal"
+        )
+        assert len({f.floor for f in walk[change:]}) == 1
+
+
+def test_trajectory_knobs_are_checked() -> None:
+    with pytest.raises(ValueError, match="frames_per_walk=8"):
+        plan_walks(make_layout(TINY, 0), with_trajectories("tiny", frames_per_walk=8), 0)

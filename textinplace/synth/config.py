@@ -20,7 +20,7 @@ class TrajectoryConfig:
     frame_spacing_m: float = 0.75
     walk_speed_mps: float = 1.0
     frames_per_walk: int = 40
-    coverage: float = 3.0
+    coverage: float = 4.0
     transition_share: float = 0.4
     lift_share: float = 0.6
     lift_wait_s: float = 20.0

@@ -20,6 +20,8 @@ from textinplace.synth.textures import string_seed
 
 PORTALS = {"lift_bank": "lift", "stair": "stair"}
 WOBBLE_MEMORY = 0.8  # AR(1) coefficient of the head's yaw, pitch and roll from frame to frame
+HEADING_RADIUS = 1  # the camera looks along the path averaged over this many frames on each side
+SIDEWAYS_RADIUS = 2  # the sideways offset turns with the path averaged over this many frames on each side
 
 
 @dataclass(frozen=True)
@@ -135,9 +137,15 @@ def _random_start(graph: WalkGraph, rng: np.random.Generator) -> tuple[np.ndarra
     return graph.points[u] + rng.uniform() * (graph.points[v] - graph.points[u]), v, u
 
 
+def _smooth(values: np.ndarray, radius: int) -> np.ndarray:
+    """The moving average (N,) of ``values`` (N,) over ``radius`` samples on each side (ends repeated)."""
+    padded = np.concatenate([np.repeat(values[:1], radius), values, np.repeat(values[-1:], radius)])
+    return np.convolve(padded, np.full(2 * radius + 1, 1 / (2 * radius + 1)), mode="valid")
+
+
 def _sample(waypoints: list[np.ndarray], count: int, spacing: float, from_end: bool) -> tuple[np.ndarray, np.ndarray]:
     """``count`` points (count, 2) ``spacing`` apart along the polyline (from its start, or ending at its
-    end) and the headings (count,) degrees of the line there, smoothed over the neighbouring frames."""
+    end) and the directions (count,) radians of the line there, unwrapped (turns are continuous)."""
     corners = np.array(waypoints)
     steps = np.diff(corners, axis=0)
     keep = np.linalg.norm(steps, axis=1) > 1e-9
@@ -149,10 +157,7 @@ def _sample(waypoints: list[np.ndarray], count: int, spacing: float, from_end: b
     segment = np.clip(np.searchsorted(cumulative, s, side="right") - 1, 0, len(steps) - 1)
     along = (s - cumulative[segment]) / (cumulative[segment + 1] - cumulative[segment])
     points = corners[segment] + steps[segment] * along[:, None]
-    angles = np.unwrap(np.arctan2(steps[segment, 1], steps[segment, 0]))
-    padded = np.concatenate([angles[:1], angles, angles[-1:]])
-    smoothed = (padded[:-2] + padded[1:-1] + padded[2:]) / 3
-    return points, np.degrees(smoothed)
+    return points, np.unwrap(np.arctan2(steps[segment, 1], steps[segment, 0]))
 
 
 def _wobble(rng: np.random.Generator, count: int, std: float) -> np.ndarray:
@@ -166,14 +171,15 @@ def _wobble(rng: np.random.Generator, count: int, std: float) -> np.ndarray:
 
 
 def _place(
-    layout: Layout, config: SynthConfig, points: np.ndarray, headings: np.ndarray, rng: np.random.Generator
+    layout: Layout, config: SynthConfig, points: np.ndarray, directions: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
-    """The points (count, 2) shifted sideways off the line (one side per walk, drifting), kept walkable."""
+    """The points (count, 2) shifted sideways off the line (one side per walk, drifting; the side turns
+    with the line's ``directions`` (count,) radians, smoothed so corners are cut), kept walkable."""
     trajectory = config.trajectory
     side = rng.choice([-1.0, 1.0])
     offsets = side * (rng.uniform(*config.query_offset_m) + _wobble(rng, len(points), trajectory.lateral_drift_m))
     placed = points.copy()
-    for k, (point, heading, offset) in enumerate(zip(points, np.radians(headings), offsets)):
+    for k, (point, heading, offset) in enumerate(zip(points, _smooth(directions, SIDEWAYS_RADIUS), offsets)):
         right = np.array([np.sin(heading), -np.cos(heading)])
         for shift in (offset, 0.6 * offset, 0.3 * np.sign(offset), 0.0):
             if layout.walkable(*(point + right * shift), config.wall_clearance_m):
@@ -203,8 +209,8 @@ def _segment(
     waypoints = _wander(graph, origin, towards, came_from, length, rng)
     if ends_there:
         waypoints = waypoints[::-1]
-    points, headings = _sample(waypoints, count, spacing, from_end=ends_there)
-    return _place(layout, config, points, headings, rng), headings
+    points, directions = _sample(waypoints, count, spacing, from_end=ends_there)
+    return _place(layout, config, points, directions, rng), np.degrees(_smooth(directions, HEADING_RADIUS))
 
 
 @dataclass(frozen=True)
