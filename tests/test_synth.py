@@ -309,3 +309,12 @@ def test_walks_follow_the_corridors_and_ride_between_floors() -> None:
 def test_trajectory_knobs_are_checked() -> None:
     with pytest.raises(ValueError, match="frames_per_walk=8"):
         plan_walks(make_layout(TINY, 0), with_trajectories("tiny", frames_per_walk=8), 0)
+
+
+def test_a_building_without_walks_is_not_taken_for_one(tmp_path: Path) -> None:
+    from textinplace.demo import ensure_building
+
+    (tmp_path / "meta.json").write_text("{}")
+    assert ensure_building(tmp_path, "tiny", 0) == tmp_path
+    with pytest.raises(ValueError, match="without walks"):
+        ensure_building(tmp_path, "tiny", 0, trajectories=True)

@@ -14,8 +14,15 @@ DEMO_RECALLS = (1, 2, 3, 5, 10, 20)
 
 def ensure_building(out: Path, preset: str, seed: int, trajectories: bool = False) -> Path:
     """The synthetic building at ``out`` (rendered unless a complete one is already there); with
-    ``trajectories`` its query run is walked (stream/ frames and streams.csv)."""
+    ``trajectories`` its query run is walked (stream/ frames and streams.csv).
+
+    Raises:
+        ValueError: ``out`` holds a building with walks where none are asked for, or the other way round.
+    """
     if (out / "meta.json").is_file():
+        if trajectories != (out / "streams.csv").is_file():
+            kind = "without" if trajectories else "with"
+            raise ValueError(f"{out} holds a building {kind} walks (streams.csv); choose another folder")
         return out
     from textinplace.synth import generate, with_trajectories
     from textinplace.text.spotter import PPOCRDetector, finds_text
