@@ -378,9 +378,9 @@ def _render_walked(
     return files
 
 
-def _write_walks(folder: Path, walks: list[list[WalkFrame]], files: dict[tuple[int, int], str], length: int) -> int:
+def _write_walks(folder: Path, walks: list[list[WalkFrame]], files: dict[tuple[int, int], str], length: int) -> None:
     """``streams.csv`` (each query's ``length`` preceding frames) and ``walks.csv`` (every frame in time
-    order: walk, index, seconds since the walk began, "side/file name"); returns the number of queries."""
+    order: walk, index, seconds since the walk began, "side/file name")."""
     streams = {}
     for walk in walks:
         for frame in walk:
@@ -397,7 +397,6 @@ def _write_walks(folder: Path, walks: list[list[WalkFrame]], files: dict[tuple[i
         writer.writerow(["walk", "index", "seconds", "file"])
         for walk in walks:
             writer.writerows([f.walk, f.index, f.seconds, files[(f.walk, f.index)]] for f in walk)
-    return len(streams)
 
 
 def generate(
@@ -413,11 +412,13 @@ def generate(
     The dataset is written to a hidden sibling folder and renamed into place when complete, so an
     interrupted run leaves no half dataset. ``has_text`` (RGB uint8 (H, W, 3) -> bool) selects the queries;
     None keeps the views whose ground truth holds a legible word of at least ``config.query_text_px``.
-    Returns ``{"per_floor": {floor: {"database", "query_candidates", "queries"}}, "total": {...}}``.
+    Returns ``{"per_floor": {floor: {"database", "query_candidates", "queries"}}, "total": {...}}``; with
+    ``config.trajectory`` each also counts the ``"stream"`` frames (the walk frames that are not queries).
 
     Raises:
         FileExistsError: ``out_dir`` holds files and ``overwrite`` is False.
         RenderUnavailable: no headless OpenGL context.
+        ValueError: a :class:`TrajectoryConfig` value that cannot make walks.
     """
     config = resolve_config(preset)
     out_dir = Path(out_dir)

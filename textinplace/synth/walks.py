@@ -215,6 +215,9 @@ def _segment(
 
 @dataclass(frozen=True)
 class _WalkPart:
+    """``count`` frames of a walk on ``floor``, the first ``start_s`` seconds after the walk began; from or
+    (``ends_there``) to ``portal``, or from a random point (None)."""
+
     floor: int
     count: int
     portal: str | None
