@@ -239,7 +239,8 @@ def test_walked_queries_have_their_streams(walked_dataset: tuple[Path, dict]) ->
     step = WALKED_TINY.trajectory.frame_spacing_m / WALKED_TINY.trajectory.walk_speed_mps
     for query, stream in streams.items():
         walk, index = re.search(r"_walk(\d+)_(\d+)@", query).groups()
-        assert [re.search(r"_walk(\d+)_(\d+)@", f).groups() for f in stream.frames] == [
+        assert {side for side, _ in stream.frames} == {"stream"}
+        assert [re.search(r"_walk(\d+)_(\d+)@", f).groups() for _, f in stream.frames] == [
             (walk, f"{int(index) - k:03d}") for k in range(length, 0, -1)
         ]
         assert stream.seconds[-1] == pytest.approx(step) and all(

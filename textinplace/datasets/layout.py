@@ -2,21 +2,16 @@
 
 Coordinates are metres, the floor an integer, the heading degrees. The two-field names of
 VPR-methods-evaluation (``@east@north@zone@letter@...@``) are read too, with floor 0 and no heading.
-A dataset may carry ``streams.csv`` (``query,frames,seconds``): the frames that precede each query.
 """
 
 from __future__ import annotations
 
 import csv
-from collections.abc import Mapping
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from textinplace.atomic import write_atomically
-
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-STREAMS_FILE = "streams.csv"
-STREAM_SIDES = ("database", "queries", "stream")
 
 
 class LayoutError(ValueError):
@@ -125,87 +120,93 @@ def load_eval_dataset(root: str | Path) -> EvalDataset:
     )
 
 
+STREAMS_FILE = "streams.csv"
+STREAM_SIDES = ("database", "queries", "stream")
+
+
 @dataclass(frozen=True)
 class StreamFrames:
-    """The frames that precede a query, oldest first (file names under ``database/``, ``queries/`` or
-    ``stream/``), and how many seconds before the query each was taken (positive, decreasing)."""
+    """The frames that precede one query in its stream, oldest first.
 
-    frames: tuple[str, ...]
+    Attributes:
+        frames: (side, key) of each frame: its folder (``database``, ``queries`` or ``stream``) and its
+            path relative to that folder (the key of its map).
+        seconds: how long before the query each frame was taken (positive, decreasing).
+    """
+
+    frames: tuple[tuple[str, str], ...]
     seconds: tuple[float, ...]
 
 
-def stream_frame_path(root: str | Path, name: str) -> Path | None:
-    """Where a stream frame ``name`` lies: ``root/<side>/name`` for the first side that holds it, else None."""
-    for side in STREAM_SIDES:
-        path = Path(root) / side / name
-        if path.is_file():
-            return path
-    return None
-
-
-def write_streams(path: str | Path, rows: Mapping[str, StreamFrames]) -> Path:
-    """Write ``rows`` (query file name -> its stream) as ``streams.csv``, atomically, sorted by query."""
-
-    def write(tmp: str) -> None:
-        with open(tmp, "w", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow(["query", "frames", "seconds"])
-            for query in sorted(rows):
-                stream = rows[query]
-                seconds = " ".join(repr(round(float(s), 3)) for s in stream.seconds)
-                writer.writerow([query, " ".join(stream.frames), seconds])
-
-    return write_atomically(path, write)
-
-
-def _stream_row(root: Path, where: str, row: dict[str, str | None], has_seconds: bool) -> tuple[str, StreamFrames]:
-    query, frames = (row.get("query") or "").strip(), (row.get("frames") or "").split()
-    if not query:
-        raise LayoutError(f"{where}: the query column is empty")
-    if not (root / "queries" / query).is_file():
-        raise LayoutError(f"{where}: query '{query}' is not a file under {root / 'queries'}")
-    for frame in frames:
-        if stream_frame_path(root, frame) is None:
-            raise LayoutError(
-                f"{where}: frame '{frame}' of query '{query}' is in none of {', '.join(f'{s}/' for s in STREAM_SIDES)}"
-            )
-    if not has_seconds:
-        return query, StreamFrames(tuple(frames), tuple(float(len(frames) - k) for k in range(len(frames))))
-    try:
-        seconds = tuple(float(s) for s in (row.get("seconds") or "").split())
-    except ValueError as error:
-        raise LayoutError(f"{where}: seconds must be numbers ({error})") from None
-    if len(seconds) != len(frames):
-        raise LayoutError(f"{where}: {len(frames)} frames but {len(seconds)} seconds; give one time per frame")
-    if any(s <= 0 for s in seconds) or any(a <= b for a, b in zip(seconds, seconds[1:])):
-        raise LayoutError(
-            f"{where}: seconds must be positive and decreasing (seconds before the query, oldest frame first)"
-        )
-    return query, StreamFrames(tuple(frames), seconds)
-
-
-def read_streams(dataset_dir: str | Path) -> dict[str, StreamFrames]:
-    """``dataset_dir/streams.csv`` as query file name -> its stream; without a ``seconds`` column the
-    frames are taken 1 s apart (the newest 1 s before the query).
+def read_streams(root: str | Path) -> dict[str, StreamFrames]:
+    """``root/streams.csv`` (columns ``query``, ``frames`` and optionally ``seconds``): query key ->
+    its :class:`StreamFrames`. ``frames`` and ``seconds`` are space-separated; a frame is its file name
+    (or ``SIDE/name`` where the name is under two sides); without ``seconds`` the frames are taken one
+    second apart.
 
     Raises:
-        LayoutError: no streams.csv, no ``query``/``frames`` column, a query or frame that is not in the
-            dataset, a query listed twice, or seconds that do not fit; the message names the file and line.
+        LayoutError: a missing file or column, a query not under ``queries/``, a frame under none of
+            ``database/``, ``queries/``, ``stream/``, a query in its own stream, bad or unordered seconds.
     """
-    root = Path(dataset_dir)
+    root = Path(root)
     path = root / STREAMS_FILE
     if not path.is_file():
-        raise LayoutError(f"{path}: no such file; a stream dataset lists each query's preceding frames there")
+        raise LayoutError(f"{path}: no streams file; write one with columns query,frames[,seconds]")
+    keys = {
+        side: {p.relative_to(root / side).as_posix() for p in list_images(root / side)}
+        for side in STREAM_SIDES
+        if (root / side).is_dir()
+    }
     streams: dict[str, StreamFrames] = {}
-    with open(path, newline="") as handle:
+    with path.open(newline="", encoding="utf-8-sig") as handle:
         reader = csv.DictReader(handle)
-        columns = reader.fieldnames or []
-        if not {"query", "frames"} <= set(columns):
-            raise LayoutError(f"{path}: the header must hold 'query' and 'frames' (and 'seconds'); found {columns}")
-        for row in reader:
-            where = f"{path}:{reader.line_num}"
-            query, stream = _stream_row(root, where, row, "seconds" in columns)
-            if query in streams:
-                raise LayoutError(f"{where}: query '{query}' is listed twice")
-            streams[query] = stream
+        missing = {"query", "frames"} - set(reader.fieldnames or ())
+        if missing:
+            raise LayoutError(f"{path}: columns {sorted(missing)} are missing; expected query,frames[,seconds]")
+        for line, row in enumerate(reader, start=2):
+            where = f"{path}:{line}"
+            query, names = row["query"].strip(), row["frames"].split()
+            if query not in keys.get("queries", ()):
+                raise LayoutError(f"{where}: query '{query}' is not under {root / 'queries'}")
+            frames = []
+            for name in names:
+                side, _, key = name.partition("/")
+                if side in STREAM_SIDES and key in keys.get(side, ()):
+                    frames.append((side, key))
+                    continue
+                found = [s for s in STREAM_SIDES if name in keys.get(s, ())]
+                if not found:
+                    raise LayoutError(f"{where}: frame '{name}' is under none of database/, queries/, stream/")
+                if len(found) > 1:
+                    raise LayoutError(
+                        f"{where}: frame '{name}' is under {' and '.join(found)}; write it as SIDE/{name}"
+                    )
+                frames.append((found[0], name))
+            if ("queries", query) in frames:
+                raise LayoutError(f"{where}: query '{query}' is listed in its own stream")
+            text = (row.get("seconds") or "").split()
+            try:
+                seconds = (
+                    tuple(float(v) for v in text) if text else tuple(float(len(names) - i) for i in range(len(names)))
+                )
+            except ValueError:
+                raise LayoutError(f"{where}: seconds must be numbers, got '{row['seconds']}'") from None
+            if (
+                len(seconds) != len(names)
+                or any(s <= 0 for s in seconds)
+                or list(seconds) != sorted(seconds, reverse=True)
+            ):
+                raise LayoutError(
+                    f"{where}: expected {len(names)} positive seconds before the query, oldest (largest) first"
+                )
+            streams[query] = StreamFrames(tuple(frames), seconds)
     return streams
+
+
+def write_streams(path: str | Path, rows: Iterable[tuple[str, Sequence[str], Sequence[float]]]) -> None:
+    """Write a streams file: (query key, frame keys oldest first, seconds before the query) per row."""
+    with Path(path).open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(("query", "frames", "seconds"))
+        for query, frames, seconds in rows:
+            writer.writerow((query, " ".join(frames), " ".join(f"{s:g}" for s in seconds)))

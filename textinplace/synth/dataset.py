@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from textinplace.datasets.layout import STREAMS_FILE, Pose, StreamFrames, format_name, write_streams
+from textinplace.datasets.layout import STREAMS_FILE, Pose, format_name, write_streams
 from textinplace.synth.building import FloorScene, Layout, build_floor, make_layout
 from textinplace.synth.camera import Camera
 from textinplace.synth.config import GENERATOR_VERSION, SynthConfig, resolve_config
@@ -381,17 +381,15 @@ def _render_walked(
 def _write_walks(folder: Path, walks: list[list[WalkFrame]], files: dict[tuple[int, int], str], length: int) -> None:
     """``streams.csv`` (each query's ``length`` preceding frames) and ``walks.csv`` (every frame in time
     order: walk, index, seconds since the walk began, "side/file name")."""
-    streams = {}
+    streams = []
     for walk in walks:
         for frame in walk:
             side, name = files[(frame.walk, frame.index)].split("/", 1)
             if side == "queries":
                 before = walk[frame.index - length : frame.index]
-                streams[name] = StreamFrames(
-                    tuple(files[(b.walk, b.index)].split("/", 1)[1] for b in before),
-                    tuple(round(frame.seconds - b.seconds, 3) for b in before),
-                )
-    write_streams(folder / STREAMS_FILE, streams)
+                frames = [files[(b.walk, b.index)].split("/", 1)[1] for b in before]
+                streams.append((name, frames, [round(frame.seconds - b.seconds, 3) for b in before]))
+    write_streams(folder / STREAMS_FILE, sorted(streams))
     with open(folder / "walks.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["walk", "index", "seconds", "file"])
