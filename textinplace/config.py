@@ -38,8 +38,10 @@ class ModelConfig:
             on the detector's features), see :mod:`textinplace.text.bridge`.
         text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
             inside the package for ``text_branch``.
-        det_dilation: dilate the detector's text regions before taking boxes (DB post-processing); off
-            since issue 12 (ICDAR 2015 dev end-to-end h-mean 52.6 -> 54.1, detection 66.3 -> 69.1).
+        det_dilation: dilate the detector's text regions before taking boxes (DB post-processing). Off
+            reads more (ICDAR 2015 dev end-to-end h-mean 52.6 -> 54.1, detection 66.3 -> 69.1) and is the
+            next default, held back until the shared-backbone default (issue 13) so that every
+            benchmark table is rerun once for both.
         det_normalisation: the detector input's normalisation, ``half`` ((v/255 - 0.5)/0.5, rapidocr's)
             or ``imagenet`` (the model's own inference config); it changes the ``ppocr`` backbone's features.
     """
@@ -56,7 +58,7 @@ class ModelConfig:
     split_words: bool = True
     text_branch: TextBranchName = "off"
     text_weights: str | None = None
-    det_dilation: bool = False
+    det_dilation: bool = True
     det_normalisation: NormalisationName = "half"
 
     def text_settings(self) -> dict[str, Any]:

@@ -62,8 +62,8 @@ class PPOCRDetector:
 
     Args:
         long_side: the network input's longer side (pixels, rounded to a multiple of 32).
-        thresh, box_thresh, unclip_ratio, dilation: DB post-processing (rapidocr's 0.3, 0.5, 1.6; without
-            rapidocr's dilation of the text regions, as :class:`textinplace.config.ModelConfig`).
+        thresh, box_thresh, unclip_ratio, dilation: DB post-processing (rapidocr's defaults 0.3, 0.5, 1.6,
+            dilated text regions, as :class:`textinplace.config.ModelConfig`).
         normalisation: ``half`` ((v/255 - 0.5)/0.5, rapidocr's) or ``imagenet`` ((v/255 - mean)/std with
             PaddleOCR's ImageNet mean and std applied to the B, G, R channels in that order, as the
             model's own ``inference.yml`` asks).
@@ -75,7 +75,7 @@ class PPOCRDetector:
         thresh: float = 0.3,
         box_thresh: float = 0.5,
         unclip_ratio: float = 1.6,
-        dilation: bool = False,
+        dilation: bool = True,
         normalisation: str = "half",
     ):
         from rapidocr.ch_ppocr_det.utils import DBPostProcess
