@@ -39,7 +39,7 @@ DEFAULT_FILTERS = ",".join(RERANK.filters)
 def main(
     threads: Annotated[
         int | None,
-        typer.Option(min=1, help="threads for the networks (default: every core; 1 when other jobs share them)"),
+        typer.Option(min=1, help="threads for the networks (default 1: it holds up when other jobs share the cores)"),
     ] = None,
 ) -> None:
     """Indoor place recognition that reads scene text."""
@@ -337,11 +337,14 @@ def synth(
     out: Path,
     preset: Annotated[str, typer.Option(help="tiny, demo or full")] = "demo",
     seed: Annotated[int, typer.Option(help="layout and runs are deterministic for a seed")] = 0,
+    trajectories: Annotated[
+        bool, typer.Option(help="walk the query run: stream/ frames, streams.csv, some walks change floors")
+    ] = False,
 ) -> None:
     """Render a synthetic multi-floor building with scene text into OUT (the evaluation layout)."""
     from textinplace.demo import ensure_building
 
-    _run(ensure_building, out, preset, seed)
+    _run(ensure_building, out, preset, seed, trajectories)
 
 
 @app.command()

@@ -14,6 +14,7 @@ AggregatorName = Literal["gem", "boq", "linear", "conv"]
 FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
+NormalisationName = Literal["half", "imagenet"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,12 @@ class ModelConfig:
             on the detector's features), see :mod:`textinplace.text.bridge`.
         text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
             inside the package for ``text_branch``.
+        det_dilation: dilate the detector's text regions before taking boxes (DB post-processing). Off
+            reads more (ICDAR 2015 dev end-to-end h-mean 52.6 -> 54.1, detection 66.3 -> 69.1) and is the
+            next default, held back until the shared-backbone default (issue 13) so that every
+            benchmark table is rerun once for both.
+        det_normalisation: the detector input's normalisation, ``half`` ((v/255 - 0.5)/0.5, rapidocr's)
+            or ``imagenet`` (the model's own inference config); it changes the ``ppocr`` backbone's features.
     """
 
     backbone: BackboneName = "effnet"
@@ -51,6 +58,8 @@ class ModelConfig:
     split_words: bool = True
     text_branch: TextBranchName = "off"
     text_weights: str | None = None
+    det_dilation: bool = True
+    det_normalisation: NormalisationName = "half"
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -61,13 +70,12 @@ class ModelConfig:
         """A short hash of every field and of the checkpoint's and text weights' bytes."""
         payload = asdict(self)
         if self.checkpoint:
-            from textinplace.vpr.checkpoint import resolve_checkpoint  # a path or a shipped name
-
-            payload["checkpoint"] = _file_digest(resolve_checkpoint(self.checkpoint))
+            payload["checkpoint"] = _file_digest(checkpoint_file(self.checkpoint))
         del payload["text_branch"], payload["text_weights"]  # maps made before the text branch keep their hash
+        for name, value in BEFORE_DETECTOR_SETTINGS.items():  # and maps made before these settings keep theirs
+            if payload[name] == value:
+                del payload[name]
         if self.text_branch != "off":
-            from textinplace.text.bridge import text_weights_path
-
             payload["text_branch"] = [
                 self.text_branch,
                 _file_digest(text_weights_path(self.text_branch, self.text_weights)),
@@ -77,12 +85,13 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError."""
+        """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError. A dict saved before the
+        detector's dilation and normalisation were settings gets the values it was made with."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown model settings {unknown}")
-        return cls(**data)
+        return cls(**{**BEFORE_DETECTOR_SETTINGS, **data})
 
 
 TEXT_FIELDS = (
@@ -95,7 +104,10 @@ TEXT_FIELDS = (
     "split_words",
     "text_branch",
     "text_weights",
+    "det_dilation",
+    "det_normalisation",
 )
+BEFORE_DETECTOR_SETTINGS = {"det_dilation": True, "det_normalisation": "half"}  # what maps without them used
 
 
 @dataclass(frozen=True)
@@ -204,18 +216,60 @@ class Config:
 
 
 def num_threads() -> int:
-    """Threads for torch and onnxruntime: ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``),
-    else every core. One thread is several times faster when other jobs share the cores.
+    """Threads for torch (its OpenMP pool) and for each onnxruntime session's intra-op pool (inter-op is
+    always one): ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``), else one.
+
+    One thread by default because a robot's CPU is never idle: a pool of N threads waits at every layer
+    for its slowest thread. Issue 12 measured one competing process slowing a two-thread query 2.3x and
+    a one-thread query 1.2x, one thread being 13 % slower than two on an idle machine; at load 15-20,
+    two threads took 5.4x as long as one (RESULTS.md, "Text branch speed"). Raise it only on a machine
+    that runs nothing else.
 
     Raises:
         ValueError: ``TEXTINPLACE_THREADS`` is not a positive integer.
     """
     value = os.environ.get("TEXTINPLACE_THREADS", "")
     if not value:
-        return os.cpu_count() or 1
+        return 1
     if not value.isdigit() or int(value) < 1:
         raise ValueError(f"TEXTINPLACE_THREADS={value!r}: expected a positive number of threads")
     return int(value)
+
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"  # trained weights shipped inside the package
+
+
+def checkpoint_file(name_or_path: str) -> Path:
+    """A VPR checkpoint by path, or by the name of one shipped in :data:`WEIGHTS_DIR`.
+
+    Raises:
+        FileNotFoundError: neither (the message lists the shipped names).
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped = WEIGHTS_DIR / f"{name_or_path}.pt"
+    if shipped.is_file():
+        return shipped
+    names = sorted(p.stem for p in WEIGHTS_DIR.glob("*.pt")) if WEIGHTS_DIR.is_dir() else []
+    raise FileNotFoundError(
+        f"{name_or_path}: no such checkpoint file, nor a shipped one (shipped: {', '.join(names) or 'none'})"
+    )
+
+
+def text_weights_path(mode: str, path: str | Path | None = None) -> Path:
+    """The weights file of a text branch: ``path``, else ``textinplace/weights/text_<mode>.pt``.
+
+    Raises:
+        FileNotFoundError: no such file (the message says how to train one).
+    """
+    resolved = Path(path) if path else WEIGHTS_DIR / f"text_{mode}.pt"
+    if not resolved.is_file():
+        raise FileNotFoundError(
+            f"{resolved}: no text-branch weights for {mode!r}; train them with `textinplace train-text` "
+            "and pass the file as text_weights, or use text_branch='off'"
+        )
+    return resolved
 
 
 def _file_digest(path: Path) -> str:
