@@ -131,6 +131,7 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=24, help="requests per level")
     parser.add_argument("--workers", type=int, default=ServiceConfig().workers, help="the service's pool")
     parser.add_argument("--photos", type=int, default=8, help="distinct query photos cycled through")
+    parser.add_argument("--name", default="serving", help="results/NAME.json and .md")
     args = parser.parse_args()
     map_dir, queries = (args.map, args.queries) if args.map else default_map()
     store = MapStore.open(map_dir)
@@ -171,7 +172,7 @@ def main() -> None:
         "load_average_before": load_before,
         "load_average_after": load_average(),
     }
-    write("serving", payload, table)
+    write(args.name, payload, table)
 
 
 if __name__ == "__main__":
