@@ -145,12 +145,70 @@ class RerankConfig:
     llm: LLMConfig = field(default_factory=LLMConfig)
 
 
+IndexName = Literal["flat", "ivfpq", "hnsw"]
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """How a map searches its descriptors; recorded in the map, never part of the model's fingerprint
+    (descriptors and texts stay valid when only this changes: ``textinplace map convert``).
+
+    Attributes:
+        kind: ``flat`` (exact ``IndexFlatL2``, every descriptor in memory), ``ivfpq`` (OPQ rotation +
+            inverted lists + product-quantised codes) or ``hnsw`` (OPQ + an HNSW graph over PQ codes).
+            The compressed kinds keep the full float32 descriptors on disk, memory-mapped, and re-rank
+            their short list exactly from them.
+        code_bytes: bytes of PQ code per image (sub-quantisers of 8 bits); a multiple of 4 (OPQ output).
+        nlist: ``ivfpq`` inverted lists; 0 chooses about 4 * sqrt(n) at training (at most n / 39).
+        nprobe: ``ivfpq`` lists visited per query.
+        hnsw_m: ``hnsw`` neighbours per node.
+        ef_search: ``hnsw`` breadth of the search.
+        shortlist: candidates taken from the compressed index per wanted neighbour, re-ranked exactly.
+        min_train: the compressed kinds train once the map holds this many descriptors; a smaller map is
+            searched exactly (as ``flat``), with a warning.
+        max_train: at most this many descriptors (an even sample) train the quantisers.
+        opq_iterations: OPQ rotation updates while training (faiss's default of 50 takes minutes on 2 cores).
+    """
+
+    kind: IndexName = "flat"
+    code_bytes: int = 64
+    nlist: int = 0
+    nprobe: int = 32
+    hnsw_m: int = 32
+    ef_search: int = 128
+    shortlist: int = 4
+    min_train: int = 1000
+    max_train: int = 20_000
+    opq_iterations: int = 8
+
+    def __post_init__(self):
+        if self.kind not in ("flat", "ivfpq", "hnsw"):
+            raise ValueError(f"index kind {self.kind!r}: choose flat, ivfpq or hnsw")
+        if self.code_bytes < 4 or self.code_bytes % 4:
+            raise ValueError(f"index code_bytes={self.code_bytes}: expected a positive multiple of 4")
+        if self.min_train < 256:
+            raise ValueError(f"index min_train={self.min_train}: PQ needs at least 256 descriptors to train")
+        for name in ("nprobe", "hnsw_m", "ef_search", "shortlist", "opq_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"index {name}={getattr(self, name)}: expected a positive integer")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> IndexConfig:
+        """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown index settings {unknown}")
+        return cls(**data)
+
+
 @dataclass(frozen=True)
 class Config:
-    """The whole pipeline: the model (fixed for a map) and the re-ranking (chosen per query)."""
+    """The whole pipeline: the model (fixed for a map), the re-ranking (chosen per query) and the map's index."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
     rerank: RerankConfig = field(default_factory=RerankConfig)
+    index: IndexConfig = field(default_factory=IndexConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -177,3 +235,4 @@ def _file_digest(path: Path) -> str:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()[:16]
+

@@ -2,11 +2,14 @@
 
 ``MAP_DIR/map.sqlite`` holds one row per image (position ``idx`` in the index, the image's key,
 path, x, y, floor, heading, texts with boxes and scores, per-stage seconds) and the model's
-configuration and fingerprint; ``MAP_DIR/descriptors.faiss`` is an exact L2 index (``IndexFlatL2``).
+configuration and fingerprint, and the index settings (:class:`~textinplace.config.IndexConfig`);
+the descriptors live in the index type's files (:mod:`textinplace.mapindex`: ``descriptors.faiss`` for
+the exact ``flat`` index, memory-mapped ``descriptors.f32`` plus compressed codes for ``ivfpq``/``hnsw``).
 
-Writes go in batches: the index is written to a temporary file and renamed into place, then the rows
-are committed. Opening a map reconciles the two after an interruption, so a map on disk is never
-half written and an interrupted indexing run resumes where it stopped.
+Writes go in batches: the descriptors and index are written first (index files to a temporary file
+renamed into place), then the rows are committed. Opening a map reconciles the two after an
+interruption, so a map on disk is never half written and an interrupted indexing run resumes where it
+stopped.
 """
 
 from __future__ import annotations
@@ -17,16 +20,14 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import faiss
 import numpy as np
 
-from textinplace.atomic import write_atomically
-from textinplace.config import ModelConfig
+from textinplace.config import IndexConfig, ModelConfig
 from textinplace.datasets.layout import Pose
+from textinplace.mapindex import MapIndex, build_index, open_index
 from textinplace.text.spotter import TextBox
 
 FORMAT_VERSION = 1
-INDEX_FILE = "descriptors.faiss"
 DB_FILE = "map.sqlite"
 
 
@@ -59,7 +60,7 @@ class MapStore:
     """Open with :meth:`create` (new or matching map) or :meth:`open` (an existing map as it is)."""
 
     def __init__(
-        self, root: Path, connection: sqlite3.Connection, index: faiss.Index, model: ModelConfig, fingerprint: str
+        self, root: Path, connection: sqlite3.Connection, index: MapIndex, model: ModelConfig, fingerprint: str
     ):
         self.root = root
         self.fingerprint = fingerprint
@@ -69,11 +70,14 @@ class MapStore:
         self._keys = {row[0] for row in self._db.execute("SELECT key FROM images")}
 
     @classmethod
-    def create(cls, root: str | Path, model: ModelConfig, descriptor_dim: int) -> MapStore:
-        """Open the map at ``root`` for ``model``, creating it when absent.
+    def create(
+        cls, root: str | Path, model: ModelConfig, descriptor_dim: int, index: IndexConfig | None = None
+    ) -> MapStore:
+        """Open the map at ``root`` for ``model``, creating it when absent with ``index`` (default ``flat``).
 
         Raises:
-            MapError: the folder holds a map built with another configuration.
+            MapError: the folder holds a map built with another configuration, or with another index
+                than an ``index`` asked for.
         """
         root = Path(root)
         if (root / DB_FILE).is_file():
@@ -86,6 +90,12 @@ class MapStore:
                     f"({_describe(store.model, store.fingerprint)}); this run uses {_describe(model, wanted)}. "
                     "Use another map folder, or the map's configuration"
                 )
+            if index is not None and index != store.index.config:
+                store.close()
+                raise MapError(
+                    f"{root}: this map has the index {store.index.config.kind} ({store.index.config}); "
+                    f"asked for {index.kind}. Convert it with `textinplace map convert {root} --index {index.kind}`"
+                )
             return store
         root.mkdir(parents=True, exist_ok=True)
         connection = sqlite3.connect(root / DB_FILE)
@@ -95,12 +105,13 @@ class MapStore:
             "fingerprint": model.fingerprint(),
             "model": json.dumps(asdict(model), sort_keys=True),
             "descriptor_dim": str(descriptor_dim),
+            "index": json.dumps(asdict(index or IndexConfig()), sort_keys=True),
         }
         connection.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
         connection.commit()
-        index = faiss.IndexFlatL2(descriptor_dim)
-        _write_index(index, root / INDEX_FILE)
-        return cls(root, connection, index, model, meta["fingerprint"])
+        search = open_index(root, index or IndexConfig(), descriptor_dim)
+        search.truncate(0)  # files a removed map may have left
+        return cls(root, connection, search, model, meta["fingerprint"])
 
     @classmethod
     def open(cls, root: str | Path) -> MapStore:
@@ -122,19 +133,22 @@ class MapStore:
         except ValueError as error:
             connection.close()
             raise MapError(f"{root}: built by another version of textinplace ({error}); rebuild it") from error
-        dim = int(meta["descriptor_dim"])
-        index = faiss.read_index(str(root / INDEX_FILE)) if (root / INDEX_FILE).is_file() else faiss.IndexFlatL2(dim)
+        try:  # maps made before index types have none recorded: flat
+            settings = IndexConfig.from_dict(json.loads(meta.get("index", "{}")))
+        except (ValueError, TypeError) as error:
+            connection.close()
+            raise MapError(f"{root}: unreadable index settings ({error}); rebuild the map") from error
+        index = open_index(root, settings, int(meta["descriptor_dim"]))
         rows = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-        if index.ntotal > rows:  # the index was written, the rows never committed
-            index.remove_ids(np.arange(rows, index.ntotal, dtype=np.int64))
-            _write_index(index, root / INDEX_FILE)
-        elif index.ntotal < rows:
-            connection.execute("DELETE FROM images WHERE idx >= ?", (index.ntotal,))
+        if len(index) > rows:  # the descriptors were written, the rows never committed
+            index.truncate(rows)
+        elif len(index) < rows:
+            connection.execute("DELETE FROM images WHERE idx >= ?", (len(index),))
             connection.commit()
         return cls(root, connection, index, model, meta["fingerprint"])
 
     def __len__(self) -> int:
-        return self.index.ntotal
+        return len(self.index)
 
     def __contains__(self, key: str) -> bool:
         return key in self._keys
@@ -145,9 +159,8 @@ class MapStore:
             raise ValueError(f"{len(records)} records but {len(descriptors)} descriptors")
         if not records:
             return
-        start = self.index.ntotal
+        start = len(self.index)
         self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
-        _write_index(self.index, self.root / INDEX_FILE)
         self._db.executemany(
             "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             [
@@ -169,12 +182,12 @@ class MapStore:
         self._keys.update(r.key for r in records)
 
     def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Exact L2 k-NN: (Q, D) descriptors -> (Q, k') indices and squared distances, k' = min(k, size)."""
-        k = min(k, self.index.ntotal)
+        """L2 k-NN: (Q, D) descriptors -> (Q, k') indices and exact squared distances, k' = min(k, size);
+        a compressed index finds a short list that is re-ranked exactly."""
+        k = min(k, len(self.index))
         if k == 0:
             raise MapError(f"{self.root}: the map is empty; index some images first")
-        distances, indices = self.index.search(np.ascontiguousarray(descriptors, dtype=np.float32), k)
-        return indices, distances
+        return self.index.search(np.ascontiguousarray(descriptors, dtype=np.float32), k)
 
     def records(self, indices: Sequence[int] | None = None) -> list[MapRecord]:
         """Records by index position (all of them, in order, when ``indices`` is None)."""
@@ -186,9 +199,23 @@ class MapStore:
         rows = {row[0]: row for row in self._db.execute(f"SELECT * FROM images WHERE idx IN ({marks})", wanted)}
         return [_record(rows[i]) for i in wanted]
 
-    def descriptors(self) -> np.ndarray:
-        """All (N, D) stored descriptors, in index order."""
-        return self.index.reconstruct_n(0, self.index.ntotal) if self.index.ntotal else np.zeros((0, self.index.d))
+    def descriptors(self, rows: Sequence[int] | None = None) -> np.ndarray:
+        """The (N, D) stored descriptors of ``rows`` (all of them, in index order, when None)."""
+        return self.index.descriptors(None if rows is None else np.asarray(rows, dtype=np.int64))
+
+    def convert(self, index: IndexConfig) -> None:
+        """Rebuild the search structure as ``index`` from the stored descriptors (no extraction); the
+        new files are written beside the old ones, the switch is one committed row, then the old files go."""
+        old = self.index
+        new = build_index(self.root, index, old.descriptors())
+        settings = json.dumps(asdict(index), sort_keys=True)
+        self._db.execute("INSERT OR REPLACE INTO meta VALUES ('index', ?)", (settings,))
+        self._db.commit()
+        kept = {p.resolve() for p in new.files()}
+        for path in old.files():
+            if path.resolve() not in kept:
+                path.unlink(missing_ok=True)
+        self.index = new
 
     def close(self) -> None:
         self._db.close()
@@ -199,10 +226,6 @@ def _record(row: tuple) -> MapRecord:
     return MapRecord(
         key, path, Pose(x, y, floor, heading), [TextBox.from_dict(t) for t in json.loads(texts)], json.loads(seconds)
     )
-
-
-def _write_index(index: faiss.Index, path: Path) -> None:
-    write_atomically(path, lambda tmp: faiss.write_index(index, tmp))
 
 
 def _describe(model: ModelConfig, fingerprint: str) -> str:
