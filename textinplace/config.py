@@ -78,11 +78,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown model settings {unknown}")
-        return cls(**data)
+        return cls(**_known_fields(cls, data, "model"))
 
 
 TEXT_FIELDS = (
@@ -195,11 +191,7 @@ class IndexConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> IndexConfig:
         """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown index settings {unknown}")
-        return cls(**data)
+        return cls(**_known_fields(cls, data, "index"))
 
 
 @dataclass(frozen=True)
@@ -227,6 +219,13 @@ def num_threads() -> int:
     if not value.isdigit() or int(value) < 1:
         raise ValueError(f"TEXTINPLACE_THREADS={value!r}: expected a positive number of threads")
     return int(value)
+
+
+def _known_fields(cls: type, data: dict[str, Any], what: str) -> dict[str, Any]:
+    unknown = sorted(set(data) - {f.name for f in fields(cls)})
+    if unknown:
+        raise ValueError(f"unknown {what} settings {unknown}")
+    return data
 
 
 def _file_digest(path: Path) -> str:
