@@ -13,7 +13,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # torch first, pinned to the CPU wheel: an open range would pull a multi-GB CUDA build.
 .venv/bin/python -m pip install -q --disable-pip-version-check torch==2.13.0
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test,ray]"
 
 # Headless rendering (EGL on Mesa llvmpipe), fonts for the synthetic building, Chromium for the report test.
 debs="libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core fonts-liberation chromium"

@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from textinplace.backbones import Backbone, build_backbone
-from textinplace.config import ModelConfig, RerankConfig, num_threads
+from textinplace.config import IndexConfig, ModelConfig, RerankConfig, num_threads
 from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.images import ImageLoadError, load_image
 from textinplace.mapstore import MapError, MapRecord, MapStore
@@ -167,15 +167,24 @@ def build_map(
     model: ModelConfig | None = None,
     skip_bad: bool = False,
     progress: bool = True,
+    index: IndexConfig | None = None,
 ) -> MapStore:
     """Index every image under ``images_dir`` (named ``@x@y@floor@heading@name@.jpg``) into ``map_dir``.
 
-    Images already in the map are skipped; a map of another configuration is refused (MapError).
+    Images already in the map are skipped; a map of another configuration, or of another ``index`` than
+    one asked for, is refused (MapError). ``index`` None: the map's own, ``flat`` for a new map.
     """
     entries = image_entries(images_dir)
     extractor = Extractor(model)
-    store = MapStore.create(map_dir, extractor.model, extractor.descriptor_dim)
+    store = MapStore.create(map_dir, extractor.model, extractor.descriptor_dim, index)
     index_images(store, extractor, entries, skip_bad=skip_bad, progress=progress)
+    return store
+
+
+def convert_map(map_dir: str | Path, index: IndexConfig) -> MapStore:
+    """Rebuild the index of the map at ``map_dir`` as ``index`` from its stored descriptors (no extraction)."""
+    store = MapStore.open(map_dir)
+    store.convert(index)
     return store
 
 

@@ -12,11 +12,13 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
 app.add_typer(import_app, name="import")
+map_app = typer.Typer(no_args_is_help=True, help="Work on a built map without extracting again.")
+app.add_typer(map_app, name="map")
 console = Console(width=None if sys.stdout.isatty() else 160)  # tables stay readable in logs
 errors = Console(stderr=True)
 
@@ -29,9 +31,15 @@ TopK = Annotated[int, typer.Option("--k", help="VPR candidates re-ranked by text
 Filters = Annotated[str, typer.Option(help="comma-separated text filters, in order: digits, idf, llm")]
 ScoreOpt = Annotated[str, typer.Option(help="text score: paper, chars or fuzzy")]
 Confusions = Annotated[bool, typer.Option(help="read O/I/S/B as 0/1/5/8 inside number-like texts")]
+IndexKind = Annotated[
+    str | None,
+    typer.Option("--index", help="map index: flat (exact), ivfpq or hnsw (compressed codes, exact re-ranking)"),
+]
+CodeBytes = Annotated[int, typer.Option(help="ivfpq/hnsw: bytes of PQ code per image")]
 
 DEFAULTS = ModelConfig()
 RERANK = RerankConfig()
+INDEX = IndexConfig()
 DEFAULT_FILTERS = ",".join(RERANK.filters)
 
 
@@ -51,6 +59,10 @@ def _model(backbone: str, aggregator: str, checkpoint: str | None, det_side: int
     return ModelConfig(
         backbone=backbone, aggregator=aggregator, checkpoint=checkpoint, det_side=det_side, vpr_side=vpr_side
     )
+
+
+def _index(kind: str | None, code_bytes: int) -> IndexConfig | None:
+    return None if kind is None else _run(IndexConfig, kind=kind, code_bytes=code_bytes)
 
 
 def _filters(filters: str) -> tuple[str, ...]:
@@ -84,14 +96,41 @@ def index(
     det_side: DetSide = DEFAULTS.det_side,
     vpr_side: VprSide = DEFAULTS.vpr_side,
     skip_bad: Annotated[bool, typer.Option(help="skip unreadable images with a warning")] = False,
+    index_kind: IndexKind = None,
+    code_bytes: CodeBytes = INDEX.code_bytes,
+    ray: Annotated[
+        str | None,
+        typer.Option(
+            "--ray",
+            is_flag=False,
+            flag_value="local",
+            help="extract on Ray: alone, a local runtime on this machine; or a cluster's address (ray://HOST:10001)",
+        ),
+    ] = None,
+    workers: Annotated[int, typer.Option(help="--ray: extraction actors (one Extractor each)")] = 2,
 ) -> None:
     """Index IMAGES_DIR (files named @x@y@floor@heading@name@.jpg) into the map MAP_DIR; resumes."""
-    from textinplace.api import build_map
+    model = _model(backbone, aggregator, checkpoint, det_side, vpr_side)
+    index_config = _index(index_kind, code_bytes)
+    if ray is None:
+        from textinplace.api import build_map
 
-    store = _run(
-        build_map, images_dir, map_dir, _model(backbone, aggregator, checkpoint, det_side, vpr_side), skip_bad=skip_bad
-    )
-    console.print(f"{map_dir}: {len(store)} images, fingerprint {store.fingerprint}")
+        store = _run(build_map, images_dir, map_dir, model, skip_bad=skip_bad, index=index_config)
+    else:
+        from textinplace.distributed import build_map_on_ray
+
+        address = None if ray == "local" else ray
+        store = _run(build_map_on_ray, images_dir, map_dir, model, address, workers, skip_bad, index_config)
+    console.print(f"{map_dir}: {len(store)} images, index {store.index.config.kind}, fingerprint {store.fingerprint}")
+
+
+@map_app.command("convert")
+def map_convert(map_dir: Path, index_kind: IndexKind = INDEX.kind, code_bytes: CodeBytes = INDEX.code_bytes) -> None:
+    """Rebuild MAP_DIR's index as another type from its stored descriptors (nothing is extracted)."""
+    from textinplace.api import convert_map
+
+    store = _run(convert_map, map_dir, _index(index_kind, code_bytes))
+    console.print(f"{map_dir}: {len(store)} images, index {store.index.config}")
 
 
 @app.command()
@@ -173,12 +212,16 @@ def evaluate_command(
     cache: Annotated[Path | None, typer.Option(help="where the maps of both sides are kept")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="write the results as JSON")] = None,
     report: Annotated[Path | None, typer.Option(help="write an HTML report with figures")] = None,
+    index_kind: IndexKind = None,
+    code_bytes: CodeBytes = INDEX.code_bytes,
 ) -> None:
     """Recall@K per floor, VPR alone and re-ranked, and latency per stage, on DATASET_DIR/{database,queries}."""
     from textinplace.evaluation.run import evaluate
 
     config = Config(
-        _model(backbone, aggregator, checkpoint, det_side, vpr_side), _rerank(k, filters, score, fix_confusions)
+        _model(backbone, aggregator, checkpoint, det_side, vpr_side),
+        _rerank(k, filters, score, fix_confusions),
+        _index(index_kind, code_bytes) or IndexConfig(),
     )
     ks = _run(lambda: [int(v) for v in recall.split(",") if v.strip()])
     result = _run(evaluate, dataset_dir, config, threshold, ks, exclude, cache)

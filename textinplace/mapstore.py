@@ -68,6 +68,7 @@ class MapStore:
         self.index = index
         self.model = model
         self._keys = {row[0] for row in self._db.execute("SELECT key FROM images")}
+        self.descriptor_dim = int(self._db.execute("SELECT value FROM meta WHERE key = 'descriptor_dim'").fetchone()[0])
 
     @classmethod
     def create(
@@ -219,6 +220,17 @@ class MapStore:
 
     def close(self) -> None:
         self._db.close()
+
+
+def indexed_copy(source: MapStore, root: str | Path, index: IndexConfig, chunk: int = 50_000) -> MapStore:
+    """The map ``source`` at ``root`` with the index ``index``, brought up to date incrementally: the rows
+    it lacks are copied with their stored descriptors (nothing is extracted again)."""
+    target = MapStore.create(root, source.model, source.descriptor_dim, index)
+    missing = [i for i, record in enumerate(source.records()) if record.key not in target]
+    for start in range(0, len(missing), chunk):
+        rows = missing[start : start + chunk]
+        target.add(source.records(rows), source.descriptors(rows))
+    return target
 
 
 def _record(row: tuple) -> MapRecord:

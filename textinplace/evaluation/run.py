@@ -19,7 +19,8 @@ from textinplace.api import Extractor, Reranker, image_entries, index_images, kn
 from textinplace.config import Config
 from textinplace.datasets.layout import load_eval_dataset
 from textinplace.evaluation.recall import positives, read_exclusions, recall_at
-from textinplace.mapstore import MapStore
+from textinplace.mapindex import index_label
+from textinplace.mapstore import MapStore, indexed_copy
 
 
 def default_cache_dir(dataset_dir: Path) -> Path:
@@ -59,6 +60,11 @@ def evaluate(
         known = known_extractions(sorted(cache.glob(f"{side}-*")), config.model) if todo else None
         index_images(store, extractor, todo, progress=progress, desc=f"indexing {side}", known=known)
         stores[side] = store
+    if config.index.kind != "flat":  # a copy of the cached database map with that index: no extraction
+        flat = stores["database"]
+        copy = cache / f"database-{fingerprint}-{index_label(config.index)}"
+        stores["database"] = indexed_copy(flat, copy, config.index)
+        flat.close()
     db_records = stores["database"].records()
     query_records = stores["queries"].records()
     db_position = {r.key: i for i, r in enumerate(db_records)}
