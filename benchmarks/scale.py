@@ -51,9 +51,10 @@ def distractors(real: np.ndarray, n: int, seed: int) -> np.ndarray:
     scales = singular[:COMPONENTS] / np.sqrt(len(real) - 1)
     rest = np.sqrt(max(0.0, (singular[COMPONENTS:] ** 2).sum() / (len(real) - 1) / real.shape[1]))
     rng = np.random.default_rng(seed)
-    x = mean + (rng.standard_normal((n, len(scales))) * scales) @ directions[: len(scales)]
-    x += rest * rng.standard_normal(x.shape)
-    return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+    basis = (scales[:, None] * directions[: len(scales)]).astype(np.float32)
+    x = mean.astype(np.float32) + rng.standard_normal((n, len(scales)), dtype=np.float32) @ basis
+    x += np.float32(rest) * rng.standard_normal(x.shape, dtype=np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
 def generate(root: Path, real: np.ndarray, size: int) -> np.memmap:
@@ -88,6 +89,9 @@ def exact_knn(root: Path, rows: np.memmap, queries: np.ndarray, k: int) -> np.nd
 def build(root: Path, rows: np.memmap, real_records: list[MapRecord], source: np.ndarray, index: IndexConfig):
     """The map of ``index`` over ``rows`` with its SQLite rows, added in chunks (training on the way)."""
     store = MapStore.create(root, ModelConfig(), rows.shape[1], index)
+    timing = root / "build_s.json"
+    if len(store) == len(rows) and timing.is_file():
+        return store, json.loads(timing.read_text())
     start_s = time.perf_counter()
     for start in range(len(store), len(rows), CHUNK):
         stop = min(start + CHUNK, len(rows))
@@ -99,7 +103,9 @@ def build(root: Path, rows: np.memmap, real_records: list[MapRecord], source: np
                 record = MapRecord(f"distractor/{i}", "", pose, record.texts, {})
             records.append(record)
         store.add(records, np.ascontiguousarray(rows[start:stop]))
-    return store, time.perf_counter() - start_s
+    build_s = time.perf_counter() - start_s
+    timing.write_text(json.dumps(build_s))
+    return store, build_s
 
 
 def main() -> None:
@@ -108,6 +114,7 @@ def main() -> None:
     parser.add_argument("--index", choices=("flat", "ivfpq", "hnsw"))
     parser.add_argument("--code-bytes", type=int, default=IndexConfig().code_bytes)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--search-threads", type=int, default=1, help="faiss threads while timing the search")
     parser.add_argument("--collect", type=Path, nargs="+", help="runs' JSON files -> results/scale.{json,md}")
     args = parser.parse_args()
     if args.collect:
@@ -164,6 +171,7 @@ def main() -> None:
         disk_bytes = sum(files.values()) / size
         sqlite_bytes = files["map.sqlite"] / size
     timed = queries if size <= 200_000 or args.index != "flat" else queries[:3]
+    faiss.omp_set_num_threads(args.search_threads)  # one query at a time, as a localiser asks
     tick = time.perf_counter()
     for q in timed:
         search(q[None], K)
@@ -195,7 +203,7 @@ def main() -> None:
         "recall_flat": recalls(exact),
         "top100_overlap_with_flat": round(float(overlap), 4),
         "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "threads": faiss.omp_get_max_threads(),
+        "search_threads": args.search_threads,
         "load": os.getloadavg(),
         "machine": machine(),
     }
@@ -208,19 +216,34 @@ def table(results: list[dict]) -> str:
     """The RESULTS.md table of several runs' JSON."""
     rows = [
         [
-            f"{r['size']:,}", r["index"], r["search_ms"], r["bytes_per_image"], r["disk_bytes_per_image"],
+            f"{r['size']:,}",
+            r["index"],
+            r["search_ms"],
+            r["bytes_per_image"],
+            r["disk_bytes_per_image"],
             r["build_s"] if r["build_s"] is not None else "-",
             f"{r['recall']['vpr']['R@1']} / {r['recall_flat']['vpr']['R@1']}",
             f"{r['recall']['vpr']['R@5']} / {r['recall_flat']['vpr']['R@5']}",
             f"{r['recall']['rerank']['R@1']} / {r['recall_flat']['rerank']['R@1']}",
-            r["top100_overlap_with_flat"], r["max_rss_mb"], " ".join(f"{v:.1f}" for v in r["load"]),
+            r["top100_overlap_with_flat"],
+            r["max_rss_mb"],
+            " ".join(f"{v:.1f}" for v in r["load"]),
         ]
         for r in results
     ]
     header = [
-        "images", "index", "search ms/query (K=100)", "B/image in memory", "B/image on disk", "build s",
-        "VPR R@1 (this / flat)", "VPR R@5 (this / flat)", "re-ranked R@1 (this / flat)", "top-100 overlap",
-        "max RSS MB", "load 1/5/15 min",
+        "images",
+        "index",
+        "search ms/query (K=100)",
+        "B/image in memory",
+        "B/image on disk",
+        "build s",
+        "VPR R@1 (this / flat)",
+        "VPR R@5 (this / flat)",
+        "re-ranked R@1 (this / flat)",
+        "top-100 overlap",
+        "max RSS MB",
+        "load 1/5/15 min",
     ]
     return markdown_table(header, rows)
 

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from textinplace.api import Extractor, Localizer, build_map
 from textinplace.cli import app
-from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig
 from textinplace.datasets.layout import Pose, format_name
 from textinplace.evaluation.report import write_report
 from textinplace.evaluation.run import evaluate
@@ -65,6 +65,34 @@ def test_another_vpr_head_takes_the_texts_over(dataset, effnet_result, monkeypat
     assert other_head["latency_ms"]["sts"] == effnet_result["latency_ms"]["sts"]
     with pytest.raises(AssertionError, match="text pass"):  # other text settings read anew
         evaluate(dataset, Config(ModelConfig(backbone="effnet", det_side=640)), progress=False)
+
+
+def test_another_index_reuses_the_cached_maps_and_small_maps_search_flat(dataset, effnet_result, monkeypatch):
+    def fail(*args):
+        raise AssertionError("an image was extracted again")
+
+    monkeypatch.setattr(Extractor, "__call__", fail)
+    with pytest.warns(UserWarning, match="fewer than the 1000 ivfpq quantisers need"):
+        config = Config(ModelConfig(backbone="effnet"), index=IndexConfig(kind="ivfpq"))
+        other = evaluate(dataset, config, recall_values=(1, 5), progress=False)
+    assert other["results"] == effnet_result["results"]
+    fingerprint = ModelConfig(backbone="effnet").fingerprint()
+    copies = [p.name for p in (dataset / ".textinplace").glob(f"database-{fingerprint}-ivfpq*")]
+    assert len(copies) == 1 and MapStore.open(dataset / ".textinplace" / copies[0]).index.config.kind == "ivfpq"
+
+
+def test_map_convert_command(dataset, effnet_result, tmp_path):
+    fingerprint = ModelConfig(backbone="effnet").fingerprint()
+    map_dir = tmp_path / "map"
+    shutil.copytree(dataset / ".textinplace" / f"database-{fingerprint}", map_dir)
+    result = runner.invoke(app, ["map", "convert", str(map_dir), "--index", "hnsw", "--code-bytes", "16"])
+    assert result.exit_code == 0, result.output
+    store = MapStore.open(map_dir)
+    assert store.index.config == IndexConfig(kind="hnsw", code_bytes=16) and len(store) == 6
+    result = runner.invoke(app, ["map", "convert", str(map_dir), "--index", "pq"])
+    assert result.exit_code == 2 and "choose flat, ivfpq or hnsw" in result.output
+    result = runner.invoke(app, ["index", str(dataset / "database"), str(map_dir), "--index", "flat"])
+    assert result.exit_code == 2 and "map convert" in result.output
 
 
 def test_shared_backbone_feeds_both_branches():
