@@ -88,7 +88,10 @@ def exact_knn(root: Path, rows: np.memmap, queries: np.ndarray, k: int) -> np.nd
 
 def build(root: Path, rows: np.memmap, real_records: list[MapRecord], source: np.ndarray, index: IndexConfig):
     """The map of ``index`` over ``rows`` with its SQLite rows, added in chunks (training on the way)."""
-    store = MapStore.create(root, ModelConfig(), rows.shape[1], index)
+    existing = (root / "map.sqlite").is_file()
+    store = MapStore.create(root, ModelConfig(), rows.shape[1], None if existing else index)
+    if store.index.config != index:  # other query-time settings: no retraining (the same index file)
+        store.convert(index)
     timing = root / "build_s.json"
     if len(store) == len(rows) and timing.is_file():
         return store, json.loads(timing.read_text())
@@ -114,6 +117,8 @@ def main() -> None:
     parser.add_argument("--index", choices=("flat", "ivfpq", "hnsw"))
     parser.add_argument("--code-bytes", type=int, default=IndexConfig().code_bytes)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--nprobe", type=int, default=IndexConfig().nprobe)
+    parser.add_argument("--shortlist", type=int, default=IndexConfig().shortlist)
     parser.add_argument("--search-threads", type=int, default=1, help="faiss threads while timing the search")
     parser.add_argument("--collect", type=Path, nargs="+", help="runs' JSON files -> results/scale.{json,md}")
     args = parser.parse_args()
@@ -149,7 +154,7 @@ def main() -> None:
     source = np.concatenate([np.arange(len(real)), np.random.default_rng(0).integers(0, len(real), size - len(real))])
     exact = exact_knn(root, rows, queries, K + widest)
 
-    index = IndexConfig(kind=args.index, code_bytes=args.code_bytes)
+    index = IndexConfig(kind=args.index, code_bytes=args.code_bytes, nprobe=args.nprobe, shortlist=args.shortlist)
     if args.index == "flat":  # every descriptor in memory: IndexFlatL2 up to 10^5, streamed from the memory map above
         build_s = None
         if size <= 200_000:
