@@ -169,10 +169,10 @@ class IndexConfig:
     kind: IndexName = "flat"
     code_bytes: int = 64
     nlist: int = 0
-    nprobe: int = 32
+    nprobe: int = 64
     hnsw_m: int = 32
     ef_search: int = 128
-    shortlist: int = 4
+    shortlist: int = 16
     min_train: int = 1000
     max_train: int = 20_000
     opq_iterations: int = 8

@@ -224,8 +224,12 @@ class MapStore:
 
 def indexed_copy(source: MapStore, root: str | Path, index: IndexConfig, chunk: int = 50_000) -> MapStore:
     """The map ``source`` at ``root`` with the index ``index``, brought up to date incrementally: the rows
-    it lacks are copied with their stored descriptors (nothing is extracted again)."""
-    target = MapStore.create(root, source.model, source.descriptor_dim, index)
+    it lacks are copied with their stored descriptors (nothing is extracted again). A copy made with
+    other query-time settings (nprobe, shortlist...) is converted in place."""
+    existing = (Path(root) / DB_FILE).is_file()
+    target = MapStore.create(root, source.model, source.descriptor_dim, None if existing else index)
+    if target.index.config != index:
+        target.convert(index)
     missing = [i for i, record in enumerate(source.records()) if record.key not in target]
     for start in range(0, len(missing), chunk):
         rows = missing[start : start + chunk]
