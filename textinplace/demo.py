@@ -12,15 +12,24 @@ from textinplace.evaluation.run import evaluate
 DEMO_RECALLS = (1, 2, 3, 5, 10, 20)
 
 
-def ensure_building(out: Path, preset: str, seed: int) -> Path:
-    """The synthetic building at ``out`` (rendered unless a complete one is already there)."""
+def ensure_building(out: Path, preset: str, seed: int, trajectories: bool = False) -> Path:
+    """The synthetic building at ``out`` (rendered unless a complete one is already there); with
+    ``trajectories`` its query run is walked (stream/ frames and streams.csv).
+
+    Raises:
+        ValueError: ``out`` holds a building with walks where none are asked for, or the other way round.
+    """
     if (out / "meta.json").is_file():
+        if trajectories != (out / "streams.csv").is_file():
+            kind = "without" if trajectories else "with"
+            raise ValueError(f"{out} holds a building {kind} walks (streams.csv); choose another folder")
         return out
-    from textinplace.synth import generate
+    from textinplace.synth import generate, with_trajectories
     from textinplace.text.spotter import PPOCRDetector, finds_text
 
     detector = PPOCRDetector(Config().model.det_side)
-    generate(out, preset=preset, seed=seed, has_text=lambda image: finds_text(detector, image))
+    config = with_trajectories(preset) if trajectories else preset
+    generate(out, preset=config, seed=seed, has_text=lambda image: finds_text(detector, image))
     return out
 
 

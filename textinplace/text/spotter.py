@@ -3,26 +3,30 @@
 The detector ONNX file shipped by rapidocr is cut with ``onnx`` into the backbone (input -> four stage
 outputs, strides 4/8/16/32) and the head (stages -> text probability map). The backbone is the shared
 part M1 of the ``ppocr`` configuration; the head, the DB post-processing and the recogniser form the
-rest of the branch. Nothing is downloaded: every weight comes inside the rapidocr package.
+rest of the branch. The file's subnormal weights are flushed first (:mod:`textinplace.text.onnx_models`).
+Nothing is downloaded: every weight comes inside the rapidocr package.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 
-from textinplace.config import ModelConfig, num_threads
+from textinplace.config import ModelConfig
 from textinplace.images import resize_long_side
+from textinplace.text.onnx_models import DETECTOR_FILE, session, shipped_model
+from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
 STAGE_CHANNELS = (48, 96, 192, 384)
-DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
+NORMALISATIONS = {  # name -> (mean, std) per channel of the BGR input in [0, 1]
+    "half": (np.float32(0.5), np.float32(0.5)),
+    "imagenet": (np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)),
+}
 
 
 @dataclass(frozen=True)
@@ -41,31 +45,16 @@ class TextBox:
         return cls(str(data["text"]), float(data["score"]), tuple(tuple(map(float, p)) for p in data["quad"]))
 
 
-def rapidocr_models_dir() -> Path:
-    import rapidocr
-
-    return Path(rapidocr.__file__).resolve().parent / "models"
-
-
-def _session(model: onnx.ModelProto | str) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = num_threads()
-    options.log_severity_level = 3
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-waiting beside other work
-    payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
-    return ort.InferenceSession(payload, sess_options=options, providers=["CPUExecutionProvider"])
-
-
 @cache
 def _detector_parts() -> tuple[ort.InferenceSession, ort.InferenceSession]:
-    """The detector cut in two, in memory: (backbone session, head session)."""
-    model = onnx.load(str(rapidocr_models_dir() / DETECTOR_FILE))
+    """The detector (subnormal weights flushed) cut in two, in memory: (backbone session, head session)."""
+    model = shipped_model(DETECTOR_FILE)
     extractor = onnx.utils.Extractor(model)
     input_name = model.graph.input[0].name
     output_name = model.graph.output[0].name
     backbone = extractor.extract_model([input_name], list(STAGE_OUTPUTS))
     head = extractor.extract_model(list(STAGE_OUTPUTS), [output_name])
-    return _session(backbone), _session(head)
+    return session(backbone), session(head)
 
 
 class PPOCRDetector:
@@ -73,13 +62,28 @@ class PPOCRDetector:
 
     Args:
         long_side: the network input's longer side (pixels, rounded to a multiple of 32).
-        thresh, box_thresh, unclip_ratio: DB post-processing (rapidocr's defaults 0.3, 0.5, 1.6).
+        thresh, box_thresh, unclip_ratio, dilation: DB post-processing (rapidocr's defaults 0.3, 0.5, 1.6,
+            dilated text regions, as :class:`textinplace.config.ModelConfig`).
+        normalisation: ``half`` ((v/255 - 0.5)/0.5, rapidocr's) or ``imagenet`` ((v/255 - mean)/std with
+            PaddleOCR's ImageNet mean and std applied to the B, G, R channels in that order, as the
+            model's own ``inference.yml`` asks).
     """
 
-    def __init__(self, long_side: int = 960, thresh: float = 0.3, box_thresh: float = 0.5, unclip_ratio: float = 1.6):
+    def __init__(
+        self,
+        long_side: int = 960,
+        thresh: float = 0.3,
+        box_thresh: float = 0.5,
+        unclip_ratio: float = 1.6,
+        dilation: bool = True,
+        normalisation: str = "half",
+    ):
         from rapidocr.ch_ppocr_det.utils import DBPostProcess
 
+        if normalisation not in NORMALISATIONS:
+            raise ValueError(f"detector normalisation {normalisation!r}: expected one of {sorted(NORMALISATIONS)}")
         self.long_side = long_side
+        self._mean, self._std = NORMALISATIONS[normalisation]
         self._backbone, self._head = _detector_parts()
         self._post = DBPostProcess(
             thresh=thresh,
@@ -87,18 +91,21 @@ class PPOCRDetector:
             max_candidates=1000,
             unclip_ratio=unclip_ratio,
             score_mode="fast",
-            use_dilation=True,
+            use_dilation=dilation,
         )
 
     @classmethod
     def for_model(cls, model: ModelConfig) -> PPOCRDetector:
-        """The detector with ``model``'s side and DB settings."""
-        return cls(model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio)
+        """The detector with ``model``'s side, normalisation and DB settings."""
+        return cls(
+            model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio, model.det_dilation,
+            model.det_normalisation,
+        )
 
     def prepare(self, image: np.ndarray) -> np.ndarray:
-        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, (v/255 - 0.5)/0.5."""
+        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, normalised."""
         bgr = resize_long_side(image, self.long_side, multiple=32)[:, :, ::-1].astype(np.float32)
-        return np.ascontiguousarray(((bgr / 255.0 - 0.5) / 0.5).transpose(2, 0, 1)[None])
+        return np.ascontiguousarray(((bgr / 255.0 - self._mean) / self._std).transpose(2, 0, 1)[None])
 
     def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
         """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
@@ -116,37 +123,11 @@ class PPOCRDetector:
         return np.asarray(boxes, np.float32), list(scores)
 
 
-@cache
-def _recognizer():
-    from rapidocr import RapidOCR
-
-    logging.getLogger("RapidOCR").setLevel(logging.ERROR)
-    engine = RapidOCR(params={"Global.log_level": "error"})
-    return engine._load_rec_model()  # the PP-OCRv6 recogniser; rapidocr is pinned to 3.10.0
-
-
 def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
     """The rectified crop of a quadrilateral (4, 2) from an (H, W, 3) image; tall crops turned upright."""
     from rapidocr.utils.process_img import get_rotate_crop_image
 
     return get_rotate_crop_image(image, np.asarray(quad, np.float32))
-
-
-def recognise(crops: list[np.ndarray], quads: np.ndarray, split_words: bool) -> list[tuple[float, list[TextBox]]]:
-    """Read each BGR crop of a line quadrilateral (N, 4, 2) with the PP-OCRv6 recogniser.
-
-    Returns, per line, its confidence and one :class:`TextBox` for the line, or one per word (boxes
-    from the CTC character positions, in the image's pixels) when ``split_words``.
-    """
-    if not crops:
-        return []
-    from rapidocr.cal_rec_boxes import CalRecBoxes
-    from rapidocr.ch_ppocr_rec import TextRecInput
-
-    output = _recognizer()(TextRecInput(img=crops, return_word_box=split_words))
-    scores = [float(s) for s in output.scores]
-    words = CalRecBoxes()(crops, quads, output).word_results if split_words else None
-    return _text_boxes(output.txts, scores, words, quads)
 
 
 def _text_boxes(texts, scores: list[float], words, quads: np.ndarray) -> list[tuple[float, list[TextBox]]]:
@@ -193,10 +174,13 @@ class TextSpotter:
         quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
         bgr = np.ascontiguousarray(image[:, :, ::-1])
         crops = [crop_quad(bgr, q) for q in quads]
+        if not crops:
+            return []
         if self.branch is None:
-            lines = recognise(crops, quads, self.split_words)
+            probabilities = shipped_probabilities
         else:
-            lines = self._recognise_with_branch(crops, quads, stages, (image.shape[1], image.shape[0]))
+            probabilities = self._branch_probabilities(quads, stages, (image.shape[1], image.shape[0]))
+        lines = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
         return [
             TextBox(box.text.strip(), box.score, box.quad)
             for line_score, words in lines
@@ -205,20 +189,16 @@ class TextSpotter:
             if box.text.strip()
         ]
 
-    def _recognise_with_branch(self, crops, quads, stages, image_size) -> list[tuple[float, list[TextBox]]]:
-        """:func:`recognise` with the adapter (and bridge) between the recogniser's features and its head."""
-        if not crops:
-            return []
+    def _branch_probabilities(self, quads, stages, image_size) -> ProbabilityFn:
+        """The recogniser's probabilities through the adapter (and the bridge, on the detector's ``stages``)."""
         from textinplace.text.bridge import branch_probabilities, reading_quads, stage_maps
-        from textinplace.text.recognizer import read_crops
 
         maps = reading = None
         if self.branch.bridge is not None:
             maps = stage_maps(stages)
             network_size = (stages[0].shape[3] * 4, stages[0].shape[2] * 4)
             reading = reading_quads(quads, network_size, image_size)
-        probabilities = branch_probabilities(self.branch, maps, reading)
-        return _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
+        return branch_probabilities(self.branch, maps, reading)
 
 
 def finds_text(detector: PPOCRDetector, image: np.ndarray) -> bool:
