@@ -72,7 +72,7 @@ def test_another_index_reuses_the_cached_maps_and_small_maps_search_flat(dataset
         raise AssertionError("an image was extracted again")
 
     monkeypatch.setattr(Extractor, "__call__", fail)
-    with pytest.warns(UserWarning, match="fewer than the 1000 ivfpq quantisers need"):
+    with pytest.warns(UserWarning, match="fewer than the 1000 the ivfpq quantisers need"):
         config = Config(ModelConfig(backbone="effnet"), index=IndexConfig(kind="ivfpq"))
         other = evaluate(dataset, config, recall_values=(1, 5), progress=False)
     assert other["results"] == effnet_result["results"]

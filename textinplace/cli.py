@@ -285,7 +285,7 @@ def evaluate_command(
     config = Config(
         _model(backbone, aggregator, checkpoint, det_side, vpr_side),
         _rerank(k, filters, score, fix_confusions),
-        _index(index_kind, code_bytes) or IndexConfig(),
+        index=_index(index_kind, code_bytes) or IndexConfig(),
     )
     ks = _run(lambda: [int(v) for v in recall.split(",") if v.strip()])
     result = _run(evaluate, dataset_dir, config, threshold, ks, exclude, cache, stream=stream)
