@@ -28,7 +28,8 @@ from textinplace.config import Config
 from textinplace.datasets.layout import load_eval_dataset, read_streams
 from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
 from textinplace.fusion import update
-from textinplace.mapstore import DB_FILE, MapStore
+from textinplace.mapindex import index_label
+from textinplace.mapstore import DB_FILE, MapStore, indexed_copy
 from textinplace.stream import StreamFusion
 
 
@@ -96,6 +97,16 @@ def evaluate(
             known = known_extractions(sorted(cache.glob(f"{side}-*")), config.model)
             index_images(store, networks(), todo, progress=progress, desc=f"indexing {side}", known=known)
         stores[side] = store
+    if config.index.kind != "flat":  # a copy of the cached database map with that index: no extraction
+        flat = stores["database"]
+        copy = cache / f"database-{fingerprint}-{index_label(config.index)}"
+        stores["database"] = indexed_copy(flat, copy, config.index)
+        flat.close()
+    if config.index.kind != "flat":  # a copy of the cached database map with that index: no extraction
+        flat = stores["database"]
+        copy = cache / f"database-{fingerprint}-{index_label(config.index)}"
+        stores["database"] = indexed_copy(flat, copy, config.index)
+        flat.close()
     records = {side: store.records() for side, store in stores.items()}
     position = {side: {r.key: i for i, r in enumerate(side_records)} for side, side_records in records.items()}
     db_keys = [e.key for e in entries["database"]]
