@@ -349,11 +349,19 @@ class FloorView:
         xy = np.array([(p.x, p.y) for p in poses], dtype=np.float64).reshape(-1, 2)
         return cls(tuple(sorted(set(image_floors.tolist()))), image_floors, xy)
 
-    def frame_likelihood(self, retrieval: Retrieval, votes: Mapping[int, float], config: StreamConfig) -> np.ndarray:
-        """(F,) one frame's likelihood of each floor from its VPR top-K and its texts' floor ``votes``."""
+    def posterior(
+        self,
+        retrieval: Retrieval,
+        votes: Mapping[int, float],
+        config: StreamConfig,
+        prior: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(F,) the floor belief after one frame: ``prior`` (F,; None = uniform) times the frame's
+        likelihood of each floor from its VPR top-K and its texts' floor ``votes``."""
         weights = similarity_weights(retrieval.distances, config.vpr_temperature)
         mass = floor_mass(self.image_floors[retrieval.indices], weights, self.floors)
-        return observation_likelihood(mass, votes, self.floors, config.vpr_floor_floor, config.text_strength)
+        likelihood = observation_likelihood(mass, votes, self.floors, config.vpr_floor_floor, config.text_strength)
+        return update(np.full(len(self.floors), 1.0 / len(self.floors)) if prior is None else prior, likelihood)
 
     def confidence(self, retrieval: Retrieval, top: int, posterior: np.ndarray, config: StreamConfig) -> float:
         """Belief in the floor of database image ``top`` times the place agreement of the top-K there."""
@@ -475,8 +483,7 @@ class Localizer:
             retrieved = time.perf_counter()
             query_texts, reranked = reranker(extraction.texts, retrieval.indices)
             votes = reranker.floor_evidence.votes(query_texts)
-            likelihood = self.floor_view.frame_likelihood(retrieval, votes, self.stream_config)
-            posterior = update(np.full(len(likelihood), 1.0 / len(likelihood)), likelihood)
+            posterior = self.floor_view.posterior(retrieval, votes, self.stream_config)
             seconds = {"retrieval": retrieved - start, "rerank": time.perf_counter() - retrieved}
             return self.answer(
                 name, extraction, retrieval, query_texts, reranked, posterior, top, seconds, reranker=reranker

@@ -32,7 +32,7 @@ import numpy as np
 
 from textinplace.api import Extraction, FloorView, Localization, Localizer, Reranker, Retrieval
 from textinplace.config import StreamConfig
-from textinplace.fusion import predict, similarity_weights, update
+from textinplace.fusion import predict, similarity_weights
 from textinplace.images import ImageLoadError, load_image
 from textinplace.rerank import Reranked, rerank
 from textinplace.text.spotter import TextBox
@@ -116,8 +116,7 @@ class StreamFusion:
         elapsed = 0.0 if self.last_timestamp is None else timestamp - self.last_timestamp
         prior = predict(self.belief, elapsed, config.floor_change_per_s)
         query = self.reranker.query_texts(texts)
-        likelihood = view.frame_likelihood(retrieval, self.reranker.floor_evidence.votes(query), config)
-        posterior = update(prior, likelihood)
+        posterior = view.posterior(retrieval, self.reranker.floor_evidence.votes(query), config, prior)
 
         indices = retrieval.indices
         recent = [m for m in self.memory if timestamp - m.timestamp <= config.text_memory_s]

@@ -27,7 +27,6 @@ from textinplace.api import (
 from textinplace.config import Config
 from textinplace.datasets.layout import load_eval_dataset, read_streams
 from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
-from textinplace.fusion import update
 from textinplace.mapindex import index_label
 from textinplace.mapstore import DB_FILE, MapStore, indexed_copy
 from textinplace.stream import StreamFusion
@@ -167,8 +166,7 @@ def evaluate(
         new_ranking = ranking[reranked.order]
         vpr_rankings.append(ranking)
         rerank_rankings.append(new_ranking)
-        likelihood = view.frame_likelihood(retrievals[q], reranker.floor_evidence.votes(query_texts), config.stream)
-        single_posterior = update(np.full(len(view.floors), 1.0 / len(view.floors)), likelihood)
+        single_posterior = view.posterior(retrievals[q], reranker.floor_evidence.votes(query_texts), config.stream)
         entry = {
             "query": key,
             "floor": dataset.query_poses[q].floor,
