@@ -101,11 +101,6 @@ def evaluate(
         copy = cache / f"database-{fingerprint}-{index_label(config.index)}"
         stores["database"] = indexed_copy(flat, copy, config.index)
         flat.close()
-    if config.index.kind != "flat":  # a copy of the cached database map with that index: no extraction
-        flat = stores["database"]
-        copy = cache / f"database-{fingerprint}-{index_label(config.index)}"
-        stores["database"] = indexed_copy(flat, copy, config.index)
-        flat.close()
     records = {side: store.records() for side, store in stores.items()}
     position = {side: {r.key: i for i, r in enumerate(side_records)} for side, side_records in records.items()}
     db_keys = [e.key for e in entries["database"]]
