@@ -78,22 +78,12 @@ def stream_section(result: dict, root: Path, count: int = 4) -> str:
     rest = [q for q in with_stream if q not in fixed]
     rows = []
     for query in (fixed + rest)[:count]:
-        rerank_colour = GREEN if query["rerank_correct"] else RED
-        stream_colour = GREEN if query["stream_correct"] else RED
         carried = [t for s in query["stream_support"] for t in s["texts"]]
         rows.append(
             "<tr>"
-            + _cell(
-                thumbnail(root / "queries" / query["query"], None),
-                f"query (floor {query['floor']})",
-                query["query_texts"],
-            )
-            + _cell(
-                thumbnail(root / "database" / query["rerank_top1"], rerank_colour),
-                "one frame",
-                query["rerank_top1_texts"],
-            )
-            + _cell(thumbnail(root / "database" / query["stream_top1"], stream_colour), "stream", carried)
+            + _query_cell(root, query)
+            + _answer_cell(root, query, "rerank", "one frame", query["rerank_top1_texts"])
+            + _answer_cell(root, query, "stream", "stream", carried)
             + f'<td><img alt="floor posterior" src="{posterior_plot(query, result["floors"])}"></td>'
             + "</tr>"
         )
@@ -141,6 +131,18 @@ def _cell(uri: str, title: str, texts: list[str]) -> str:
     return f'<td><div class="t">{html.escape(title)}</div><img src="{uri}"><div class="x">{caption}</div></td>'
 
 
+def _query_cell(root: Path, query: dict) -> str:
+    return _cell(
+        thumbnail(root / "queries" / query["query"], None), f"query (floor {query['floor']})", query["query_texts"]
+    )
+
+
+def _answer_cell(root: Path, query: dict, method: str, title: str, texts: list[str]) -> str:
+    """The top-1 database image of ``method`` (``vpr``, ``rerank``, ``stream``), green when correct, red when not."""
+    colour = GREEN if query[f"{method}_correct"] else RED
+    return _cell(thumbnail(root / "database" / query[f"{method}_top1"], colour), title, texts)
+
+
 def write_report(result: dict, path: str | Path, examples: int = 8) -> Path:
     """Write the report of :func:`textinplace.evaluation.run.evaluate`'s result to ``path``."""
     root = Path(result["dataset"])
@@ -158,21 +160,11 @@ def write_report(result: dict, path: str | Path, examples: int = 8) -> Path:
     latency = "".join(f"<td>{v:.1f}</td>" for v in result["latency_ms"].values())
     figures = []
     for query in pick_examples(result["per_query"], examples):
-        vpr_colour = GREEN if query["vpr_correct"] else RED
-        rerank_colour = GREEN if query["rerank_correct"] else RED
         figures.append(
             "<tr>"
-            + _cell(
-                thumbnail(root / "queries" / query["query"], None),
-                f"query (floor {query['floor']})",
-                query["query_texts"],
-            )
-            + _cell(thumbnail(root / "database" / query["vpr_top1"], vpr_colour), "VPR top-1", query["vpr_top1_texts"])
-            + _cell(
-                thumbnail(root / "database" / query["rerank_top1"], rerank_colour),
-                "re-ranked top-1",
-                query["rerank_top1_texts"],
-            )
+            + _query_cell(root, query)
+            + _answer_cell(root, query, "vpr", "VPR top-1", query["vpr_top1_texts"])
+            + _answer_cell(root, query, "rerank", "re-ranked top-1", query["rerank_top1_texts"])
             + "</tr>"
         )
     config = result["config"]
