@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from PIL import Image
 from scenes import draw_place, write_two_floor_dataset
 from typer.testing import CliRunner
 
-from textinplace.api import Extractor, Localizer, build_map
+from textinplace.api import Extractor, Localizer, build_map, image_entries, index_images
 from textinplace.cli import app
 from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig
 from textinplace.datasets.layout import Pose, format_name
@@ -163,6 +164,27 @@ def test_indexing_resumes_and_bad_images_leave_a_consistent_map(dataset, tmp_pat
     assert len(build_map(images, tmp_path / "map", model, progress=False)) == 7
     localizer = Localizer(tmp_path / "map", RerankConfig(top_k=10))
     assert localizer.localize(draw_place(0, 3), top=1).candidates[0].pose.floor == 3
+
+
+def test_parallel_indexing_makes_the_serial_map(dataset, tmp_path):
+    images = tmp_path / "images"
+    shutil.copytree(dataset / "database", images)
+    (images / format_name(Pose(90.0, 0.0, 1, 0.0), "broken")).write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    extractor = Extractor(ModelConfig(backbone="effnet"))
+    entries = image_entries(images)
+    stores = {}
+    for workers in (1, 2):
+        store = MapStore.create(tmp_path / f"map{workers}", extractor.model, extractor.descriptor_dim)
+        with pytest.raises(ImageLoadError, match="broken"):
+            index_images(store, extractor, entries, progress=False, workers=workers)
+        with pytest.warns(UserWarning, match="broken"):
+            skipped = index_images(store, extractor, entries, skip_bad=True, progress=False, workers=workers)
+        assert [Path(s).name for s in skipped] == [e.path.name for e in entries if "broken" in e.key]
+        stores[workers] = store
+    serial, parallel = (stores[w].records() for w in (1, 2))
+    assert [r.key for r in parallel] == [r.key for r in serial] and len(serial) == 6
+    assert [r.texts for r in parallel] == [r.texts for r in serial]
+    np.testing.assert_allclose(stores[2].descriptors(), stores[1].descriptors(), atol=1e-5)
 
 
 def test_bad_folders_and_names_get_clear_messages(dataset, tmp_path):

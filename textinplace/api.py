@@ -13,8 +13,10 @@ from __future__ import annotations
 import threading
 import time
 import warnings
-from collections.abc import Collection, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from textinplace.backbones import Backbone, build_backbone
-from textinplace.config import IndexConfig, ModelConfig, RerankConfig, StreamConfig, num_threads
+from textinplace.config import IndexConfig, ModelConfig, RerankConfig, StreamConfig, num_threads, num_workers
 from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.fusion import floor_mass, observation_likelihood, place_agreement, similarity_weights, update
 from textinplace.images import ImageLoadError, load_image
@@ -98,6 +100,53 @@ def image_entries(folder: str | Path) -> list[ImageEntry]:
     return [ImageEntry(p, p.relative_to(folder).as_posix(), parse_pose(p)) for p in list_images(folder)]
 
 
+MIN_IMAGES_PER_WORKER = 32  # fewer images per process than this: starting one (~5 s) costs about what it saves
+_worker_extractor: Extractor | None = None  # a worker process's own networks (see extract_entries)
+
+
+def _start_worker(model: dict) -> None:
+    global _worker_extractor
+    _worker_extractor = Extractor(ModelConfig.from_dict(model))
+
+
+def _extract_with(extractor: Extractor, path: Path, known: Extraction | None) -> Extraction | ImageLoadError:
+    try:
+        image = load_image(path)
+    except ImageLoadError as error:
+        return error
+    return extractor(image, known)
+
+
+def _extract_in_worker(path: Path, known: Extraction | None) -> Extraction | ImageLoadError:
+    return _extract_with(_worker_extractor, path, known)
+
+
+def extract_entries(
+    extractor: Extractor,
+    entries: Sequence[ImageEntry],
+    known: Mapping[str, Extraction] | None = None,
+    workers: int = 1,
+) -> Iterator[tuple[ImageEntry, Extraction | ImageLoadError]]:
+    """Each entry with its extraction (or the ImageLoadError of an unreadable file), in the entries' order.
+
+    ``workers`` > 1: that many processes, each with its own networks of ``extractor.model`` (built once per
+    process) and :func:`~textinplace.config.num_threads` threads, extract the images; the caller stays the
+    only writer. ``known``: as in :func:`index_images`.
+    """
+    knowns = [known.get(e.key) if known else None for e in entries]
+    if workers <= 1:
+        for entry, entry_known in zip(entries, knowns):
+            yield entry, _extract_with(extractor, entry.path, entry_known)
+        return
+    pool = ProcessPoolExecutor(
+        workers, get_context("spawn"), initializer=_start_worker, initargs=(asdict(extractor.model),)
+    )
+    try:
+        yield from zip(entries, pool.map(_extract_in_worker, [e.path for e in entries], knowns))
+    finally:  # an interrupted run drops the images not yet started instead of finishing them all
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def index_images(
     store: MapStore,
     extractor: Extractor,
@@ -106,31 +155,34 @@ def index_images(
     progress: bool = True,
     desc: str = "indexing",
     known: Mapping[str, Extraction] | None = None,
+    workers: int | None = None,
 ) -> list[str]:
     """Add the entries not yet in ``store``; returns the files skipped as unreadable.
 
     Records are written in batches, so an interrupted run keeps what it finished and resumes there.
     ``known`` (key -> extraction with the same text settings, e.g. :func:`known_extractions`) spares the
-    text pass of those images.
+    text pass of those images. ``workers``: extraction processes (None: :func:`~textinplace.config.num_workers`,
+    fewer when there would be under ``MIN_IMAGES_PER_WORKER`` images per process); the map is the same either way.
 
     Raises:
         ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
     """
     todo = [e for e in entries if e.key not in store]
+    if workers is None:
+        workers = max(1, min(num_workers(), len(todo) // MIN_IMAGES_PER_WORKER))
     skipped: list[str] = []
     records: list[MapRecord] = []
     descriptors: list[np.ndarray] = []
+    bar = tqdm(total=len(todo), desc=desc, unit="img", disable=not progress or not todo)
     try:
-        for entry in tqdm(todo, desc=desc, unit="img", disable=not progress or not todo):
-            try:
-                image = load_image(entry.path)
-            except ImageLoadError as error:
+        for entry, extraction in extract_entries(extractor, todo, known, workers):
+            bar.update()
+            if isinstance(extraction, ImageLoadError):
                 if not skip_bad:
-                    raise
-                warnings.warn(str(error), stacklevel=2)
+                    raise extraction
+                warnings.warn(str(extraction), stacklevel=2)
                 skipped.append(str(entry.path))
                 continue
-            extraction = extractor(image, known.get(entry.key) if known else None)
             records.append(
                 MapRecord(entry.key, str(entry.path.resolve()), entry.pose, extraction.texts, extraction.seconds)
             )
@@ -139,6 +191,7 @@ def index_images(
                 store.add(records, np.stack(descriptors))
                 records, descriptors = [], []
     finally:
+        bar.close()
         if records:
             store.add(records, np.stack(descriptors))
     return skipped

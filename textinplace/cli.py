@@ -49,10 +49,16 @@ def main(
         int | None,
         typer.Option(min=1, help="threads for the networks (default 1: it holds up when other jobs share the cores)"),
     ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(min=1, help="processes that extract images when a map is built (default: one per core)"),
+    ] = None,
 ) -> None:
     """Indoor place recognition that reads scene text."""
     if threads:
         os.environ["TEXTINPLACE_THREADS"] = str(threads)
+    if workers:
+        os.environ["TEXTINPLACE_WORKERS"] = str(workers)
 
 
 def _model(backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int) -> ModelConfig:

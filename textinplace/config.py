@@ -287,6 +287,26 @@ def num_threads() -> int:
     return int(value)
 
 
+def num_workers() -> int:
+    """Processes that extract images in parallel when a map is built (each with :func:`num_threads`
+    threads): ``TEXTINPLACE_WORKERS`` when set (``textinplace --workers``), else the cores this process may
+    run on.
+
+    Processes, not threads: one-thread processes never wait for each other, so a busy core slows only its
+    own worker (RESULTS.md, "Text branch speed"), while a thread pool waits for its slowest thread at
+    every layer.
+
+    Raises:
+        ValueError: ``TEXTINPLACE_WORKERS`` is not a positive integer.
+    """
+    value = os.environ.get("TEXTINPLACE_WORKERS", "")
+    if not value:
+        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"TEXTINPLACE_WORKERS={value!r}: expected a positive number of processes")
+    return int(value)
+
+
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"  # trained weights shipped inside the package
 
 

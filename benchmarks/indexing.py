@@ -1,0 +1,85 @@
+"""Indexing throughput of the default configuration, one extraction process against one per core, side by
+side, on an idle machine and beside a busy process (issue 12's target: 5 images per second).
+
+    python benchmarks/indexing.py [--images 96] [--rounds 2] [--workers 1,2]
+
+Indexes the first N database images of IE Tower dev (1280x720, imported under TEXTINPLACE_WORK) into a
+fresh map per run, timed from the call to the last record written (the worker processes' start
+included). The configurations take turns within each round (alternating which goes first); the busy
+phase adds one process that keeps a core busy (``python -c "while True: pass"``). The load average
+before each run is recorded: other work on the machine inflates every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from common import DATA, WORK, markdown_table, require, write
+
+from textinplace.api import Extractor, image_entries, index_images
+from textinplace.config import ModelConfig
+from textinplace.mapstore import MapStore
+
+
+def images_per_second(extractor: Extractor, entries: list, workers: int) -> float:
+    with tempfile.TemporaryDirectory() as folder:
+        store = MapStore.create(Path(folder) / "map", extractor.model, extractor.descriptor_dim)
+        start = time.perf_counter()
+        index_images(store, extractor, entries, progress=False, workers=workers)
+        seconds = time.perf_counter() - start
+        assert len(store) == len(entries)
+        store.close()
+    return len(entries) / seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--images", type=int, default=96)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--workers", default="1,2")
+    parser.add_argument("--name", default="indexing")
+    args = parser.parse_args()
+    dataset = WORK / "ie-tower"
+    if not (dataset / "database").is_dir():
+        from textinplace.datasets.importers import import_ie_tower
+
+        import_ie_tower(require(DATA / "ie-tower-dev"), dataset, window=5)
+    entries = image_entries(dataset / "database")[: args.images]
+    extractor = Extractor(ModelConfig())
+    choices = [int(w) for w in args.workers.split(",")]
+    rates: dict[tuple[int, bool], list[float]] = {}
+    phases = []
+    for round_ in range(args.rounds):
+        for busy in (False, True):
+            extra = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+            try:
+                for workers in choices if round_ % 2 == 0 else choices[::-1]:
+                    load = os.getloadavg()[0]
+                    rate = images_per_second(extractor, entries, workers)
+                    rates.setdefault((workers, busy), []).append(rate)
+                    phases.append({"round": round_, "busy": busy, "workers": workers, "load_average": round(load, 2),
+                                   "images_per_s": round(rate, 2)})
+                    print(phases[-1], flush=True)
+            finally:
+                if extra is not None:
+                    extra.kill()
+    rows, runs = [], {}
+    for workers in choices:
+        idle, busy = (float(np.median(rates[(workers, b)])) for b in (False, True))
+        runs[workers] = {"idle_images_per_s": round(idle, 2), "busy_images_per_s": round(busy, 2)}
+        rows.append([workers, os.environ.get("TEXTINPLACE_THREADS", "1"), round(idle, 2), round(busy, 2)])
+    header = ["extraction processes", "threads each", "images/s idle (median)", "images/s beside a busy process"]
+    table = markdown_table(header, rows)
+    write(args.name, {"images": len(entries), "rounds": args.rounds, "runs": runs, "phases": phases,
+                      "command": "python benchmarks/indexing.py " + " ".join(sys.argv[1:])}, table)
+
+
+if __name__ == "__main__":
+    main()
