@@ -40,14 +40,19 @@ def time_queries(backbone: str, det_side: int, database: Path, queries: list[Pat
         store.close()
         size = sum(f.stat().st_size for f in (Path(folder) / "map").iterdir())
         localizer = Localizer(Path(folder) / "map", RerankConfig())
-        seconds = [localizer.localize(load_image(q), top=1).seconds for q in queries]
+        seconds, walls = [], []
+        for query in queries:
+            image = load_image(query)
+            start = time.perf_counter()
+            seconds.append(localizer.localize(image, top=1).seconds)
+            walls.append(time.perf_counter() - start)
     stages = {
         stage: round(1000 * float(np.mean([s[stage] for s in seconds])), 1)
         for stage in ("extraction", "retrieval", "sts", "rerank")
     }
     return {
         "ms": stages,
-        "total_ms": round(sum(stages.values()), 1),
+        "total_ms": round(1000 * float(np.mean(walls)), 1),  # the call's wall time: the branches run side by side
         "index_images_per_s": round(len(entries) / indexing_s, 2),
         "map_bytes_per_image": int(size / len(entries)),
         "database_images": len(entries),

@@ -1,6 +1,6 @@
 """Streams (issue 10): each query answered after the frames that precede it, against one frame alone.
 
-    python benchmarks/streams.py [--sets ie_tower,corridor,synthetic] [--synthetic DIR] [--tune]
+    python benchmarks/streams.py [--sets ie_tower,corridor,synthetic] [--synthetic DIR] [--tune] [--det-side N]
 
 IE Tower dev: the stream is the query's own video's 4 preceding frames (1 s apart; gallery frames). Two
 protocols: the authors' split with only the stream's own frames excluded, and the +-5 window, where
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from common import DATA, WORK, markdown_table, require, write
 
-from textinplace.config import Config, StreamConfig
+from textinplace.config import Config, ModelConfig, StreamConfig
 from textinplace.datasets.importers import import_ie_tower, import_vpr_bench
 from textinplace.datasets.layout import list_images, parse_pose, read_streams, write_streams
 from textinplace.evaluation.recall import read_exclusion_pairs
@@ -73,10 +73,10 @@ def floor_subset(full: Path, out: Path, floors: set[int]) -> Path:
     return out
 
 
-def run(dataset: Path, stream: StreamConfig, exclude: Path | None, cache: Path) -> dict:
+def run(dataset: Path, stream: StreamConfig, exclude: Path | None, cache: Path, model: ModelConfig) -> dict:
     return evaluate(
         dataset,
-        Config(stream=stream),
+        Config(model=model, stream=stream),
         recall_values=(1, 5),
         exclude=exclude,
         cache_dir=cache,
@@ -104,12 +104,12 @@ def summary(result: dict) -> dict:
     }
 
 
-def tune(dataset: Path, exclude: Path, cache: Path) -> StreamConfig:
+def tune(dataset: Path, exclude: Path, cache: Path, model: ModelConfig) -> StreamConfig:
     """The grid point with the best sum of stream R@1 over both protocols on ``dataset`` (ties: the first)."""
     best, best_score = StreamConfig(), -1.0
     for values in itertools.product(*GRID.values()):
         config = StreamConfig(**dict(zip(GRID, values)))
-        scores = [run(dataset, config, e, cache)["results"]["all"]["stream"]["R@1"] for e in (None, exclude)]
+        scores = [run(dataset, config, e, cache, model)["results"]["all"]["stream"]["R@1"] for e in (None, exclude)]
         print("tune", dict(zip(GRID, values)), scores, flush=True)
         if sum(scores) > best_score:
             best, best_score = config, sum(scores)
@@ -121,15 +121,17 @@ def main() -> None:
     parser.add_argument("--sets", default="ie_tower,corridor,synthetic")
     parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
     parser.add_argument("--tune", action="store_true", help="choose the fusion settings on the IE Tower tune floors")
+    parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the detector's input side")
     parser.add_argument("--name", default="streams")
     args = parser.parse_args()
+    model = ModelConfig(det_side=args.det_side)
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     rows, runs = [], []
     base = StreamConfig()
 
     def add(set_name: str, protocol: str, dataset: Path, exclude: Path | None, cache: Path) -> None:
         for label, overrides in ABLATION.items():
-            result = summary(run(dataset, replace(base, **overrides), exclude, cache))
+            result = summary(run(dataset, replace(base, **overrides), exclude, cache, model))
             runs.append({"set": set_name, "protocol": protocol, "fusion": label, **result})
             at95 = result["answered_at_95_precision"]
             rows.append(
@@ -164,7 +166,7 @@ def main() -> None:
             "dev": full,
         }
         if args.tune:
-            base = tune(subsets["tune"], subsets["tune"] / f"exclude_window{WINDOW}.csv", cache)
+            base = tune(subsets["tune"], subsets["tune"] / f"exclude_window{WINDOW}.csv", cache, model)
             print("chosen", base, flush=True)
         for name, dataset in subsets.items():
             add(f"IE Tower {name}", "split", dataset, None, cache)
@@ -192,7 +194,8 @@ def main() -> None:
         "answered at 95 % precision (stream)",
         "fusion ms/frame",
     ]
-    write(args.name, {"stream_config": vars(base), "runs": runs}, markdown_table(header, rows))
+    payload = {"stream_config": vars(base), "det_side": args.det_side, "runs": runs}
+    write(args.name, payload, markdown_table(header, rows))
 
 
 if __name__ == "__main__":

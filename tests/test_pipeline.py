@@ -166,6 +166,15 @@ def test_indexing_resumes_and_bad_images_leave_a_consistent_map(dataset, tmp_pat
     assert localizer.localize(draw_place(0, 3), top=1).candidates[0].pose.floor == 3
 
 
+@pytest.mark.parametrize("backbone", ["effnet", "ppocr"])
+def test_branches_side_by_side_give_the_serial_extraction(backbone):
+    image = draw_place(1, 2)
+    together, serial = (Extractor(ModelConfig(backbone=backbone), side_by_side=s)(image) for s in (True, False))
+    assert [t.text for t in together.texts] == [t.text for t in serial.texts] and together.texts
+    np.testing.assert_allclose(together.descriptor, serial.descriptor, atol=1e-6)
+    assert set(together.seconds) == set(serial.seconds) == {"extraction", "sts"}
+
+
 def test_parallel_indexing_makes_the_serial_map(dataset, tmp_path):
     images = tmp_path / "images"
     shutil.copytree(dataset / "database", images)

@@ -14,7 +14,7 @@ import threading
 import time
 import warnings
 from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -49,36 +49,54 @@ class Extraction:
 
 
 class Extractor:
-    """The local-parameter-sharing network: M1 once, then the VPR and text-spotting branches."""
+    """The local-parameter-sharing network: M1 once, then the VPR and text-spotting branches.
 
-    def __init__(self, model: ModelConfig | None = None):
+    ``side_by_side``: the text branch runs in a second thread while the VPR branch runs (from the image
+    when the spotter has its own detector, from M1's output when it shares it), so a query takes about
+    the slower branch's time instead of both; torch and onnxruntime release the GIL. Off in the worker
+    processes of a parallel indexing, where the cores are already taken.
+    """
+
+    def __init__(self, model: ModelConfig | None = None, side_by_side: bool = True):
         self.model = model or ModelConfig()
         torch.set_num_threads(num_threads())
         detector = PPOCRDetector.for_model(self.model)
         self.backbone: Backbone = build_backbone(self.model, detector)
         self.spotter = TextSpotter.from_config(self.model, detector)
+        # a thread per concurrent call (the service calls one Extractor from several threads)
+        self._text_threads = ThreadPoolExecutor(thread_name_prefix="text-branch") if side_by_side else None
 
     @property
     def descriptor_dim(self) -> int:
         return self.backbone.descriptor_dim
 
     def __call__(self, image: np.ndarray, known: Extraction | None = None) -> Extraction:
-        """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` and ``sts``.
+        """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` (M1 + VPR branch) and
+        ``sts`` (the text branch, which may have run beside it).
 
         ``known``: this image's extraction by a configuration with the same :meth:`ModelConfig.text_settings`;
         its texts and text-stage time are taken over and only the VPR branch runs.
         """
         start = time.perf_counter()
+        reading = None
+        if known is None and self._text_threads is not None and not self.backbone.shares_text:
+            reading = self._text_threads.submit(self._read, image, None)
         shared = self.backbone.shared(image)
+        if known is None and self._text_threads is not None and self.backbone.shares_text:
+            reading = self._text_threads.submit(self._read, image, shared)
         descriptor = self.backbone.describe(shared)
-        middle = time.perf_counter()
+        seconds = {"extraction": time.perf_counter() - start}
         if known is not None:
-            return Extraction(descriptor, known.texts, {"extraction": middle - start, "sts": known.seconds["sts"]})
-        probability = self.backbone.text_probability(shared)
+            return Extraction(descriptor, known.texts, {**seconds, "sts": known.seconds["sts"]})
+        texts, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared)
+        return Extraction(descriptor, texts, seconds)
+
+    def _read(self, image: np.ndarray, shared: list[torch.Tensor] | None) -> tuple[list[TextBox], float]:
+        """The text branch on ``image`` (from M1's ``shared`` maps when the detector shares them): texts, seconds."""
+        start = time.perf_counter()
+        probability = self.backbone.text_probability(shared) if shared is not None else None
         stages = [s.numpy() for s in shared] if probability is not None else None  # the shared ppocr backbone
-        texts = self.spotter.spot(image, probability, stages)
-        end = time.perf_counter()
-        return Extraction(descriptor, texts, {"extraction": middle - start, "sts": end - middle})
+        return self.spotter.spot(image, probability, stages), time.perf_counter() - start
 
 
 @dataclass(frozen=True)
@@ -106,7 +124,7 @@ _worker_extractor: Extractor | None = None  # a worker process's own networks (s
 
 def _start_worker(model: dict) -> None:
     global _worker_extractor
-    _worker_extractor = Extractor(ModelConfig.from_dict(model))
+    _worker_extractor = Extractor(ModelConfig.from_dict(model), side_by_side=False)
 
 
 def _extract_with(extractor: Extractor, path: Path, known: Extraction | None) -> Extraction | ImageLoadError:

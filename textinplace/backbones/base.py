@@ -20,6 +20,7 @@ class Backbone(ABC):
 
     name: str
     vpr_branch: nn.Module
+    shares_text: bool = False  # whether the text detector reads M1's output (see text_probability)
 
     @abstractmethod
     def shared(self, image: np.ndarray) -> list[torch.Tensor]:

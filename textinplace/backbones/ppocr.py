@@ -18,6 +18,7 @@ class PPOCRBackbone(Backbone):
     """PP-OCRv6 detector backbone shared by the VPR branch and the text detector."""
 
     name = "ppocr"
+    shares_text = True
 
     def __init__(self, detector: PPOCRDetector, aggregator: str = "gem"):
         self.detector = detector
