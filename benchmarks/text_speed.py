@@ -73,8 +73,11 @@ class Worker:
         self.process = subprocess.Popen(
             [sys.executable, "-c", WORKER, str(scratch / name.replace(" ", "_")), str(database)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+            cwd=scratch,  # python -c puts the working folder first on sys.path: never the repository's package
         )
         self.package = self._reply()["package"]
+        if Path(self.package) != (tree / "textinplace").resolve():
+            raise SystemExit(f"worker {name} imported {self.package}, not the tree {tree}")
 
     def _reply(self) -> dict:
         line = self.process.stdout.readline()
