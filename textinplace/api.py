@@ -16,7 +16,7 @@ import warnings
 from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
+from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 
 import numpy as np
@@ -156,9 +156,10 @@ def extract_entries(
         for entry, entry_known in zip(entries, knowns):
             yield entry, _extract_with(extractor, entry.path, entry_known)
         return
-    pool = ProcessPoolExecutor(
-        workers, get_context("spawn"), initializer=_start_worker, initargs=(asdict(extractor.model),)
-    )
+    # fork where there is one (as torch's DataLoader): a spawned worker would re-run a user's script that
+    # has no ``if __name__ == "__main__"`` guard; each worker builds its own networks either way
+    context = get_context("fork" if "fork" in get_all_start_methods() else "spawn")
+    pool = ProcessPoolExecutor(workers, context, initializer=_start_worker, initargs=(asdict(extractor.model),))
     try:
         yield from zip(entries, pool.map(_extract_in_worker, [e.path for e in entries], knowns))
     finally:  # an interrupted run drops the images not yet started instead of finishing them all
