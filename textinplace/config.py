@@ -44,6 +44,9 @@ class ModelConfig:
             benchmark table is rerun once for both.
         det_normalisation: the detector input's normalisation, ``half`` ((v/255 - 0.5)/0.5, rapidocr's)
             or ``imagenet`` (the model's own inference config); it changes the ``ppocr`` backbone's features.
+        det_coarse_side: 0, or coarse to fine reading: a detector pass at this side over the whole frame,
+            then the ``det_side`` pass only where it finds text (the separate spotter; the shared ``ppocr``
+            backbone's detector already runs on M1's full pass).
     """
 
     backbone: BackboneName = "effnet"
@@ -60,6 +63,7 @@ class ModelConfig:
     text_weights: str | None = None
     det_dilation: bool = True
     det_normalisation: NormalisationName = "half"
+    det_coarse_side: int = 0
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -102,8 +106,13 @@ TEXT_FIELDS = (
     "text_weights",
     "det_dilation",
     "det_normalisation",
+    "det_coarse_side",
 )
-BEFORE_DETECTOR_SETTINGS = {"det_dilation": True, "det_normalisation": "half"}  # what maps without them used
+BEFORE_DETECTOR_SETTINGS = {
+    "det_dilation": True,
+    "det_normalisation": "half",
+    "det_coarse_side": 0,
+}  # what maps without them used
 
 
 @dataclass(frozen=True)

@@ -67,6 +67,9 @@ class PPOCRDetector:
         normalisation: ``half`` ((v/255 - 0.5)/0.5, rapidocr's) or ``imagenet`` ((v/255 - mean)/std with
             PaddleOCR's ImageNet mean and std applied to the B, G, R channels in that order, as the
             model's own ``inference.yml`` asks).
+        coarse_side: 0, or the longer side of a first pass over the whole frame: :meth:`regional_probability`
+            then runs the ``long_side`` pass only on the regions where that pass's probability exceeds
+            ``coarse_thresh`` (plates are small in a corridor frame).
     """
 
     def __init__(
@@ -77,12 +80,17 @@ class PPOCRDetector:
         unclip_ratio: float = 1.6,
         dilation: bool = True,
         normalisation: str = "half",
+        coarse_side: int = 0,
+        coarse_thresh: float = 0.1,
     ):
         from rapidocr.ch_ppocr_det.utils import DBPostProcess
 
         if normalisation not in NORMALISATIONS:
             raise ValueError(f"detector normalisation {normalisation!r}: expected one of {sorted(NORMALISATIONS)}")
+        if coarse_side < 0 or (coarse_side and coarse_side >= long_side):
+            raise ValueError(f"coarse detector side {coarse_side}: expected 0 (off) or under the side {long_side}")
         self.long_side = long_side
+        self.coarse_side, self.coarse_thresh = coarse_side, coarse_thresh
         self._mean, self._std = NORMALISATIONS[normalisation]
         self._backbone, self._head = _detector_parts()
         self._post = DBPostProcess(
@@ -98,14 +106,54 @@ class PPOCRDetector:
     def for_model(cls, model: ModelConfig) -> PPOCRDetector:
         """The detector with ``model``'s side, normalisation and DB settings."""
         return cls(
-            model.det_side, model.det_thresh, model.det_box_thresh, model.det_unclip_ratio, model.det_dilation,
+            model.det_side,
+            model.det_thresh,
+            model.det_box_thresh,
+            model.det_unclip_ratio,
+            model.det_dilation,
             model.det_normalisation,
+            model.det_coarse_side,
         )
 
-    def prepare(self, image: np.ndarray) -> np.ndarray:
-        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W'): BGR, normalised."""
-        bgr = resize_long_side(image, self.long_side, multiple=32)[:, :, ::-1].astype(np.float32)
+    def prepare(self, image: np.ndarray, long_side: int | None = None) -> np.ndarray:
+        """RGB uint8 (H, W, 3) -> the network input (1, 3, H', W') at ``long_side`` (None: the detector's):
+        BGR, normalised."""
+        return self._normalise(resize_long_side(image, long_side or self.long_side, multiple=32))
+
+    def _normalise(self, rgb: np.ndarray) -> np.ndarray:
+        bgr = rgb[:, :, ::-1].astype(np.float32)
         return np.ascontiguousarray(((bgr / 255.0 - self._mean) / self._std).transpose(2, 0, 1)[None])
+
+    def regional_probability(self, image: np.ndarray) -> np.ndarray:
+        """Coarse to fine: the probability map (1, 1, H', W') at ``long_side``, computed only on the regions a
+        pass at ``coarse_side`` finds text in (zero elsewhere); the whole ``long_side`` pass when those
+        regions cover most of the frame.
+
+        Regions are the coarse map's connected components above ``coarse_thresh``, scaled to ``long_side``,
+        padded by ``REGION_PAD`` pixels of context, snapped to the network's 32-pixel grid and merged where
+        they overlap; each is read from the frame resized to ``long_side``, so its map is the whole pass's
+        map up to the context beyond the padding.
+        """
+        import cv2
+
+        fine = resize_long_side(image, self.long_side, multiple=32)
+        coarse = self.probability(self.backbone(self.prepare(image, self.coarse_side)))[0, 0]
+        count, _, stats, _ = cv2.connectedComponentsWithStats((coarse > self.coarse_thresh).astype(np.uint8))
+        height, width = fine.shape[:2]
+        scale_y, scale_x = height / coarse.shape[0], width / coarse.shape[1]
+        regions = []
+        for x, y, w, h, _ in stats[1:count]:
+            x0, y0 = _grid_down(x * scale_x - REGION_PAD), _grid_down(y * scale_y - REGION_PAD)
+            x1, y1 = _grid_up((x + w) * scale_x + REGION_PAD, width), _grid_up((y + h) * scale_y + REGION_PAD, height)
+            regions.append((x0, y0, x1, y1))
+        regions = _merge_boxes(regions)
+        if sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in regions) > FULL_PASS_SHARE * width * height:
+            return self.probability(self.backbone(self._normalise(fine)))
+        canvas = np.zeros((1, 1, height, width), np.float32)
+        for x0, y0, x1, y1 in regions:
+            part = self.probability(self.backbone(self._normalise(fine[y0:y1, x0:x1])))
+            np.maximum(canvas[..., y0:y1, x0:x1], part, out=canvas[..., y0:y1, x0:x1])
+        return canvas
 
     def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
         """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
@@ -121,6 +169,39 @@ class PPOCRDetector:
         if len(boxes) == 0:
             return np.zeros((0, 4, 2), np.float32), []
         return np.asarray(boxes, np.float32), list(scores)
+
+
+REGION_PAD = 64  # pixels of context at the fine side around each coarse region
+FULL_PASS_SHARE = 0.6  # regions over this share of the frame: one whole pass is cheaper than the crops
+
+
+def _grid_down(value: float) -> int:
+    """A region's start on the network's 32-pixel grid, at least 0."""
+    return max(0, int(np.floor(value / 32)) * 32)
+
+
+def _grid_up(value: float, limit: int) -> int:
+    """A region's end on the network's 32-pixel grid, at most ``limit`` (a multiple of 32)."""
+    return min(limit, int(np.ceil(value / 32)) * 32)
+
+
+def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Boxes (x0, y0, x1, y1) with every overlapping pair replaced by its union, until none overlap."""
+    merged = list(boxes)
+    changed = True
+    while changed:
+        changed = False
+        for i in range(len(merged)):
+            for j in range(i + 1, len(merged)):
+                a, b = merged[i], merged[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    merged[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del merged[j]
+                    changed = True
+                    break
+            if changed:
+                break
+    return merged
 
 
 def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
@@ -168,7 +249,9 @@ class TextSpotter:
     ) -> list[TextBox]:
         """Read the texts of an RGB uint8 (H, W, 3) image; ``stages``: its detector-backbone maps if known."""
         needs_stages = self.branch is not None and self.branch.bridge is not None
-        if probability is None or (needs_stages and stages is None):
+        if probability is None and self.detector.coarse_side and not needs_stages:
+            probability = self.detector.regional_probability(image)
+        elif probability is None or (needs_stages and stages is None):
             stages = self.detector.backbone(self.detector.prepare(image))
             probability = self.detector.probability(stages)
         quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))

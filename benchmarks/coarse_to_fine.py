@@ -1,0 +1,120 @@
+"""Coarse to fine reading (issue 12): a detector pass at a small side over the whole frame, then the full
+side only where it finds text, against the full pass everywhere; side by side on ICDAR 2015 dev and on
+IE Tower dev's query frames.
+
+    python benchmarks/coarse_to_fine.py [--coarse 0,480,640] [--dilation on,off] [--icdar 250] [--ie-tower 212]
+
+For each detector setting (``det_coarse_side`` x ``det_dilation``, the rest the default configuration)
+the project's own spotter reads every image; the settings take turns image by image (alternating which
+goes first), so each sees the same machine load, and the text stage's seconds per image are timed.
+ICDAR: words, IoU >= 0.5, no lexicon. IE Tower: how many query frames keep a text with a digit (what
+re-ranking can use) and how many read exactly the texts of the full pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+from common import DATA, WORK, markdown_table, require, write
+
+from textinplace.config import ModelConfig
+from textinplace.datasets.layout import list_images
+from textinplace.evaluation.spotting import evaluate_spotting, load_icdar_folder, read_icdar_gt
+from textinplace.images import load_image
+from textinplace.text.spotter import PPOCRDetector, TextSpotter
+
+
+def read_all(spotters: dict[str, TextSpotter], paths: list) -> tuple[dict[str, list], dict[str, list[float]]]:
+    """Every spotter's texts (TextBox lists) and seconds per image, taking turns image by image."""
+    texts: dict[str, list] = {name: [] for name in spotters}
+    seconds: dict[str, list[float]] = {name: [] for name in spotters}
+    names = list(spotters)
+    for i, path in enumerate(paths):
+        image = load_image(path)
+        for name in names if i % 2 == 0 else names[::-1]:
+            start = time.perf_counter()
+            texts[name].append(spotters[name].spot(image))
+            seconds[name].append(time.perf_counter() - start)
+    return texts, seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--coarse", default="0,480,640", help="coarse sides to compare (0: the full pass only)")
+    parser.add_argument("--dilation", default="on", help="det_dilation values to compare: on, off or on,off")
+    parser.add_argument("--icdar", type=int, default=250, help="ICDAR 2015 dev images (0: skip)")
+    parser.add_argument("--ie-tower", type=int, default=212, help="IE Tower dev query frames (0: skip)")
+    parser.add_argument("--name", default="coarse_to_fine")
+    args = parser.parse_args()
+    models = {}
+    for dilation in args.dilation.split(","):
+        for coarse in (int(c) for c in args.coarse.split(",")):
+            label = f"{'full pass' if not coarse else f'coarse {coarse}'}, dilation {dilation}"
+            models[label] = replace(ModelConfig(), det_coarse_side=coarse, det_dilation=dilation == "on")
+    spotters = {name: TextSpotter.from_config(m, PPOCRDetector.for_model(m)) for name, m in models.items()}
+    reference = next(iter(models))
+    runs = {name: {"model": m.text_settings()} for name, m in models.items()}
+    loads = [os.getloadavg()[0]]
+    if args.icdar:
+        pairs = load_icdar_folder(require(DATA / "icdar2015-dev"))[: args.icdar]
+        truths = [read_icdar_gt(gt) for _, gt in pairs]
+        texts, seconds = read_all(spotters, [image for image, _ in pairs])
+        for name in spotters:
+            predictions = [[(np.asarray(b.quad, np.float32), b.text) for b in boxes] for boxes in texts[name]]
+            result = evaluate_spotting(predictions, truths)
+            runs[name]["icdar"] = {k: round(100 * result[k], 1) for k in ("det_hmean", "e2e_hmean")}
+            runs[name]["icdar"]["ms"] = round(1000 * float(np.median(seconds[name])), 1)
+        loads.append(os.getloadavg()[0])
+    if args.ie_tower:
+        queries = WORK / "ie-tower" / "queries"
+        if not queries.is_dir():
+            from textinplace.datasets.importers import import_ie_tower
+
+            import_ie_tower(require(DATA / "ie-tower-dev"), WORK / "ie-tower", window=5)
+        texts, seconds = read_all(spotters, list_images(queries)[: args.ie_tower])
+        words = {name: [[b.text for b in boxes] for boxes in texts[name]] for name in spotters}
+        for name in spotters:
+            runs[name]["ie_tower"] = {
+                "frames_with_digit_text": sum(any(c.isdigit() for w in f for c in w) for f in words[name]),
+                "frames_as_full_pass": sum(a == b for a, b in zip(words[name], words[reference])),
+                "ms": round(1000 * float(np.median(seconds[name])), 1),
+            }
+        loads.append(os.getloadavg()[0])
+    rows = []
+    for name, run in runs.items():
+        icdar, tower = run.get("icdar", {}), run.get("ie_tower", {})
+        rows.append(
+            [
+                name,
+                icdar.get("det_hmean"),
+                icdar.get("e2e_hmean"),
+                icdar.get("ms"),
+                tower.get("frames_with_digit_text"),
+                tower.get("frames_as_full_pass"),
+                tower.get("ms"),
+            ]
+        )
+    header = [
+        "detector",
+        "ICDAR det H",
+        "ICDAR e2e H",
+        "ICDAR ms/img (median)",
+        "IE Tower frames with a digit text",
+        f"IE Tower frames as '{reference}'",
+        "IE Tower ms/frame (median)",
+    ]
+    table = markdown_table(header, rows) + (
+        f"\n\nICDAR 2015 dev images 1-{args.icdar}, IE Tower dev {args.ie_tower} query frames (1280x720); text stage "
+        f"only, one thread; load average (1 min) at start and after each set: {', '.join(f'{v:.2f}' for v in loads)}."
+        f"\n\nCommand: `python benchmarks/coarse_to_fine.py {' '.join(sys.argv[1:])}`"
+    )
+    write(args.name, {"command": " ".join(sys.argv), "runs": runs, "load_average": loads}, table)
+
+
+if __name__ == "__main__":
+    main()
