@@ -1,4 +1,5 @@
-"""The shipped PP-OCRv6 files with their subnormal weights flushed: the same outputs as rapidocr's files."""
+"""The shipped PP-OCRv6 files with their subnormal weights flushed: the same outputs as rapidocr's files; the
+detector read coarse to fine."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from textinplace.text.onnx_models import (
     session,
     shipped_model,
 )
-from textinplace.text.spotter import PPOCRDetector
+from textinplace.text.spotter import PPOCRDetector, TextSpotter, _merge_boxes
 
 FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"
 
@@ -70,3 +71,36 @@ def test_detector_normalisations_and_a_bad_name():
     assert np.allclose(imagenet[0, :, 0, 0], [-0.485 / 0.229, -0.456 / 0.224, (1 - 0.406) / 0.225])
     with pytest.raises(ValueError, match="normalisation 'rgb'"):
         PPOCRDetector(64, normalisation="rgb")
+
+
+@pytest.fixture(scope="module")
+def corridor_wall() -> np.ndarray:
+    """An RGB (720, 1280, 3) wall with one small room plate near its top right."""
+    image = Image.new("RGB", (1280, 720), (170, 176, 168))
+    draw = ImageDraw.Draw(image)
+    draw.rectangle((900, 150, 1060, 200), fill=(240, 240, 235))
+    draw.text((915, 158), "Room 402", fill=(20, 20, 30), font=ImageFont.truetype(FONT, 28))
+    return np.asarray(image)
+
+
+def test_coarse_to_fine_reads_the_plate_from_its_region_only(corridor_wall):
+    full, regional = PPOCRDetector(960), PPOCRDetector(960, coarse_side=480)
+    whole = full.probability(full.backbone(full.prepare(corridor_wall)))
+    part = regional.regional_probability(corridor_wall)
+    assert part.shape == whole.shape
+    rows, cols = np.nonzero(part[0, 0] > 0)
+    assert 0 < len(rows) < 0.2 * part[0, 0].size  # one region around the plate, not the frame
+    text_whole, text_part = whole[0, 0] > 0.3, part[0, 0] > 0.3  # DB's threshold
+    assert (text_whole & text_part).sum() / (text_whole | text_part).sum() > 0.8  # a crop sees less context
+    spotters = [TextSpotter(detector) for detector in (full, regional)]
+    assert [t.text for t in spotters[1].spot(corridor_wall)] == [t.text for t in spotters[0].spot(corridor_wall)]
+    assert "402" in " ".join(t.text for t in spotters[1].spot(corridor_wall))
+    blank = np.full_like(corridor_wall, 170)
+    assert not regional.regional_probability(blank).any() and spotters[1].spot(blank) == []
+
+
+def test_overlapping_regions_merge_and_disjoint_ones_stay():
+    boxes = [(0, 0, 64, 64), (32, 32, 96, 96), (200, 200, 232, 232), (96, 0, 128, 32)]
+    assert sorted(_merge_boxes(boxes)) == [(0, 0, 96, 96), (96, 0, 128, 32), (200, 200, 232, 232)]
+    with pytest.raises(ValueError, match="coarse detector side"):
+        PPOCRDetector(640, coarse_side=960)
