@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# Rerun every accuracy and speed table of RESULTS.md after a change of the default configuration (a new
+# fingerprint: every cached map is rebuilt), in one go, each table's own command, logs under $WORK/logs.
+#   TEXTINPLACE_WORK=runs/benchmarks benchmarks/rerun_tables.sh [--quick]
+# --quick leaves out the two 5-floor `full` buildings (about 10,000 images each: ~40 min apiece with
+# one extraction process per core on 2 cores). The whole run: ~2.5 h on the 2-core development machine.
+# The training section's heads are not retrained (their M1 features do not depend on the detector
+# settings); their rows are re-evaluated from the new maps.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export TEXTINPLACE_WORK="${TEXTINPLACE_WORK:-runs/benchmarks}" TEXTINPLACE_THREADS="${TEXTINPLACE_THREADS:-1}"
+python="${PYTHON:-.venv/bin/python}"
+textinplace="$(dirname "$python")/textinplace"
+synth="${SYNTH:-runs/synth}"  # the buildings rendered with walks (rendered here when absent)
+logs="$TEXTINPLACE_WORK/logs"
+mkdir -p "$logs"
+run() {  # name, then the command's arguments
+  local name="$1"
+  shift
+  echo "$(date -u +%FT%TZ) $name: $*"
+  "$python" "$@" >"$logs/$name.log" 2>&1
+}
+run latency benchmarks/latency.py --images 40 --det-sides 640,960
+run text_speed benchmarks/text_speed.py --tree now=. --queries 20 --database 10 --rounds 2 --name text_speed_rerun
+run indexing benchmarks/indexing.py --images 96 --rounds 2
+run icdar2015 benchmarks/icdar2015.py --det-sides 960,1280
+run coarse_to_fine benchmarks/coarse_to_fine.py --coarse 0,480,640 --dilation on,off
+run ie_tower benchmarks/ie_tower.py --backbones effnet,ppocr --det-sides 960
+run train_ie_tower_eval benchmarks/train_ie_tower.py --evaluate ppocr-boq-small-ietower \
+  --eval-cache "$TEXTINPLACE_WORK/ie-tower/.textinplace"
+run corridor benchmarks/corridor.py
+echo "$(date -u +%FT%TZ) demo: textinplace demo"
+"$textinplace" demo >"$logs/demo.log" 2>&1
+run demo_variants benchmarks/rerank_variants.py runs/demo/building-demo-0 --cache runs/demo/maps --name demo_variants
+run synthetic_demo benchmarks/synthetic.py --preset demo --backbones effnet --det-side 640
+[ -d "$synth/demo-traj" ] || "$textinplace" synth "$synth/demo-traj" --preset demo --seed 0 --trajectories
+run streams benchmarks/streams.py --sets ie_tower,corridor,synthetic --synthetic "$synth/demo-traj"
+if [ "${1:-}" != "--quick" ]; then
+  run synthetic_full benchmarks/synthetic.py --preset full --backbones effnet --det-side 640
+  [ -d "$synth/full-traj" ] || "$textinplace" synth "$synth/full-traj" --preset full --seed 0 --trajectories
+  run streams_full benchmarks/streams.py --sets synthetic --synthetic "$synth/full-traj" --det-side 640 \
+    --name streams_full
+fi
+echo "$(date -u +%FT%TZ) done: benchmarks/results/*.md hold the new tables"
