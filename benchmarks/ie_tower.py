@@ -54,6 +54,8 @@ def main() -> None:
     parser.add_argument("--min-text-score", type=float, default=RerankConfig.min_text_score)
     parser.add_argument("--text-branch", default="off", help="off, adapter or bridge (issue 6)")
     parser.add_argument("--text-weights", default=None, help="the text branch's weights (textinplace train-text)")
+    parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
+    parser.add_argument("--det-dilation", default="on", choices=("on", "off"))
     parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
     args = parser.parse_args()
     source = require(DATA / "ie-tower-dev")
@@ -71,6 +73,8 @@ def main() -> None:
                 checkpoint=args.checkpoint if backbone == "ppocr" else None,
                 text_branch=args.text_branch,
                 text_weights=args.text_weights,
+                det_coarse_side=args.det_coarse_side,
+                det_dilation=args.det_dilation == "on",
             )
             for filters, score, floor_weight in VARIANTS:
                 rerank = RerankConfig(
