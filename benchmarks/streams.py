@@ -1,6 +1,7 @@
 """Streams (issue 10): each query answered after the frames that precede it, against one frame alone.
 
-    python benchmarks/streams.py [--sets ie_tower,corridor,synthetic] [--synthetic DIR] [--tune] [--det-side N]
+    python benchmarks/streams.py [--sets ie_tower,corridor,synthetic] [--synthetic DIR] [--tune]
+                                  [--det-side N] [--det-coarse-side N]
 
 IE Tower dev: the stream is the query's own video's 4 preceding frames (1 s apart; gallery frames). Two
 protocols: the authors' split with only the stream's own frames excluded, and the +-5 window, where
@@ -122,9 +123,10 @@ def main() -> None:
     parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
     parser.add_argument("--tune", action="store_true", help="choose the fusion settings on the IE Tower tune floors")
     parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the detector's input side")
+    parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
     parser.add_argument("--name", default="streams")
     args = parser.parse_args()
-    model = ModelConfig(det_side=args.det_side)
+    model = ModelConfig(det_side=args.det_side, det_coarse_side=args.det_coarse_side)
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     rows, runs = [], []
     base = StreamConfig()
@@ -194,7 +196,7 @@ def main() -> None:
         "answered at 95 % precision (stream)",
         "fusion ms/frame",
     ]
-    payload = {"stream_config": vars(base), "det_side": args.det_side, "runs": runs}
+    payload = {"stream_config": vars(base), "model": model.text_settings(), "runs": runs}
     write(args.name, payload, markdown_table(header, rows))
 
 
