@@ -254,7 +254,7 @@ def print_results(result: dict) -> None:
     console.print(
         "latency per query (ms): "
         + ", ".join(f"{k} {v:.1f}" for k, v in latency.items())
-        + f"; total {sum(latency.values()):.1f}"
+        + f"; sum {sum(latency.values()):.1f} (a live query runs its text and VPR branches side by side)"
     )
 
 
