@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 GENERATOR_VERSION = "textinplace.synth/1"
+# SynthConfig fields added after buildings were first rendered; their defaults leave the output as it was,
+# and meta.json lists them only when they are set otherwise
+ADDED_FIELDS = ("database_tilt_jitter_deg", "database_exposure", "database_blur_sigma_px", "database_light_scale")
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,12 @@ class SynthConfig:
     query_blur_sigma_px: tuple[float, float] = (0.0, 1.2)
     query_light_scale: tuple[float, float] = (0.7, 1.15)
     query_lights_off: float = 0.15
+    # the database run's own camera effects, for training sets (neutral by default: no draw is made, so a
+    # building that leaves them alone renders as it always did, and its meta.json omits them)
+    database_tilt_jitter_deg: float = 0.0
+    database_exposure: tuple[float, float] = (1.0, 1.0)
+    database_blur_sigma_px: tuple[float, float] = (0.0, 0.0)
+    database_light_scale: tuple[float, float] = (1.0, 1.0)
     # ground truth and query selection
     invisible_px: float = 2.0
     illegible_px: float = 6.0

@@ -21,7 +21,7 @@ import csv
 import json
 import shutil
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -31,7 +31,7 @@ from tqdm import tqdm
 from textinplace.datasets.layout import STREAMS_FILE, Pose, format_name, write_streams
 from textinplace.synth.building import FloorScene, Layout, build_floor, make_layout
 from textinplace.synth.camera import Camera
-from textinplace.synth.config import GENERATOR_VERSION, SynthConfig, resolve_config
+from textinplace.synth.config import ADDED_FIELDS, GENERATOR_VERSION, SynthConfig, resolve_config
 from textinplace.synth.geometry import Mesh, MeshBuilder
 from textinplace.synth.groundtruth import Box, has_legible_text, icdar_lines, visible_texts
 from textinplace.synth.render import Lighting, Renderer
@@ -90,6 +90,7 @@ def plan_keyframes(layout: Layout, config: SynthConfig, side: str, rng: np.rando
     """Capture points along the layout's paths: the database on the centre lines, the queries shifted."""
     query = side == "queries"
     spacing = config.query_spacing_m if query else config.database_spacing_m
+    tilt = config.query_tilt_jitter_deg if query else config.database_tilt_jitter_deg
     keyframes = []
     for start, end in layout.paths:
         direction = np.subtract(end, start)
@@ -115,8 +116,8 @@ def plan_keyframes(layout: Layout, config: SynthConfig, side: str, rng: np.rando
                     yaw_offset_deg=float(rng.uniform(-45.0, 45.0)),
                     height_m=config.camera_height_m
                     + (rng.uniform(-1, 1) * config.query_height_jitter_m if query else 0.0),
-                    pitch_deg=float(rng.uniform(-1, 1) * config.query_tilt_jitter_deg) if query else 0.0,
-                    roll_deg=float(rng.uniform(-1, 1) * config.query_tilt_jitter_deg) if query else 0.0,
+                    pitch_deg=float(rng.uniform(-1, 1) * tilt) if query or tilt else 0.0,
+                    roll_deg=float(rng.uniform(-1, 1) * tilt) if query or tilt else 0.0,
                 )
             )
     return keyframes
@@ -232,6 +233,9 @@ def _run_lighting(
         ambient = tuple(float(a) for a in rng.uniform(0.18, 0.32) * tint)
     else:
         tint, scale, on, ambient = np.array([1.0, 0.98, 0.94]), 1.0, np.ones(count, bool), (0.26, 0.26, 0.25)
+        if tuple(config.database_light_scale) != (1.0, 1.0):  # no draw by default: the output stays as it was
+            scale = rng.uniform(*config.database_light_scale)
+            ambient = tuple(float(a * scale) for a in ambient)
     z = layout.ceiling_m - 0.01
     for (x, y, _), lit in zip(layout.lights, on):
         corners = [[x - 0.6, y - 0.15, z], [x + 0.6, y - 0.15, z], [x + 0.6, y + 0.15, z], [x - 0.6, y + 0.15, z]]
@@ -251,7 +255,13 @@ def degrade(image: np.ndarray, side: str, config: SynthConfig, rng: np.random.Ge
             picture = cv2.GaussianBlur(picture, (0, 0), sigma)
         noise = rng.uniform(*config.query_noise_sigma)
         quality = int(rng.integers(config.query_jpeg_quality[0], config.query_jpeg_quality[1] + 1))
-    else:
+    else:  # the database's effects are neutral by default, and then nothing is drawn for them
+        if tuple(config.database_exposure) != (1.0, 1.0):
+            picture *= rng.uniform(*config.database_exposure)
+        if config.database_blur_sigma_px[1] > 0:
+            sigma = rng.uniform(*config.database_blur_sigma_px)
+            if sigma > 0.3:
+                picture = cv2.GaussianBlur(picture, (0, 0), sigma)
         noise, quality = config.database_noise_sigma, config.database_jpeg_quality
     picture += rng.standard_normal(picture.shape, dtype=np.float32) * noise
     return np.clip(picture + 0.5, 0, 255).astype(np.uint8), quality
@@ -404,6 +414,7 @@ def generate(
     has_text: Callable[[np.ndarray], bool] | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    queries: bool = True,
 ) -> dict:
     """Render the dataset of ``preset`` and ``seed`` into ``out_dir``; returns the counts.
 
@@ -412,13 +423,18 @@ def generate(
     None keeps the views whose ground truth holds a legible word of at least ``config.query_text_px``.
     Returns ``{"per_floor": {floor: {"database", "query_candidates", "queries"}}, "total": {...}}``; with
     ``config.trajectory`` each also counts the ``"stream"`` frames (the walk frames that are not queries).
+    ``queries=False`` renders the database run only (a training set: no queries/, no ``has_text`` pass);
+    its views are the same bytes as with the query run, which draws from its own generators.
 
     Raises:
         FileExistsError: ``out_dir`` holds files and ``overwrite`` is False.
         RenderUnavailable: no headless OpenGL context.
-        ValueError: a :class:`TrajectoryConfig` value that cannot make walks.
+        ValueError: a :class:`TrajectoryConfig` value that cannot make walks, or walks without queries.
     """
     config = resolve_config(preset)
+    if config.trajectory and not queries:
+        raise ValueError("walks are the query run: queries=False cannot render them")
+    run_sides = SIDES if queries else SIDES[:1]
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise FileExistsError(f"{out_dir} is not empty; pass overwrite=True or choose another folder")
@@ -429,14 +445,14 @@ def generate(
     plans = {
         (f, side): plan_run(layout, config, f, side, seed, _walked_positions(walked[f], side) if walks else None)
         for f in floors
-        for side in SIDES
+        for side in run_sides
     }
     total_views = sum(len(p.keyframes) * len(VIEW_OFFSETS_DEG) for p in plans.values()) + sum(map(len, walks))
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     partial = out_dir.with_name(f".{out_dir.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
-    for side in WALKED_SIDES if walks else SIDES:
+    for side in WALKED_SIDES if walks else run_sides:
         (partial / side).mkdir(parents=True)
         (partial / "gts" / side).mkdir(parents=True)
     files: dict[tuple[int, int], str] = {}
@@ -451,11 +467,11 @@ def generate(
             for floor in floors:
                 scene = build_floor(layout, floor)
                 renderer.load_scene(scene.mesh, scene.textures)
-                runs = {side: _render_run(session, scene, plans[(floor, side)]) for side in SIDES}
+                runs = {side: _render_run(session, scene, plans[(floor, side)]) for side in run_sides}
                 per_floor[floor] = {
                     "database": runs["database"][1],
-                    "query_candidates": runs["queries"][0],
-                    "queries": runs["queries"][1],
+                    "query_candidates": runs.get("queries", (0, 0))[0],
+                    "queries": runs.get("queries", (0, 0))[1],
                 }
                 if walks:
                     floor_files = _render_walked(session, scene, plans[(floor, "queries")], walked[floor])
@@ -504,6 +520,10 @@ def _write_summary(
     settings = asdict(config)
     if config.trajectory is None:
         del settings["trajectory"]  # a building without walks keeps the meta.json it always had
+    defaults = {f.name: f.default for f in fields(SynthConfig)}
+    for name in ADDED_FIELDS:  # so do buildings that leave the later fields alone
+        if settings[name] == defaults[name]:
+            del settings[name]
     meta = {
         "generator": GENERATOR_VERSION,
         "seed": seed,
@@ -532,6 +552,8 @@ def _write_summary(
         },
         "counts": {"per_floor": {str(f): c for f, c in counts["per_floor"].items()}, "total": counts["total"]},
     }
+    if not (folder / "queries").is_dir():
+        meta["runs"] = ["database"]  # a training set: the query run was not rendered
     if walks:
         meta["walks"] = {
             "walks": len(walks),
