@@ -319,3 +319,41 @@ def test_a_building_without_walks_is_not_taken_for_one(tmp_path: Path) -> None:
     assert ensure_building(tmp_path, "tiny", 0) == tmp_path
     with pytest.raises(ValueError, match="without walks"):
         ensure_building(tmp_path, "tiny", 0, trajectories=True)
+
+
+def test_database_only_renders_the_same_database(tiny_dataset: tuple[Path, dict], tmp_path: Path) -> None:
+    out, _ = tiny_dataset
+    alone = tmp_path / "alone"
+    counts = generate(alone, "tiny", seed=0, progress=False, queries=False)
+    assert counts["total"]["queries"] == 0 and not (alone / "queries").exists()
+    for image in sorted((out / "database").iterdir()):
+        assert (alone / "database" / image.name).read_bytes() == image.read_bytes()
+    assert json.loads((alone / "meta.json").read_text())["runs"] == ["database"]
+    with pytest.raises(ValueError, match="queries=False"):
+        generate(tmp_path / "walked", WALKED_TINY, seed=0, progress=False, queries=False)
+
+
+def test_training_set_buildings_vary_by_index_and_resume(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from textinplace.synth import trainset
+
+    first, seed = trainset.building_variation("demo", 0)
+    assert trainset.building_variation("demo", 0) == (first, seed) and seed == trainset.SEED_BASE
+    others = [trainset.building_variation("demo", i)[0] for i in range(1, 6)]
+    assert len({c.shapes for c in [first, *others]}) > 1 and len({c.camera_height_m for c in others}) == 5
+    assert first.query_spacing_m == resolve_config("demo").query_spacing_m  # the query run's settings stay
+
+    rendered = []
+
+    def fake_generate(folder: Path, config, seed: int, progress: bool, overwrite: bool, queries: bool) -> None:
+        assert not queries
+        rendered.append(folder.name)
+        (folder / "database").mkdir(parents=True)
+        (folder / "meta.json").write_text(json.dumps({"counts": {"total": {"database": seed}}}))
+
+    monkeypatch.setattr(trainset, "generate", fake_generate)
+    trainset.render_training_set(tmp_path, 2, "demo", progress=False)
+    manifest = trainset.render_training_set(tmp_path, 3, "demo", progress=False)
+    assert rendered == ["b0000", "b0001", "b0002"]  # the rerun skipped the finished buildings
+    assert manifest["images"] == 3 * trainset.SEED_BASE + 3
+    assert trainset.building_folders(tmp_path) == [tmp_path / f"b000{i}" for i in range(3)]
+    assert json.loads((tmp_path / "trainset.json").read_text()) == json.loads(json.dumps(manifest))

@@ -390,6 +390,20 @@ def synth(
     _run(ensure_building, out, preset, seed, trajectories)
 
 
+@app.command("synth-train")
+def synth_train(
+    out: Path,
+    buildings: Annotated[int, typer.Option(min=1, help="buildings 0 .. N-1; finished ones are skipped")] = 8,
+    preset: Annotated[str, typer.Option(help="the preset each building varies: tiny, demo or full")] = "demo",
+) -> None:
+    """Render a training set: N synthetic buildings (database run only) into OUT/b0000, OUT/b0001, ...,
+    each varied deterministically from its index; `textinplace train OUT --source poses` trains on it."""
+    from textinplace.synth.trainset import render_training_set
+
+    manifest = _run(render_training_set, out, buildings, preset)
+    console.print(f"{len(manifest['buildings'])} buildings, {manifest['images']} images in {out}")
+
+
 @app.command()
 def train(
     data: Annotated[str, typer.Argument(help="GSV-Cities root, an evaluation-layout folder, or a CSV")],
