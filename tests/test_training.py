@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -33,6 +34,7 @@ from textinplace.training import (
     video_samples,
 )
 from textinplace.training import loop as training_loop
+from textinplace.training.cache import image_key
 from textinplace.training.heads import trainable_backbone
 from textinplace.training.sampler import epoch_batches
 from textinplace.vpr.checkpoint import load_checkpoint
@@ -157,6 +159,25 @@ def test_feature_cache_copy0_is_what_the_extractor_sees(tmp_path, videos, monkey
     again = FeatureCache(tmp_path / "cache", backbone, SMALL)
     again.ensure(paths, 2, progress=False)
     assert again.batch(paths, [0, 1, 0]).shape == (3, *expected.shape)
+
+
+def test_feature_cache_keys_are_the_image_content(tmp_path, videos, monkeypatch):
+    original = sorted(videos.iterdir())[0]
+    copy = tmp_path / "elsewhere" / original.name
+    copy.parent.mkdir()
+    copy.write_bytes(original.read_bytes())
+    os.utime(copy, ns=(original.stat().st_mtime_ns + 10**9,) * 2)
+    assert image_key(copy) == image_key(original)
+    changed = tmp_path / "changed.jpg"
+    data = bytearray(original.read_bytes())
+    data[len(data) // 2] ^= 1
+    changed.write_bytes(bytes(data))
+    assert image_key(changed) != image_key(original)
+
+    backbone = trainable_backbone(config_for(tmp_path, videos))
+    FeatureCache(tmp_path / "cache", backbone, SMALL).ensure([original], 2, progress=False)
+    monkeypatch.setattr(FeatureCache, "compute", lambda *a: pytest.fail("recomputed the copy's features"))
+    FeatureCache(tmp_path / "cache", backbone, SMALL).ensure([copy], 2, progress=False)
 
 
 def test_train_writes_a_checkpoint_the_extractor_loads(tmp_path, videos, val_dir):

@@ -2,10 +2,11 @@
 
 Layout: ``ROOT/<model key>/<image key>_<copy>.npy``, each a float16 ``(C, h, w)`` array of the stage the
 VPR branch reads. The model key hashes what M1's output depends on (backbone, image sides, stage, M1's
-weights where a checkpoint holds them, the augmentation); the image key hashes the file's resolved path,
-size and modification time. Copy 0 is the image itself, exactly what :class:`~textinplace.api.Extractor`
-feeds the VPR branch; copies 1..n are :func:`augment`-ed with a generator seeded by (AUGMENT_SEED, copy,
-path), so the copies are fixed per image and one cache serves every run, training seed and split.
+weights where a checkpoint holds them, the augmentation); the image key hashes the file's bytes, so a copy
+of the data (new paths, new file times) keeps its cache and a changed image gets new features. Copy 0 is the
+image itself, exactly what :class:`~textinplace.api.Extractor` feeds the VPR branch; copies 1..n are
+:func:`augment`-ed with a generator seeded by (AUGMENT_SEED, copy, image key), so the copies are fixed per
+image content and one cache serves every run, training seed and split.
 Files are written atomically, so an interrupted caching resumes where it stopped.
 """
 
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -44,10 +44,16 @@ def _tensor_digest(module: torch.nn.Module) -> str:
     return digest.hexdigest()[:16]
 
 
+IMAGE_KEY = "sha256 of the file's bytes"  # part of the model key: a cache keyed otherwise is another folder
+
+
 def image_key(path: Path) -> str:
-    """A key that changes when the file at ``path`` does."""
-    stat = path.stat()
-    return _digest([str(path.resolve()), stat.st_size, stat.st_mtime_ns])
+    """A key of the file's content: the same for a copy anywhere, another one when a byte changes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()[:32]
 
 
 class FeatureCache:
@@ -72,22 +78,27 @@ class FeatureCache:
             "m1": m1_digest,
             "augment": AUGMENT_VERSION,
             "seed": AUGMENT_SEED,
+            "image_key": IMAGE_KEY,
         }
         self.dir = Path(root) / f"{backbone.name}-{_digest(key)}"
         self.dir.mkdir(parents=True, exist_ok=True)
         (self.dir / "key.json").write_text(json.dumps(key, indent=1))
         self._keys: dict[Path, str] = {}
 
-    def file(self, path: Path, copy: int) -> Path:
+    def key(self, path: Path) -> str:
+        """:func:`image_key` of ``path``, read once per path and cache object."""
         if path not in self._keys:
             self._keys[path] = image_key(path)
-        return self.dir / f"{self._keys[path]}_{copy}.npy"
+        return self._keys[path]
+
+    def file(self, path: Path, copy: int) -> Path:
+        return self.dir / f"{self.key(path)}_{copy}.npy"
 
     def compute(self, path: Path, copy: int) -> np.ndarray:
         """M1's (C, h, w) float16 features of copy ``copy`` of the image at ``path``."""
         image = load_image(path)
         if copy:
-            rng = np.random.default_rng([AUGMENT_SEED, copy, zlib.crc32(str(path.resolve()).encode())])
+            rng = np.random.default_rng([AUGMENT_SEED, copy, int(self.key(path)[:16], 16)])
             image = augment(image, rng)
         features = self.backbone.shared(image)[self.stage][0].float().numpy().astype(np.float16)
         if not np.isfinite(features).all():
