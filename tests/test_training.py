@@ -108,6 +108,19 @@ def test_pose_samples_from_folder_and_csv(tmp_path):
     assert samples.labels.tolist() == [0, 0, 1, 2]  # a and b share a 2 m cell; d is on another floor
 
 
+def test_pose_samples_over_buildings_never_share_a_class(tmp_path):
+    first = write_two_floor_dataset(tmp_path / "set" / "b0000", places=3)
+    second = write_two_floor_dataset(tmp_path / "set" / "b0001", places=2)  # same poses as first's places 0, 1
+    both = pose_samples([first, second], min_images=2)
+    assert both.summary() == {"images": 20, "classes": 10}
+    assert {c[0] for c in both.classes} == {0, 1} and len(both.classes) == len(set(both.classes))
+    for building in (first, second):
+        (building / "meta.json").write_text("{}")
+    (tmp_path / "set" / "trainset.json").write_text("{}")
+    from_root = pose_samples(tmp_path / "set", min_images=2)
+    assert from_root.classes == both.classes and from_root.paths == both.paths
+
+
 def test_video_windows_make_classes(tmp_path, videos):
     assert video_class("processed_frames/floor3/f03_hall_frame_000005.jpg", 5) == ("floor3/f03_hall", 0)
     assert video_class("processed_frames/floor3/f03_hall_frame_000006.jpg", 5) == ("floor3/f03_hall", 1)

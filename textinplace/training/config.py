@@ -20,7 +20,8 @@ class TrainConfig:
             ``path,x,y,heading[,floor]``; CosPlace-style classes) or ``videos`` (a folder, or a CSV with an
             ``image_path`` column like IE Tower's ``dataset.csv``, of ``<video>_frame_<n>`` images; a class is
             a window of consecutive frames of one video).
-        data: the GSV-Cities root, the folder or the CSV.
+        data: the GSV-Cities root, the folder or the CSV; ``poses``: also several folders/CSVs (one building
+            each; classes never span two) or a training set's root (``textinplace synth-train``).
         cities: ``gsv``: the ``Dataframes/<city>.csv`` to read (all when empty).
         labels: ``videos`` from a CSV with a ``label`` column: keep these labels only (e.g. training floors).
         floors: ``poses``: keep these floors only (all when empty).
@@ -57,7 +58,7 @@ class TrainConfig:
     """
 
     source: SourceName
-    data: str
+    data: str | tuple[str, ...]
     out_dir: str
     cities: tuple[str, ...] = ()
     labels: tuple[str, ...] = ()

@@ -120,19 +120,48 @@ def read_pose_csv(csv_path: Path) -> tuple[list[Path], list[Pose]]:
     return paths, poses
 
 
-def pose_samples(
-    source: str | Path, floors: Sequence[int] = (), cell_m: float = 2.0, heading_deg: float = 30.0, min_images: int = 4
-) -> Samples:
-    """Classes from poses: an evaluation-layout folder (both sides) or a CSV ``path,x,y,heading[,floor]``."""
-    source = Path(source)
+def pose_sources(source: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The buildings ``source`` names: one folder or CSV, several, or a training set's root
+    (:mod:`textinplace.synth.trainset`: its finished ``b*/`` buildings)."""
+    if isinstance(source, (str, Path)):
+        source = Path(source)
+        if (source / "trainset.json").is_file():
+            from textinplace.synth.trainset import building_folders
+
+            return building_folders(source)
+        return [source]
+    return [Path(s) for s in source]
+
+
+def _read_poses(source: Path) -> tuple[list[Path], list[Pose]]:
     if source.is_dir():
         sides = [source / s for s in ("database", "queries") if (source / s).is_dir()]
         paths = [p for side in sides or [source] for p in list_images(side)]
-        poses = [parse_pose(p) for p in paths]
-    else:
-        paths, poses = read_pose_csv(source)
-    kept = [(p, q) for p, q in zip(paths, poses) if not floors or q.floor in floors]
-    return group([p for p, _ in kept], [pose_class(q, cell_m, heading_deg) for _, q in kept], min_images)
+        return paths, [parse_pose(p) for p in paths]
+    return read_pose_csv(source)
+
+
+def pose_samples(
+    source: str | Path | Sequence[str | Path],
+    floors: Sequence[int] = (),
+    cell_m: float = 2.0,
+    heading_deg: float = 30.0,
+    min_images: int = 4,
+) -> Samples:
+    """Classes from poses: an evaluation-layout folder (both sides) or a CSV ``path,x,y,heading[,floor]``;
+    or several of them / a training set's root (:func:`pose_sources`), each its own building: a class
+    never spans two buildings (its key starts with the building's index)."""
+    sources = pose_sources(source)
+    if not sources:
+        raise LayoutError(f"{source}: no building to read poses from")
+    paths, keys = [], []
+    for index, one in enumerate(sources):
+        for path, pose in zip(*_read_poses(one)):
+            if not floors or pose.floor in floors:
+                key = pose_class(pose, cell_m, heading_deg)
+                paths.append(path)
+                keys.append(key if len(sources) == 1 else (index, *key))
+    return group(paths, keys, min_images)
 
 
 def video_samples(source: str | Path, labels: Sequence[str] = (), window: int = 5, min_images: int = 4) -> Samples:
