@@ -159,6 +159,13 @@ def table(results: dict) -> str:
             lines.append(
                 f"| {label} | - | - | - | 1 | - | - | " + " | ".join(str(round(test[p][k], 1)) for p, k in cells) + " |"
             )
+    m = results.get("machine")
+    if m:
+        lines += [
+            "",
+            f"{m['date']}, {m['cores']} x {m['cpu']} cores, Python {m['python']}, one thread; load average "
+            f"{m['load_before']} before, {m['load_after']} after the last run (shared with other jobs).",
+        ]
     return "\n".join(lines)
 
 
