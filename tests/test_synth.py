@@ -357,3 +357,18 @@ def test_training_set_buildings_vary_by_index_and_resume(tmp_path: Path, monkeyp
     assert manifest["images"] == 3 * trainset.SEED_BASE + 3
     assert trainset.building_folders(tmp_path) == [tmp_path / f"b000{i}" for i in range(3)]
     assert json.loads((tmp_path / "trainset.json").read_text()) == json.loads(json.dumps(manifest))
+
+
+def test_synth_train_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+    from textinplace.synth import trainset
+
+    calls = []
+    monkeypatch.setattr(
+        trainset, "render_training_set", lambda *args: calls.append(args) or {"buildings": [{}, {}], "images": 7}
+    )
+    result = CliRunner().invoke(app, ["synth-train", str(tmp_path), "--buildings", "2", "--preset", "tiny"])
+    assert result.exit_code == 0, result.output
+    assert calls == [(tmp_path, 2, "tiny")] and "2 buildings, 7 images" in result.output
