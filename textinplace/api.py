@@ -78,12 +78,11 @@ class Extractor:
         its texts and text-stage time are taken over and only the VPR branch runs.
         """
         start = time.perf_counter()
-        reading = None
-        if known is None and self._text_threads is not None and not self.backbone.shares_text:
-            reading = self._text_threads.submit(self._read, image, None)
+        beside = self._text_threads if known is None else None  # where the text branch runs, if not after
+        reading = beside.submit(self._read, image, None) if beside and not self.backbone.shares_text else None
         shared = self.backbone.shared(image)
-        if known is None and self._text_threads is not None and self.backbone.shares_text:
-            reading = self._text_threads.submit(self._read, image, shared)
+        if beside and self.backbone.shares_text:
+            reading = beside.submit(self._read, image, shared)
         descriptor = self.backbone.describe(shared)
         seconds = {"extraction": time.perf_counter() - start}
         if known is not None:

@@ -288,12 +288,7 @@ def num_threads() -> int:
     Raises:
         ValueError: ``TEXTINPLACE_THREADS`` is not a positive integer.
     """
-    value = os.environ.get("TEXTINPLACE_THREADS", "")
-    if not value:
-        return 1
-    if not value.isdigit() or int(value) < 1:
-        raise ValueError(f"TEXTINPLACE_THREADS={value!r}: expected a positive number of threads")
-    return int(value)
+    return _positive_env("TEXTINPLACE_THREADS", 1, "threads")
 
 
 def num_workers() -> int:
@@ -308,11 +303,17 @@ def num_workers() -> int:
     Raises:
         ValueError: ``TEXTINPLACE_WORKERS`` is not a positive integer.
     """
-    value = os.environ.get("TEXTINPLACE_WORKERS", "")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return _positive_env("TEXTINPLACE_WORKERS", cores, "processes")
+
+
+def _positive_env(name: str, default: int, what: str) -> int:
+    """The positive integer in the environment variable ``name``, or ``default`` when it is unset or empty."""
+    value = os.environ.get(name, "")
     if not value:
-        return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return default
     if not value.isdigit() or int(value) < 1:
-        raise ValueError(f"TEXTINPLACE_WORKERS={value!r}: expected a positive number of processes")
+        raise ValueError(f"{name}={value!r}: expected a positive number of {what}")
     return int(value)
 
 
