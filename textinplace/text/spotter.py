@@ -185,22 +185,20 @@ def _grid_up(value: float, limit: int) -> int:
     return min(limit, int(np.ceil(value / 32)) * 32)
 
 
+def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
 def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
-    """Boxes (x0, y0, x1, y1) with every overlapping pair replaced by its union, until none overlap."""
-    merged = list(boxes)
-    changed = True
-    while changed:
-        changed = False
-        for i in range(len(merged)):
-            for j in range(i + 1, len(merged)):
-                a, b = merged[i], merged[j]
-                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                    merged[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
-                    del merged[j]
-                    changed = True
-                    break
-            if changed:
-                break
+    """Boxes (x0, y0, x1, y1) with every overlapping pair replaced by its union, until none overlap.
+
+    Each box in turn swallows the merged boxes it overlaps (again as it grows), so those stay disjoint."""
+    merged: list[tuple[int, int, int, int]] = []
+    for box in boxes:
+        while hit := next((m for m in merged if _overlap(m, box)), None):
+            merged.remove(hit)
+            box = (min(box[0], hit[0]), min(box[1], hit[1]), max(box[2], hit[2]), max(box[3], hit[3]))
+        merged.append(box)
     return merged
 
 
