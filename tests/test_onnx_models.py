@@ -22,14 +22,20 @@ from textinplace.text.spotter import PPOCRDetector, TextSpotter, _merge_boxes
 FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"
 
 
+def wall_with_plate(size, wall, plate, text_at, font_px: int) -> np.ndarray:
+    """An RGB (H, W, 3) wall of ``size`` (W, H) and colour ``wall`` with a plate in the box ``plate``
+    (x0, y0, x1, y1) reading "Room 402" from ``text_at`` (x, y) in ``font_px`` pixels."""
+    image = Image.new("RGB", size, wall)
+    draw = ImageDraw.Draw(image)
+    draw.rectangle(plate, fill=(240, 240, 235))
+    draw.text(text_at, "Room 402", fill=(20, 20, 30), font=ImageFont.truetype(FONT, font_px))
+    return np.asarray(image)
+
+
 @pytest.fixture(scope="module")
 def sign() -> np.ndarray:
     """An RGB (200, 320, 3) wall with a room plate."""
-    image = Image.new("RGB", (320, 200), (200, 196, 186))
-    draw = ImageDraw.Draw(image)
-    draw.rectangle((60, 60, 250, 130), fill=(240, 240, 235))
-    draw.text((80, 70), "Room 402", fill=(20, 20, 30), font=ImageFont.truetype(FONT, 34))
-    return np.asarray(image)
+    return wall_with_plate((320, 200), (200, 196, 186), (60, 60, 250, 130), (80, 70), 34)
 
 
 def test_flushing_finds_the_subnormal_weights_and_leaves_none():
@@ -76,11 +82,7 @@ def test_detector_normalisations_and_a_bad_name():
 @pytest.fixture(scope="module")
 def corridor_wall() -> np.ndarray:
     """An RGB (720, 1280, 3) wall with one small room plate near its top right."""
-    image = Image.new("RGB", (1280, 720), (170, 176, 168))
-    draw = ImageDraw.Draw(image)
-    draw.rectangle((900, 150, 1060, 200), fill=(240, 240, 235))
-    draw.text((915, 158), "Room 402", fill=(20, 20, 30), font=ImageFont.truetype(FONT, 28))
-    return np.asarray(image)
+    return wall_with_plate((1280, 720), (170, 176, 168), (900, 150, 1060, 200), (915, 158), 28)
 
 
 def test_coarse_to_fine_reads_the_plate_from_its_region_only(corridor_wall):
