@@ -6,6 +6,8 @@ import datetime
 import json
 import os
 import platform
+import subprocess
+import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,3 +45,8 @@ def write(name: str, payload: dict, table: str) -> None:
     (RESULTS / f"{name}.json").write_text(json.dumps(payload, indent=1))
     (RESULTS / f"{name}.md").write_text(table + "\n")
     print(table)
+
+
+def busy_process() -> subprocess.Popen:
+    """Another process that keeps one core busy (``python -c "while True: pass"``); kill it when done."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])

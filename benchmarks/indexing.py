@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from common import DATA, WORK, markdown_table, require, write
+from common import DATA, WORK, busy_process, markdown_table, require, write
 
 from textinplace.api import Extractor, image_entries, index_images
 from textinplace.config import ModelConfig
@@ -66,7 +65,7 @@ def main() -> None:
     phases = []
     for round_ in range(args.rounds):
         for busy in (False, True):
-            extra = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+            extra = busy_process() if busy else None
             try:
                 for name in list(schemes) if round_ % 2 == 0 else list(schemes)[::-1]:
                     load = os.getloadavg()[0]

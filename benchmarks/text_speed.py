@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import DATA, WORK, markdown_table, require, write
+from common import DATA, WORK, busy_process, markdown_table, require, write
 
 WORKER = r"""
 import json, sys, time
@@ -93,10 +93,6 @@ class Worker:
     def close(self) -> None:
         self.process.stdin.close()
         self.process.wait(timeout=60)
-
-
-def busy_process() -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
 def median(values: list[float]) -> float:
