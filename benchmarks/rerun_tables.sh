@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rerun every accuracy and speed table of RESULTS.md after a change of the default configuration (a new
 # fingerprint: every cached map is rebuilt), in one go, each table's own command, logs under $WORK/logs.
-#   TEXTINPLACE_WORK=runs/benchmarks benchmarks/rerun_tables.sh [--quick]
+#   TEXTINPLACE_WORK=runs/benchmarks [BEFORE_TREE=DIR] benchmarks/rerun_tables.sh [--quick]
 # --quick leaves out the two 5-floor `full` buildings (about 10,000 images each: ~40 min apiece with
 # one extraction process per core on 2 cores). The whole run: ~2.5 h on the 2-core development machine.
 # The training section's heads are not retrained (their M1 features do not depend on the detector
@@ -20,10 +20,8 @@ run() {  # name, then the command's arguments
   echo "$(date -u +%FT%TZ) $name: $*"
   "$python" "$@" >"$logs/$name.log" 2>&1
 }
-run latency benchmarks/latency.py --images 40 --det-sides 640,960
-run text_speed benchmarks/text_speed.py --tree now=. --queries 20 --database 10 --rounds 2 --name text_speed_rerun
-run indexing benchmarks/indexing.py --images 96 --rounds 2
 run icdar2015 benchmarks/icdar2015.py --det-sides 960,1280
+run text_settings benchmarks/text_settings.py
 run coarse_to_fine benchmarks/coarse_to_fine.py --coarse 0,480,640 --dilation on,off
 run ie_tower benchmarks/ie_tower.py --backbones effnet,ppocr --det-sides 960
 run train_ie_tower_eval benchmarks/train_ie_tower.py --evaluate ppocr-boq-small-ietower \
@@ -35,6 +33,13 @@ run demo_variants benchmarks/rerank_variants.py runs/demo/building-demo-0 --cach
 run synthetic_demo benchmarks/synthetic.py --preset demo --backbones effnet --det-side 640
 [ -d "$synth/demo-traj" ] || "$textinplace" synth "$synth/demo-traj" --preset demo --seed 0 --trajectories
 run streams benchmarks/streams.py --sets ie_tower,corridor,synthetic --synthetic "$synth/demo-traj"
+# the timing tables last, once the accuracy runs (and anything else started beside them) are over
+run latency benchmarks/latency.py --images 40 --det-sides 640,960
+before=()  # BEFORE_TREE=DIR (git archive <old commit> | tar -x -C DIR): the old default beside the new one
+[ -n "${BEFORE_TREE:-}" ] && before=(--tree "before=$BEFORE_TREE")
+run text_speed benchmarks/text_speed.py "${before[@]}" --tree now=. --queries 20 --database 10 --rounds 2 \
+  --name text_speed_rerun
+run indexing benchmarks/indexing.py --images 96 --rounds 2
 if [ "${1:-}" != "--quick" ]; then
   run synthetic_full benchmarks/synthetic.py --preset full --backbones effnet --det-side 640
   [ -d "$synth/full-traj" ] || "$textinplace" synth "$synth/full-traj" --preset full --seed 0 --trajectories

@@ -2,11 +2,12 @@
 
     python benchmarks/text_settings.py [--images 250] [--name text_settings]
 
-Starting from the detector settings of ``ModelConfig`` before issue 12 (side 960, rapidocr's
-normalisation and DB settings, dilation), each row tries one change on top of the changes kept so far
-and keeps it when the end-to-end h-mean rises (greedy forward selection). Rows that differ only in the
-DB post-processing share one probability map per image. The direction classifier is not among the
-changes: the project's spotter has never used it (every crop is read as cut, tall ones turned upright).
+Starting from the reading settings of ``ModelConfig`` before issue 12 (side 960, rapidocr's
+normalisation and DB settings, dilation, words kept with their punctuation), each row tries one change
+on top of the changes kept so far and keeps it when the end-to-end h-mean rises (greedy forward
+selection). Rows that differ only in the DB post-processing share one probability map per image. The
+direction classifier is not among the changes: the project's spotter has never used it (every crop is
+read as cut, tall ones turned upright).
 """
 
 from __future__ import annotations
@@ -26,11 +27,18 @@ from textinplace.images import load_image
 from textinplace.text.spotter import PPOCRDetector, TextSpotter
 
 BEFORE = ModelConfig(
-    det_side=960, det_thresh=0.3, det_box_thresh=0.5, det_unclip_ratio=1.6, det_dilation=True, det_normalisation="half"
+    det_side=960,
+    det_thresh=0.3,
+    det_box_thresh=0.5,
+    det_unclip_ratio=1.6,
+    det_dilation=True,
+    det_normalisation="half",
+    trim_punctuation=False,
 )
 CHANGES = [
     ("before issue 12", {}),
     ("no dilation", {"det_dilation": False}),
+    ("trim punctuation", {"trim_punctuation": True}),
     ("thresh 0.2", {"det_thresh": 0.2}),
     ("box_thresh 0.45", {"det_box_thresh": 0.45}),
     ("unclip 1.4", {"det_unclip_ratio": 1.4}),

@@ -11,6 +11,7 @@ train_ie_tower.json's (not rerun: another backbone's cache).
     python benchmarks/train_buildings.py --work /work/runs/train-buildings [--sizes 1 2 4 8] [--seeds 0]
         [--rows boq-small] [--epochs 10] [--iterations 30] [--augmentations 1]
     python benchmarks/train_buildings.py --sizes 8 --rows boq            # a capacity variant
+    python benchmarks/train_buildings.py --sizes 8 --rows boq --fine-tune-ie   # then IE Tower floors 3, 5, 9, B2
     python benchmarks/train_buildings.py --ship boq-small/n8 ppocr-boq-small-synth   # the best seed's weights
 
 Runs resume (their out folders, the shared feature cache under WORK/features, the set under WORK/set).
@@ -31,9 +32,10 @@ import numpy as np
 import torch
 from common import RESULTS, machine
 from train_ie_tower import EXCLUDE, ROWS, TEST_FLOORS, VAL_FLOORS, card_results, mean_sd, prepare, recalls
+from train_ie_tower import train_config as ie_tower_config
 
 from textinplace.config import WEIGHTS_DIR, ModelConfig
-from textinplace.training import TrainConfig, pose_samples, train
+from textinplace.training import TrainConfig, load_samples, train
 from textinplace.training.heads import aggregator_name, trainable_backbone
 from textinplace.training.loop import val_score
 from textinplace.vpr.checkpoint import load_checkpoint, save_checkpoint
@@ -67,15 +69,34 @@ def train_config(args: argparse.Namespace, buildings: list[Path], row: str, seed
     )
 
 
+def fine_tune_config(args: argparse.Namespace, buildings: list[Path], row: str, seed: int) -> TrainConfig:
+    """The run of ``row`` on ``buildings``, trained further on IE Tower's training floors (lr 5e-5, as
+    train_synth.py's synth+ie): the same validation floors pick its epoch, the same cache holds the features."""
+    rendered = train_config(args, buildings, row, seed)
+    start = Path(rendered.out_dir) / "best.pt"
+    if not start.is_file():
+        raise SystemExit(
+            f"{start} is missing: train {row} on {len(buildings)} buildings first (without --fine-tune-ie)"
+        )
+    ie = ie_tower_config(args.work, "ppocr", row, seed, args)
+    return replace(
+        ie,
+        out_dir=f"{rendered.out_dir}+ie",
+        cache_dir=rendered.cache_dir,
+        model=replace(ie.model, checkpoint=str(start)),
+        lr=5e-5,
+    )
+
+
 def run(args: argparse.Namespace, buildings: list[Path], row: str, seed: int, val: Path, test: Path) -> dict:
-    config = train_config(args, buildings, row, seed)
-    samples = pose_samples(config.data, cell_m=CELL_M, heading_deg=HEADING_DEG)
+    config = (fine_tune_config if args.fine_tune_ie else train_config)(args, buildings, row, seed)
+    samples = load_samples(config)
     tick = time.perf_counter()
     checkpoint = train(config)
     history = [json.loads(line) for line in (Path(config.out_dir) / "history.jsonl").open()]
     seconds = [h["train_s"] for h in history if "train_s" in h]
     return {
-        "row": row,
+        "row": row + ("+ie" if args.fine_tune_ie else ""),
         "buildings": len(buildings),
         "seed": seed,
         **samples.summary(),
@@ -182,6 +203,11 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
+        "--fine-tune-ie",
+        action="store_true",
+        help="start from each run's best checkpoint and train on IE Tower's training floors (lr 5e-5)",
+    )
+    parser.add_argument(
         "--ship",
         nargs=2,
         metavar=("ROW/nN", "NAME"),
@@ -207,7 +233,7 @@ def main() -> None:
     for row in args.rows:
         for size in args.sizes:
             for seed in args.seeds:
-                key = f"{row}/n{size}/s{seed}"
+                key = f"{row}{'+ie' if args.fine_tune_ie else ''}/n{size}/s{seed}"
                 results["runs"][key] = run(args, buildings[:size], row, seed, val, test)
                 results["machine"] = {
                     **machine(),

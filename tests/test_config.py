@@ -36,10 +36,10 @@ def test_maps_made_before_the_detector_settings_keep_their_fingerprint_and_setti
     import json
     from dataclasses import asdict, replace
 
-    from textinplace.config import BEFORE_DETECTOR_SETTINGS, ModelConfig
+    from textinplace.config import BEFORE_READING_SETTINGS, ModelConfig
 
-    legacy = replace(ModelConfig(), **BEFORE_DETECTOR_SETTINGS)
-    saved = {k: v for k, v in asdict(legacy).items() if k not in BEFORE_DETECTOR_SETTINGS}  # as an old map stored it
+    legacy = replace(ModelConfig(), **BEFORE_READING_SETTINGS)
+    saved = {k: v for k, v in asdict(legacy).items() if k not in BEFORE_READING_SETTINGS}  # as an old map stored it
     payload = {k: v for k, v in saved.items() if k not in ("text_branch", "text_weights")}
     assert legacy.fingerprint() == hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
     assert ModelConfig.from_dict(saved) == legacy

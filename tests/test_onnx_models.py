@@ -22,13 +22,13 @@ from textinplace.text.spotter import PPOCRDetector, TextSpotter, _merge_boxes
 FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"
 
 
-def wall_with_plate(size, wall, plate, text_at, font_px: int) -> np.ndarray:
+def wall_with_plate(size, wall, plate, text_at, font_px: int, text: str = "Room 402") -> np.ndarray:
     """An RGB (H, W, 3) wall of ``size`` (W, H) and colour ``wall`` with a plate in the box ``plate``
-    (x0, y0, x1, y1) reading "Room 402" from ``text_at`` (x, y) in ``font_px`` pixels."""
+    (x0, y0, x1, y1) reading ``text`` from ``text_at`` (x, y) in ``font_px`` pixels."""
     image = Image.new("RGB", size, wall)
     draw = ImageDraw.Draw(image)
     draw.rectangle(plate, fill=(240, 240, 235))
-    draw.text(text_at, "Room 402", fill=(20, 20, 30), font=ImageFont.truetype(FONT, font_px))
+    draw.text(text_at, text, fill=(20, 20, 30), font=ImageFont.truetype(FONT, font_px))
     return np.asarray(image)
 
 
@@ -77,6 +77,13 @@ def test_detector_normalisations_and_a_bad_name():
     assert np.allclose(imagenet[0, :, 0, 0], [-0.485 / 0.229, -0.456 / 0.224, (1 - 0.406) / 0.225])
     with pytest.raises(ValueError, match="normalisation 'rgb'"):
         PPOCRDetector(64, normalisation="rgb")
+
+
+def test_the_spotter_trims_the_punctuation_at_the_ends_of_its_words():
+    plate = wall_with_plate((360, 200), (200, 196, 186), (30, 60, 330, 130), (45, 70), 34, "(Room 402.)")
+    detector = PPOCRDetector(320)
+    assert [t.text for t in TextSpotter(detector, trim_punctuation=False).spot(plate)] == ["(Room", "402.)"]
+    assert [t.text for t in TextSpotter(detector).spot(plate)] == ["Room", "402"]  # the default
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import pytest
 from textinplace.config import LLMConfig
 from textinplace.rerank import rerank
 from textinplace.text.filters import LLM_SYSTEM_PROMPT, IdfFilter, LLMFilter, compose, digit_filter
-from textinplace.text.normalize import fix_digit_confusions, normalize_text
+from textinplace.text.normalize import fix_digit_confusions, normalize_text, trim_edge_punctuation
 from textinplace.text.scores import chars_score, fuzzy_score, get_score, paper_score, string_similarity
 
 
@@ -21,6 +21,8 @@ def test_normalize_and_digit_confusions():
     assert normalize_text("Room 4O1.", fix_confusions=True) == "ROOM401"
     assert normalize_text("fire-hydrant") == "FIREHYDRANT"
     assert [fix_digit_confusions(t) for t in ("4O1", "5l2", "B2", "EXIT", "4F")] == ["401", "512", "B2", "EXIT", "4F"]
+    trimmed = [trim_edge_punctuation(t) for t in ("Shops,", "(EXIT)", " B1. ", "Coca-Cola", "...", "#3")]
+    assert trimmed == ["Shops", "EXIT", "B1", "Coca-Cola", "", "#3"]
 
 
 def test_digit_filter_and_composition():

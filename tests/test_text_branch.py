@@ -265,11 +265,11 @@ def test_fingerprint_ignores_an_off_text_branch_and_hashes_the_weights(tmp_path)
     import json
     from dataclasses import asdict
 
-    from textinplace.config import BEFORE_DETECTOR_SETTINGS, ModelConfig
+    from textinplace.config import BEFORE_READING_SETTINGS, ModelConfig
 
     payload = asdict(ModelConfig())
     del payload["text_branch"], payload["text_weights"]
-    for name, value in BEFORE_DETECTOR_SETTINGS.items():  # settings still at their old value are not hashed
+    for name, value in BEFORE_READING_SETTINGS.items():  # settings still at their old value are not hashed
         if payload[name] == value:
             del payload[name]
     assert ModelConfig().fingerprint() == hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

@@ -38,15 +38,17 @@ class ModelConfig:
             on the detector's features), see :mod:`textinplace.text.bridge`.
         text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
             inside the package for ``text_branch``.
-        det_dilation: dilate the detector's text regions before taking boxes (DB post-processing). Off
-            reads more (ICDAR 2015 dev end-to-end h-mean 52.6 -> 54.1, detection 66.3 -> 69.1) and is the
-            next default, held back until the shared-backbone default (issue 13) so that every
-            benchmark table is rerun once for both.
+        det_dilation: dilate the detector's text regions before taking boxes (rapidocr's DB
+            post-processing). Off (the default since round 5) reads more: ICDAR 2015 dev end-to-end
+            h-mean 52.6 -> 54.1, detection 66.3 -> 69.1.
         det_normalisation: the detector input's normalisation, ``half`` ((v/255 - 0.5)/0.5, rapidocr's)
             or ``imagenet`` (the model's own inference config); it changes the ``ppocr`` backbone's features.
         det_coarse_side: 0, or coarse to fine reading: a detector pass at this side over the whole frame,
             then the ``det_side`` pass only where it finds text (the separate spotter; the shared ``ppocr``
             backbone's detector already runs on M1's full pass).
+        trim_punctuation: store texts without the punctuation at their ends ("Shops," -> "Shops"); a
+            word that is only punctuation is dropped. Matching ignores punctuation anyway; the stored
+            words are then the ICDAR annotators' words (end-to-end h-mean +1).
     """
 
     backbone: BackboneName = "effnet"
@@ -61,9 +63,10 @@ class ModelConfig:
     split_words: bool = True
     text_branch: TextBranchName = "off"
     text_weights: str | None = None
-    det_dilation: bool = True
+    det_dilation: bool = False
     det_normalisation: NormalisationName = "half"
     det_coarse_side: int = 0
+    trim_punctuation: bool = True
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -76,7 +79,7 @@ class ModelConfig:
         if self.checkpoint:
             payload["checkpoint"] = _file_digest(checkpoint_file(self.checkpoint))
         del payload["text_branch"], payload["text_weights"]  # maps made before the text branch keep their hash
-        for name, value in BEFORE_DETECTOR_SETTINGS.items():  # and maps made before these settings keep theirs
+        for name, value in BEFORE_READING_SETTINGS.items():  # and maps made before these settings keep theirs
             if payload[name] == value:
                 del payload[name]
         if self.text_branch != "off":
@@ -90,8 +93,8 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """The inverse of ``dataclasses.asdict``; unknown fields raise ValueError. A dict saved before the
-        detector's dilation and normalisation were settings gets the values it was made with."""
-        return cls(**{**BEFORE_DETECTOR_SETTINGS, **_known_fields(cls, data, "model")})
+        reading settings below existed gets the values it was made with."""
+        return cls(**{**BEFORE_READING_SETTINGS, **_known_fields(cls, data, "model")})
 
 
 TEXT_FIELDS = (
@@ -107,11 +110,13 @@ TEXT_FIELDS = (
     "det_dilation",
     "det_normalisation",
     "det_coarse_side",
+    "trim_punctuation",
 )
-BEFORE_DETECTOR_SETTINGS = {
+BEFORE_READING_SETTINGS = {
     "det_dilation": True,
     "det_normalisation": "half",
     "det_coarse_side": 0,
+    "trim_punctuation": False,
 }  # what maps without them used
 
 

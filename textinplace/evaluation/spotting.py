@@ -24,9 +24,9 @@ import numpy as np
 import shapely
 
 from textinplace.datasets.layout import IMAGE_SUFFIXES, LayoutError
+from textinplace.text.normalize import EDGE_PUNCTUATION
 
 DONT_CARE = "###"
-EDGE_PUNCTUATION = "!?.:,*\"()·[]/'"
 DONT_CARE_COVER = 0.5
 
 Prediction = tuple[np.ndarray, str]

@@ -22,6 +22,7 @@ _CONFUSIONS = str.maketrans(
     }
 )
 _PUNCTUATION = re.compile(r"[^\w]+", re.UNICODE)
+EDGE_PUNCTUATION = "!?.:,*\"()·[]/'"  # what the ICDAR (RRC) protocol lets a ground-truth word lose at its ends
 _NUMBER_LIKE = re.compile(r"^(?=.*\d)[\w]+$")
 
 
@@ -46,3 +47,8 @@ def normalize_text(text: str, fix_confusions: bool = False) -> str:
     if fix_confusions:
         tokens = [fix_digit_confusions(t) for t in tokens]
     return "".join(tokens).upper().replace("_", "")
+
+
+def trim_edge_punctuation(text: str) -> str:
+    """``text`` without spaces and :data:`EDGE_PUNCTUATION` at its ends: "Shops," -> "Shops", "(EXIT)" -> "EXIT"."""
+    return text.strip().strip(EDGE_PUNCTUATION).strip()

@@ -18,6 +18,7 @@ import onnxruntime as ort
 
 from textinplace.config import ModelConfig
 from textinplace.images import resize_long_side
+from textinplace.text.normalize import trim_edge_punctuation
 from textinplace.text.onnx_models import DETECTOR_FILE, session, shipped_model
 from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
 
@@ -225,14 +226,23 @@ class TextSpotter:
 
     Call :meth:`spot` with an image, and with the detector's probability map when the shared backbone
     has already produced it (the ``ppocr`` configuration); otherwise the detector runs on its own.
-    A line is kept when the recogniser's confidence reaches ``min_score``.
+    A line is kept when the recogniser's confidence reaches ``min_score``; with ``trim_punctuation`` its
+    texts lose the punctuation at their ends (:func:`textinplace.text.normalize.trim_edge_punctuation`).
     """
 
-    def __init__(self, detector: PPOCRDetector, min_score: float = 0.5, split_words: bool = True, branch=None):
+    def __init__(
+        self,
+        detector: PPOCRDetector,
+        min_score: float = 0.5,
+        split_words: bool = True,
+        branch=None,
+        trim_punctuation: bool = True,
+    ):
         self.detector = detector
         self.min_score = min_score
         self.split_words = split_words
         self.branch = branch  # a trained textinplace.text.bridge.TextBranch, or None for the recogniser as is
+        self.trim_punctuation = trim_punctuation
 
     @classmethod
     def from_config(cls, model, detector: PPOCRDetector) -> TextSpotter:
@@ -240,7 +250,7 @@ class TextSpotter:
         from textinplace.text.bridge import load_text_branch
 
         branch = load_text_branch(model.text_branch, model.text_weights)
-        return cls(detector, model.rec_min_score, model.split_words, branch)
+        return cls(detector, model.rec_min_score, model.split_words, branch, model.trim_punctuation)
 
     def spot(
         self, image: np.ndarray, probability: np.ndarray | None = None, stages: list[np.ndarray] | None = None
@@ -262,12 +272,13 @@ class TextSpotter:
         else:
             probabilities = self._branch_probabilities(quads, stages, (image.shape[1], image.shape[0]))
         lines = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
+        clean = trim_edge_punctuation if self.trim_punctuation else str.strip
         return [
-            TextBox(box.text.strip(), box.score, box.quad)
+            TextBox(text, box.score, box.quad)
             for line_score, words in lines
             if line_score >= self.min_score
             for box in words
-            if box.text.strip()
+            if (text := clean(box.text))
         ]
 
     def _branch_probabilities(self, quads, stages, image_size) -> ProbabilityFn:
