@@ -151,6 +151,13 @@ def ship(results: dict, key: str, name: str, args: argparse.Namespace) -> Path:
     return path
 
 
+def run_label(row: str) -> str:
+    """The table's name for a run of ``row`` (``ROW+ie``: fine-tuned on IE Tower after the rendered set)."""
+    if row.endswith("+ie"):
+        return f"{row.removesuffix('+ie')} (synth, then IE Tower floors 3, 5, 9, B2)"
+    return f"{row} (synth)"
+
+
 def table(results: dict) -> str:
     lines = [
         "| head (training data) | buildings | images | classes | seeds | best epoch | s/epoch | val R@1 | "
@@ -164,7 +171,7 @@ def table(results: dict) -> str:
     for (row, size), runs in sorted(groups.items(), key=lambda item: (item[0][0] != "boq-small", item[0])):
         tests = [r["test"] for r in runs]
         lines.append(
-            f"| ppocr + {row} (synth) | {size} | {runs[0]['images']:,} | {runs[0]['classes']:,} | {len(runs)} | "
+            f"| ppocr + {run_label(row)} | {size} | {runs[0]['images']:,} | {runs[0]['classes']:,} | {len(runs)} | "
             + ", ".join(str(r["best_epoch"]) for r in runs)
             + " | "
             + mean_sd([r["epoch_s"] for r in runs if r["epoch_s"]])
