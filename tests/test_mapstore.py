@@ -1,7 +1,9 @@
-"""The persistent map: round trip, repair of an interrupted write, refusal of another configuration."""
+"""The persistent map: round trip, repair of an interrupted write, one writer at a time, refusal of another
+configuration."""
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import faiss
@@ -11,7 +13,7 @@ import pytest
 from textinplace.config import IndexConfig, ModelConfig
 from textinplace.datasets.layout import Pose
 from textinplace.mapindex import FLAT_FILE, RAW_FILE
-from textinplace.mapstore import MapError, MapRecord, MapStore
+from textinplace.mapstore import LOCK_FILE, MapError, MapRecord, MapStore
 from textinplace.text.spotter import TextBox
 
 SMALL = {"code_bytes": 8, "min_train": 256, "nlist": 8, "opq_iterations": 2}
@@ -70,6 +72,22 @@ def test_interrupted_write_is_repaired_on_open(tmp_path, index):
     assert list(found[:, 0]) == list(range(290, 300))
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="no advisory locks on Windows")
+def test_a_second_writer_is_refused_instead_of_interleaving_its_batches(tmp_path):
+    first = MapStore.create(tmp_path / "map", ModelConfig(), 8)
+    second = MapStore.open(tmp_path / "map")  # another process's view of the same map
+    first.add(records(3), unit(3))
+    with pytest.raises(MapError, match="another process added to this map since it was opened"):
+        second.add(records(2, start=3), unit(2, seed=1))
+    second.close()
+    again = MapStore.open(tmp_path / "map")  # the first one still open: it holds no lock between batches
+    again.add(records(2, start=3), unit(2, seed=1))
+    with pytest.raises(MapError, match="open it again"):
+        first.add(records(1, start=5), unit(1, seed=2))
+    assert [r.key for r in again.records()] == [f"img{i}.jpg" for i in range(5)] and len(again) == 5
+    np.testing.assert_allclose(MapStore.open(tmp_path / "map").descriptors()[3:], unit(2, seed=1), atol=1e-6)
+
+
 @pytest.mark.parametrize("index", KINDS[1:], ids=lambda c: c.kind)
 def test_compressed_index_trains_once_enough_then_reranks_exactly(tmp_path, index):
     store = MapStore.create(tmp_path / "map", ModelConfig(), 32, index)
@@ -106,7 +124,7 @@ def test_convert_changes_only_the_index(tmp_path):
     assert again.search(vectors[:20], 1)[0][:, 0].tolist() == list(range(20))
     again.convert(IndexConfig(kind="hnsw", **SMALL))
     again.convert(IndexConfig())
-    assert sorted(p.name for p in (tmp_path / "map").iterdir()) == [FLAT_FILE, "map.sqlite"]
+    assert sorted(p.name for p in (tmp_path / "map").iterdir()) == [LOCK_FILE, FLAT_FILE, "map.sqlite"]
     np.testing.assert_allclose(again.descriptors(), vectors, atol=1e-6)
     assert [r.key for r in again.records()] == [f"img{i}.jpg" for i in range(300)]
     with pytest.raises(MapError, match="map convert"):

@@ -9,14 +9,17 @@ the exact ``flat`` index, memory-mapped ``descriptors.f32`` plus compressed code
 Writes go in batches: the descriptors and index are written first (index files to a temporary file
 renamed into place), then the rows are committed. Opening a map reconciles the two after an
 interruption, so a map on disk is never half written and an interrupted indexing run resumes where it
-stopped.
+stopped. Each batch is written under an exclusive lock on ``MAP_DIR/.writer.lock`` and only when the
+map on disk is still the one this store opened, so a second process adding to the same map gets a
+MapError instead of interleaving its batches with the first one's (where ``fcntl`` exists: Linux, macOS).
 """
 
 from __future__ import annotations
 
 import json
 import sqlite3
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -27,8 +30,14 @@ from textinplace.datasets.layout import Pose
 from textinplace.mapindex import MapIndex, build_index, open_index
 from textinplace.text.spotter import TextBox
 
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks here, one writer per map is up to the caller
+    fcntl = None
+
 FORMAT_VERSION = 1
 DB_FILE = "map.sqlite"
+LOCK_FILE = ".writer.lock"
 
 
 class MapError(ValueError):
@@ -141,11 +150,15 @@ class MapStore:
             raise MapError(f"{root}: unreadable index settings ({error}); rebuild the map") from error
         index = open_index(root, settings, int(meta["descriptor_dim"]))
         rows = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-        if len(index) > rows:  # the descriptors were written, the rows never committed
-            index.truncate(rows)
-        elif len(index) < rows:
-            connection.execute("DELETE FROM images WHERE idx >= ?", (len(index),))
-            connection.commit()
+        if len(index) != rows:  # an interrupted write, or a writer between its two steps: wait for it
+            with _writer_lock(root):
+                index = open_index(root, settings, int(meta["descriptor_dim"]))
+                rows = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
+                if len(index) > rows:  # the descriptors were written, the rows never committed
+                    index.truncate(rows)
+                elif len(index) < rows:
+                    connection.execute("DELETE FROM images WHERE idx >= ?", (len(index),))
+                    connection.commit()
         return cls(root, connection, index, model, meta["fingerprint"])
 
     def __len__(self) -> int:
@@ -160,27 +173,28 @@ class MapStore:
             raise ValueError(f"{len(records)} records but {len(descriptors)} descriptors")
         if not records:
             return
-        start = len(self.index)
-        self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
-        self._db.executemany(
-            "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            [
-                (
-                    start + i,
-                    r.key,
-                    r.path,
-                    r.pose.x,
-                    r.pose.y,
-                    r.pose.floor,
-                    r.pose.heading,
-                    json.dumps([t.to_dict() for t in r.texts]),
-                    json.dumps(r.seconds),
-                )
-                for i, r in enumerate(records)
-            ],
-        )
-        self._db.commit()
-        self._keys.update(r.key for r in records)
+        with self._writing():
+            start = len(self.index)
+            self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
+            self._db.executemany(
+                "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (
+                        start + i,
+                        r.key,
+                        r.path,
+                        r.pose.x,
+                        r.pose.y,
+                        r.pose.floor,
+                        r.pose.heading,
+                        json.dumps([t.to_dict() for t in r.texts]),
+                        json.dumps(r.seconds),
+                    )
+                    for i, r in enumerate(records)
+                ],
+            )
+            self._db.commit()
+            self._keys.update(r.key for r in records)
 
     def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """L2 k-NN: (Q, D) descriptors -> (Q, k') indices and exact squared distances, k' = min(k, size);
@@ -207,19 +221,41 @@ class MapStore:
     def convert(self, index: IndexConfig) -> None:
         """Rebuild the search structure as ``index`` from the stored descriptors (no extraction); the
         new files are written beside the old ones, the switch is one committed row, then the old files go."""
-        old = self.index
-        new = build_index(self.root, index, old.descriptors())
-        settings = json.dumps(asdict(index), sort_keys=True)
-        self._db.execute("INSERT OR REPLACE INTO meta VALUES ('index', ?)", (settings,))
-        self._db.commit()
-        kept = {p.resolve() for p in new.files()}
-        for path in old.files():
-            if path.resolve() not in kept:
-                path.unlink(missing_ok=True)
-        self.index = new
+        with self._writing():
+            old = self.index
+            new = build_index(self.root, index, old.descriptors())
+            settings = json.dumps(asdict(index), sort_keys=True)
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES ('index', ?)", (settings,))
+            self._db.commit()
+            kept = {p.resolve() for p in new.files()}
+            for path in old.files():
+                if path.resolve() not in kept:
+                    path.unlink(missing_ok=True)
+            self.index = new
+
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Hold the writer lock, provided the map on disk is still the one this store opened."""
+        with _writer_lock(self.root):
+            rows = self._db.execute("SELECT COUNT(*) FROM images").fetchone()[0]
+            if rows != len(self.index):
+                raise MapError(
+                    f"{self.root}: another process added to this map since it was opened; one process at a time "
+                    "adds to a map: open it again when that one has finished, or index into another folder"
+                )
+            yield
 
     def close(self) -> None:
         self._db.close()
+
+
+@contextmanager
+def _writer_lock(root: Path) -> Iterator[None]:
+    """An exclusive lock on ``root``'s lock file for a write (waits for another writer's batch)."""
+    with open(root / LOCK_FILE, "a") as handle:
+        if fcntl is not None:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX)  # released when the file closes
+        yield
 
 
 def indexed_copy(source: MapStore, root: str | Path, index: IndexConfig, chunk: int = 50_000) -> MapStore:
