@@ -55,7 +55,7 @@ def main() -> None:
     parser.add_argument("--text-branch", default="off", help="off, adapter or bridge (issue 6)")
     parser.add_argument("--text-weights", default=None, help="the text branch's weights (textinplace train-text)")
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
-    parser.add_argument("--det-dilation", default="on", choices=("on", "off"))
+    parser.add_argument("--det-dilation", default="on" if ModelConfig.det_dilation else "off", choices=("on", "off"))
     parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
     args = parser.parse_args()
     source = require(DATA / "ie-tower-dev")

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Rerun every accuracy and speed table of RESULTS.md after a change of the default configuration (a new
 # fingerprint: every cached map is rebuilt), in one go, each table's own command, logs under $WORK/logs.
-#   TEXTINPLACE_WORK=runs/benchmarks [BEFORE_TREE=DIR] benchmarks/rerun_tables.sh [--quick]
+#   TEXTINPLACE_WORK=runs/benchmarks [BEFORE_TREE=DIR] benchmarks/rerun_tables.sh [--quick] [--from NAME]
+# --from NAME starts at the table NAME (the names below; their logs are $WORK/logs/NAME.log), e.g. after
+# a stopped run: the maps it built are kept and reused.
 # --quick leaves out the two 5-floor `full` buildings (about 10,000 images each: ~40 min apiece with
 # one extraction process per core on 2 cores). The whole run: ~2.5 h on the 2-core development machine.
 # The training section's heads are not retrained (their M1 features do not depend on the detector
@@ -14,9 +16,23 @@ textinplace="$(dirname "$python")/textinplace"
 synth="${SYNTH:-runs/synth}"  # the buildings rendered with walks (rendered here when absent)
 logs="$TEXTINPLACE_WORK/logs"
 mkdir -p "$logs"
+quick="" start=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --quick) quick=1 ;;
+    --from) start="$2"; shift ;;
+    *) echo "unknown argument $1 (expected --quick, --from NAME)" >&2; exit 2 ;;
+  esac
+  shift
+done
+reached() {  # is the table NAME at or past --from?
+  [ -z "$start" ] || [ "$start" = "$1" ] && start=""
+  [ -z "$start" ]
+}
 run() {  # name, then the command's arguments
   local name="$1"
   shift
+  reached "$name" || return 0
   echo "$(date -u +%FT%TZ) $name: $*"
   "$python" "$@" >"$logs/$name.log" 2>&1
 }
@@ -27,8 +43,10 @@ run ie_tower benchmarks/ie_tower.py --backbones effnet,ppocr --det-sides 960
 run train_ie_tower_eval benchmarks/train_ie_tower.py --evaluate ppocr-boq-small-ietower \
   --eval-cache "$TEXTINPLACE_WORK/ie-tower/.textinplace"
 run corridor benchmarks/corridor.py
-echo "$(date -u +%FT%TZ) demo: textinplace demo"
-"$textinplace" demo >"$logs/demo.log" 2>&1
+if reached demo; then
+  echo "$(date -u +%FT%TZ) demo: textinplace demo"
+  "$textinplace" demo >"$logs/demo.log" 2>&1
+fi
 run demo_variants benchmarks/rerank_variants.py runs/demo/building-demo-0 --cache runs/demo/maps --name demo_variants
 run synthetic_demo benchmarks/synthetic.py --preset demo --backbones effnet --det-side 640
 [ -d "$synth/demo-traj" ] || "$textinplace" synth "$synth/demo-traj" --preset demo --seed 0 --trajectories
@@ -40,7 +58,7 @@ before=()  # BEFORE_TREE=DIR (git archive <old commit> | tar -x -C DIR): the old
 run text_speed benchmarks/text_speed.py "${before[@]}" --tree now=. --queries 20 --database 10 --rounds 2 \
   --name text_speed_rerun
 run indexing benchmarks/indexing.py --images 96 --rounds 2
-if [ "${1:-}" != "--quick" ]; then
+if [ -z "$quick" ]; then
   run synthetic_full benchmarks/synthetic.py --preset full --backbones effnet --det-side 640
   [ -d "$synth/full-traj" ] || "$textinplace" synth "$synth/full-traj" --preset full --seed 0 --trajectories
   run streams_full benchmarks/streams.py --sets synthetic --synthetic "$synth/full-traj" --det-side 640 \
