@@ -39,8 +39,9 @@ class ModelConfig:
         text_weights: the trained adapter/bridge file (``textinplace train-text``); None = the weights
             inside the package for ``text_branch``.
         det_dilation: dilate the detector's text regions before taking boxes (rapidocr's DB
-            post-processing). Off (the default since round 5) reads more: ICDAR 2015 dev end-to-end
-            h-mean 52.6 -> 54.1, detection 66.3 -> 69.1.
+            post-processing). Off reads more words (ICDAR 2015 dev end-to-end h-mean +1.5, detection
+            +2.8) but localised no better: stream R@1 fell 1.4-3.4 points on IE Tower dev and the
+            rendered walks (RESULTS.md, round 5), so it stays on.
         det_normalisation: the detector input's normalisation, ``half`` ((v/255 - 0.5)/0.5, rapidocr's)
             or ``imagenet`` (the model's own inference config); it changes the ``ppocr`` backbone's features.
         det_coarse_side: 0, or coarse to fine reading: a detector pass at this side over the whole frame,
@@ -63,7 +64,7 @@ class ModelConfig:
     split_words: bool = True
     text_branch: TextBranchName = "off"
     text_weights: str | None = None
-    det_dilation: bool = False
+    det_dilation: bool = True
     det_normalisation: NormalisationName = "half"
     det_coarse_side: int = 0
     trim_punctuation: bool = True
