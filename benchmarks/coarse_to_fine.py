@@ -20,7 +20,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from common import DATA, WORK, markdown_table, require, write
+from common import DATA, ie_tower_dataset, markdown_table, require, write
 
 from textinplace.config import ModelConfig
 from textinplace.datasets.layout import list_images
@@ -46,7 +46,11 @@ def read_all(spotters: dict[str, TextSpotter], paths: list) -> tuple[dict[str, l
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--coarse", default="0,480,640", help="coarse sides to compare (0: the full pass only)")
-    parser.add_argument("--dilation", default="on", help="det_dilation values to compare: on, off or on,off")
+    parser.add_argument(
+        "--dilation",
+        default="on" if ModelConfig.det_dilation else "off",
+        help="det_dilation values to compare: on, off or on,off (default: the default's)",
+    )
     parser.add_argument("--icdar", type=int, default=250, help="ICDAR 2015 dev images (0: skip)")
     parser.add_argument("--ie-tower", type=int, default=212, help="IE Tower dev query frames (0: skip)")
     parser.add_argument("--name", default="coarse_to_fine")
@@ -71,11 +75,7 @@ def main() -> None:
             runs[name]["icdar"]["ms"] = round(1000 * float(np.median(seconds[name])), 1)
         loads.append(os.getloadavg()[0])
     if args.ie_tower:
-        queries = WORK / "ie-tower" / "queries"
-        if not queries.is_dir():
-            from textinplace.datasets.importers import import_ie_tower
-
-            import_ie_tower(require(DATA / "ie-tower-dev"), WORK / "ie-tower", window=5)
+        queries = ie_tower_dataset() / "queries"
         texts, seconds = read_all(spotters, list_images(queries)[: args.ie_tower])
         words = {name: [[b.text for b in boxes] for boxes in texts[name]] for name in spotters}
         for name in spotters:

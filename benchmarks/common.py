@@ -23,6 +23,16 @@ def require(path: Path) -> Path:
     return path
 
 
+def ie_tower_dataset() -> Path:
+    """IE Tower dev in the evaluation layout under WORK (imported from DATA once, +-5 exclusion window)."""
+    dataset = WORK / "ie-tower"
+    if not (dataset / "queries").is_dir():
+        from textinplace.datasets.importers import import_ie_tower
+
+        import_ie_tower(require(DATA / "ie-tower-dev"), dataset, window=5)
+    return dataset
+
+
 def machine() -> dict:
     return {
         "date": datetime.date.today().isoformat(),

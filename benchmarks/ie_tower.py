@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import argparse
 
-from common import DATA, WORK, markdown_table, require, write
+from common import ie_tower_dataset, markdown_table, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
-from textinplace.datasets.importers import import_ie_tower
 from textinplace.evaluation.run import evaluate
 
 VARIANTS = [
@@ -58,10 +57,7 @@ def main() -> None:
     parser.add_argument("--det-dilation", default="on" if ModelConfig.det_dilation else "off", choices=("on", "off"))
     parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
     args = parser.parse_args()
-    source = require(DATA / "ie-tower-dev")
-    dataset = WORK / "ie-tower"
-    if not (dataset / "queries").is_dir():
-        import_ie_tower(source, dataset, window=5)
+    dataset = ie_tower_dataset()
     rows, runs = [], []
     for backbone in args.backbones.split(","):
         for det_side in (int(v) for v in args.det_sides.split(",")):

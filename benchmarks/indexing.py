@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import DATA, WORK, busy_process, markdown_table, require, write
+from common import busy_process, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import Extractor, image_entries, index_images
 from textinplace.config import ModelConfig
@@ -50,12 +50,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes of the third scheme")
     parser.add_argument("--name", default="indexing")
     args = parser.parse_args()
-    dataset = WORK / "ie-tower"
-    if not (dataset / "database").is_dir():
-        from textinplace.datasets.importers import import_ie_tower
-
-        import_ie_tower(require(DATA / "ie-tower-dev"), dataset, window=5)
-    entries = image_entries(dataset / "database")[: args.images]
+    entries = image_entries(ie_tower_dataset() / "database")[: args.images]
     schemes = {
         "in turn": (Extractor(ModelConfig(), side_by_side=False), 1),
         "side by side": (Extractor(ModelConfig()), 1),

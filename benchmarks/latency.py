@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import DATA, WORK, markdown_table, write
+from common import DATA, WORK, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import Extractor, Localizer, image_entries, index_images
 from textinplace.config import ModelConfig, RerankConfig
@@ -69,11 +69,7 @@ def main() -> None:
     demo = ensure_building(WORK.parent / "demo" / "building-demo-0", "demo", 0)
     sets["demo building 640x480"] = demo
     if (WORK / "ie-tower" / "queries").is_dir() or (DATA / "ie-tower-dev").is_dir():
-        from textinplace.datasets.importers import import_ie_tower
-
-        if not (WORK / "ie-tower" / "queries").is_dir():
-            import_ie_tower(DATA / "ie-tower-dev", WORK / "ie-tower", window=5)
-        sets["IE Tower 1280x720"] = WORK / "ie-tower"
+        sets["IE Tower 1280x720"] = ie_tower_dataset()
     rows, runs = [], []
     for name, root in sets.items():
         queries = sorted((root / "queries").iterdir())[: args.images]

@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import DATA, WORK, busy_process, markdown_table, require, write
+from common import busy_process, ie_tower_dataset, markdown_table, write
 
 WORKER = r"""
 import json, sys, time
@@ -109,11 +109,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--name", default="text_speed")
     args = parser.parse_args()
-    root = WORK / "ie-tower"
-    if not (root / "queries").is_dir():
-        from textinplace.datasets.importers import import_ie_tower
-
-        import_ie_tower(require(DATA / "ie-tower-dev"), root, window=5)
+    root = ie_tower_dataset()
     queries = sorted((root / "queries").iterdir())[: args.queries]
     trees = []
     for spec in args.tree:
