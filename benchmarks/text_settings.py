@@ -68,7 +68,7 @@ def main() -> None:
             probabilities, seconds = [], []
             for image in images:
                 start = time.perf_counter()
-                probabilities.append(detector.probability(detector.backbone(detector.prepare(image))))
+                probabilities.append(detector.whole_probability(detector.prepare(image)))
                 seconds.append(time.perf_counter() - start)
             maps[key] = (probabilities, seconds)
         probabilities, map_seconds = maps[key]

@@ -8,6 +8,7 @@ import onnx
 import pytest
 from PIL import Image, ImageDraw, ImageFont
 
+from textinplace.images import resize_long_side
 from textinplace.text import recognizer as rec
 from textinplace.text.onnx_models import (
     DETECTOR_FILE,
@@ -17,7 +18,7 @@ from textinplace.text.onnx_models import (
     session,
     shipped_model,
 )
-from textinplace.text.spotter import PPOCRDetector, TextSpotter, _merge_boxes
+from textinplace.text.spotter import NORMALISATIONS, PPOCRDetector, TextSpotter, _merge_boxes
 
 FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"
 
@@ -51,10 +52,23 @@ def test_fast_detector_and_its_cut_give_rapidocrs_probability_map(sign):
     reference = session(str(rapidocr_models_dir() / DETECTOR_FILE)).run(None, {"x": network_input})[0]
     full = session(shipped_model(DETECTOR_FILE)).run(None, {"x": network_input})[0]
     cut = detector.probability(detector.backbone(network_input))
-    assert reference.shape == full.shape == cut.shape == (1, 1, 192, 320)
+    whole = detector.whole_probability(network_input)
+    assert reference.shape == full.shape == cut.shape == whole.shape == (1, 1, 192, 320)
     assert reference.max() > 0.9  # the plate is found
     assert np.abs(full - reference).max() <= 1e-5
     assert np.abs(cut - reference).max() <= 1e-5
+    assert np.abs(whole - cut).max() <= 1e-5
+
+
+@pytest.mark.parametrize("normalisation", ["half", "imagenet"])
+def test_the_detector_input_is_the_plain_formula_exactly(sign, normalisation):
+    detector = PPOCRDetector(320, normalisation=normalisation)
+    resized = resize_long_side(sign, 320, multiple=32)
+    mean, std = NORMALISATIONS[normalisation]
+    plain = ((resized[:, :, ::-1].astype(np.float32) / 255.0 - mean) / std).transpose(2, 0, 1)[None]
+    network_input = detector.prepare(sign)
+    assert network_input.dtype == np.float32 and network_input.flags.c_contiguous
+    assert np.array_equal(network_input, plain)
 
 
 def test_fast_recogniser_gives_rapidocrs_probabilities():

@@ -3,7 +3,9 @@
 The detector ONNX file shipped by rapidocr is cut with ``onnx`` into the backbone (input -> four stage
 outputs, strides 4/8/16/32) and the head (stages -> text probability map). The backbone is the shared
 part M1 of the ``ppocr`` configuration; the head, the DB post-processing and the recogniser form the
-rest of the branch. The file's subnormal weights are flushed first (:mod:`textinplace.text.onnx_models`).
+rest of the branch. Where nobody needs the stage maps (the ``effnet`` default) the whole file runs as
+one session: the same map, without the stage maps' layout conversions at the cut (~5 % faster). The
+file's subnormal weights are flushed first (:mod:`textinplace.text.onnx_models`).
 Nothing is downloaded: every weight comes inside the rapidocr package.
 """
 
@@ -58,8 +60,15 @@ def _detector_parts() -> tuple[ort.InferenceSession, ort.InferenceSession]:
     return session(backbone), session(head)
 
 
+@cache
+def _whole_detector() -> ort.InferenceSession:
+    """The detector (subnormal weights flushed) as one session: input -> text probability map."""
+    return session(shipped_model(DETECTOR_FILE))
+
+
 class PPOCRDetector:
-    """The PP-OCRv6 DB text detector as two calls: :meth:`backbone` (M1) and :meth:`boxes`.
+    """The PP-OCRv6 DB text detector: :meth:`backbone` (M1) then :meth:`probability` where the stage maps
+    are shared, else :meth:`whole_probability`; then :meth:`boxes`.
 
     Args:
         long_side: the network input's longer side (pixels, rounded to a multiple of 32).
@@ -122,8 +131,14 @@ class PPOCRDetector:
         return self._normalise(resize_long_side(image, long_side or self.long_side, multiple=32))
 
     def _normalise(self, rgb: np.ndarray) -> np.ndarray:
-        bgr = rgb[:, :, ::-1].astype(np.float32)
-        return np.ascontiguousarray(((bgr / 255.0 - self._mean) / self._std).transpose(2, 0, 1)[None])
+        """RGB uint8 (H, W, 3) -> (1, 3, H, W): BGR, (v / 255 - mean) / std, computed in place."""
+        import cv2
+
+        bgr = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR).astype(np.float32)
+        bgr /= 255.0
+        bgr -= self._mean
+        bgr /= self._std
+        return np.ascontiguousarray(bgr.transpose(2, 0, 1))[None]
 
     def regional_probability(self, image: np.ndarray) -> np.ndarray:
         """Coarse to fine: the probability map (1, 1, H', W') at ``long_side``, computed only on the regions a
@@ -138,7 +153,7 @@ class PPOCRDetector:
         import cv2
 
         fine = resize_long_side(image, self.long_side, multiple=32)
-        coarse = self.probability(self.backbone(self.prepare(image, self.coarse_side)))[0, 0]
+        coarse = self.whole_probability(self.prepare(image, self.coarse_side))[0, 0]
         count, _, stats, _ = cv2.connectedComponentsWithStats((coarse > self.coarse_thresh).astype(np.uint8))
         height, width = fine.shape[:2]
         scale_y, scale_x = height / coarse.shape[0], width / coarse.shape[1]
@@ -149,10 +164,10 @@ class PPOCRDetector:
             regions.append((x0, y0, x1, y1))
         regions = _merge_boxes(regions)
         if sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in regions) > FULL_PASS_SHARE * width * height:
-            return self.probability(self.backbone(self._normalise(fine)))
+            return self.whole_probability(self._normalise(fine))
         canvas = np.zeros((1, 1, height, width), np.float32)
         for x0, y0, x1, y1 in regions:
-            part = self.probability(self.backbone(self._normalise(fine[y0:y1, x0:x1])))
+            part = self.whole_probability(self._normalise(fine[y0:y1, x0:x1]))
             np.maximum(canvas[..., y0:y1, x0:x1], part, out=canvas[..., y0:y1, x0:x1])
         return canvas
 
@@ -163,6 +178,12 @@ class PPOCRDetector:
     def probability(self, stages: list[np.ndarray]) -> np.ndarray:
         """Four stage maps -> the text probability map (1, 1, H, W) at the network input's size."""
         return self._head.run(None, dict(zip(STAGE_OUTPUTS, stages)))[0]
+
+    def whole_probability(self, network_input: np.ndarray) -> np.ndarray:
+        """(1, 3, H, W) -> the text probability map (1, 1, H, W), the whole detector in one session: equal to
+        ``probability(backbone(network_input))`` when the stage maps are not needed."""
+        whole = _whole_detector()
+        return whole.run(None, {whole.get_inputs()[0].name: network_input})[0]
 
     def boxes(self, probability: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, list[float]]:
         """Quadrilaterals (N, 4, 2) in the original image's pixels (``image_size`` = (width, height))."""
@@ -259,9 +280,11 @@ class TextSpotter:
         needs_stages = self.branch is not None and self.branch.bridge is not None
         if probability is None and self.detector.coarse_side and not needs_stages:
             probability = self.detector.regional_probability(image)
-        elif probability is None or (needs_stages and stages is None):
+        elif needs_stages and stages is None:
             stages = self.detector.backbone(self.detector.prepare(image))
             probability = self.detector.probability(stages)
+        elif probability is None:
+            probability = self.detector.whole_probability(self.detector.prepare(image))
         quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
         bgr = np.ascontiguousarray(image[:, :, ::-1])
         crops = [crop_quad(bgr, q) for q in quads]
@@ -295,5 +318,5 @@ class TextSpotter:
 
 def finds_text(detector: PPOCRDetector, image: np.ndarray) -> bool:
     """The paper's query rule: does the detector find any text box in the RGB (H, W, 3) image?"""
-    probability = detector.probability(detector.backbone(detector.prepare(image)))
+    probability = detector.whole_probability(detector.prepare(image))
     return len(detector.boxes(probability, (image.shape[1], image.shape[0]))[0]) > 0
