@@ -1,5 +1,7 @@
 """The synthetic Maze-with-Text building: Recall@1/5/10 per floor, VPR alone and re-ranked (like the
 paper's Table II), an ablation over the re-ranking parts (like Table IV), and rendering throughput.
+The ablation also counts the queries that keep a text after the filters, against the queries whose
+rendered ground truth shows a legible word with a digit (what the reading could keep at best).
 
     python benchmarks/synthetic.py [--preset full] [--seed 0] [--backbones effnet,ppocr] [--det-side 960]
                                    [--checkpoints PATH_OR_NAME ...] [--name NAME]
@@ -17,6 +19,7 @@ from common import WORK, markdown_table, write
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.demo import ensure_building
 from textinplace.evaluation.run import evaluate
+from textinplace.evaluation.spotting import read_icdar_gt
 
 ABLATION = [  # the last one is the default configuration
     ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0)),
@@ -25,6 +28,24 @@ ABLATION = [  # the last one is the default configuration
     ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5)),
     ("defaults: digits + chars + floor evidence", RerankConfig()),
 ]
+
+
+def digit_texts_in_view(building: Path, per_query: list[dict]) -> dict:
+    """Queries whose rendered ground truth (``gts/queries/<stem>.txt``) shows a legible word with a digit,
+    and how many of them keep a digit text after re-ranking's filters; the ceiling for "queries that keep
+    a text with a digit" (a word under the renderer's ``illegible_px`` is ``###``, never counted)."""
+    in_view = [
+        p
+        for p in per_query
+        if any(
+            not box.dont_care and any(c.isdigit() for c in box.text)
+            for box in read_icdar_gt(building / "gts" / "queries" / f"{Path(p['query']).stem}.txt")
+        )
+    ]
+    return {
+        "queries_with_digit_in_view": len(in_view),
+        "of_them_keeping_text": sum(bool(p["query_texts"]) for p in in_view),
+    }
 
 
 def head_label(checkpoint: str) -> str:
@@ -56,8 +77,11 @@ def main() -> None:
         from textinplace.vpr.checkpoint import resolve_checkpoint
 
         card = torch.load(resolve_checkpoint(checkpoint), map_location="cpu", weights_only=True)
-        models.append(ModelConfig(backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=checkpoint,
-                                  det_side=args.det_side))
+        models.append(
+            ModelConfig(
+                backbone=card["backbone"], aggregator=card["aggregator"], checkpoint=checkpoint, det_side=args.det_side
+            )
+        )
     for model in models:
         label = model.backbone + (f" + {head_label(model.checkpoint)}" if model.checkpoint else "")
         for name, rerank in ABLATION:
@@ -70,6 +94,7 @@ def main() -> None:
                     "latency_ms": result["latency_ms"],
                     "queries_with_text": result["queries_with_text"],
                 }
+                | digit_texts_in_view(building, result["per_query"])
             )
             overall = result["results"]["all"]
             ablation_rows.append(
@@ -80,6 +105,8 @@ def main() -> None:
                     overall["rerank"]["R@1"],
                     overall["rerank"]["R@5"],
                     overall["rerank"]["R@10"],
+                    result["queries_with_text"],
+                    f"{runs[-1]['of_them_keeping_text']} of {runs[-1]['queries_with_digit_in_view']}",
                 ]
             )
             if name == ABLATION[0][0] or name == ABLATION[-1][0]:
@@ -112,7 +139,17 @@ def main() -> None:
         )
         + "\n\nAblation (all floors):\n\n"
         + markdown_table(
-            ["model", "re-ranking", "VPR R@1", "re-ranked R@1", "re-ranked R@5", "re-ranked R@10"], ablation_rows
+            [
+                "model",
+                "re-ranking",
+                "VPR R@1",
+                "re-ranked R@1",
+                "re-ranked R@5",
+                "re-ranked R@10",
+                "queries keeping a text",
+                "of the queries showing a legible digit text",
+            ],
+            ablation_rows,
         )
     )
     side = "" if args.det_side == ModelConfig().det_side else f"_det{args.det_side}"
