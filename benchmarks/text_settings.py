@@ -6,8 +6,7 @@ Starting from the reading settings of ``ModelConfig`` before issue 12 (side 960,
 normalisation and DB settings, dilation, words kept with their punctuation), each row tries one change
 on top of the changes kept so far and keeps it when the end-to-end h-mean rises (greedy forward
 selection). Rows that differ only in the DB post-processing share one probability map per image. The
-direction classifier is not among the changes: the project's spotter has never used it (every crop is
-read as cut, tall ones turned upright).
+last row turns the line crops rapidocr's direction classifier finds upside down (``rec_direction``).
 """
 
 from __future__ import annotations
@@ -44,6 +43,7 @@ CHANGES = [
     ("unclip 1.4", {"det_unclip_ratio": 1.4}),
     ("ImageNet mean/std", {"det_normalisation": "imagenet"}),
     ("side 1280", {"det_side": 1280}),
+    ("direction classifier", {"rec_direction": True}),
 ]
 METRICS = ("det_precision", "det_recall", "det_hmean", "e2e_precision", "e2e_recall", "e2e_hmean")
 

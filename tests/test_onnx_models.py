@@ -127,3 +127,15 @@ def test_overlapping_regions_merge_and_disjoint_ones_stay():
     assert sorted(_merge_boxes(boxes)) == [(0, 0, 96, 96), (96, 0, 128, 32), (200, 200, 232, 232)]
     with pytest.raises(ValueError, match="coarse detector side"):
         PPOCRDetector(640, coarse_side=960)
+
+
+def test_the_direction_classifier_turns_an_upside_down_plate():
+    plate = wall_with_plate((360, 200), (200, 196, 186), (30, 60, 330, 130), (45, 70), 34)
+    upside_down = np.ascontiguousarray(plate[::-1, ::-1])
+    detector = PPOCRDetector(320)
+    assert [t.text for t in TextSpotter(detector).spot(upside_down)] != ["Room", "402"]  # the default reads as cut
+    turned = TextSpotter(detector, direction=True).spot(upside_down)
+    assert [t.text for t in turned] == ["Room", "402"]
+    room, number = (np.asarray(t.quad)[:, 0].mean() for t in turned)
+    assert room > number  # upside down, "Room" is on the right: the words' boxes follow the turn
+    assert [t.text for t in TextSpotter(detector, direction=True).spot(plate)] == ["Room", "402"]

@@ -50,6 +50,9 @@ class ModelConfig:
         trim_punctuation: store texts without the punctuation at their ends ("Shops," -> "Shops"); a
             word that is only punctuation is dropped. Matching ignores punctuation anyway; the stored
             words are then the ICDAR annotators' words (end-to-end h-mean +1).
+        rec_direction: turn the line crops that rapidocr's direction classifier (PP-OCR mobile v2.0, 0 or
+            180 degrees) finds upside down before reading them. Off: on ICDAR 2015 dev it turned 34 crops
+            at its 0.9 threshold, mostly wrongly, and read less (RESULTS.md, "Text branch speed").
     """
 
     backbone: BackboneName = "effnet"
@@ -68,6 +71,7 @@ class ModelConfig:
     det_normalisation: NormalisationName = "half"
     det_coarse_side: int = 0
     trim_punctuation: bool = True
+    rec_direction: bool = False
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -112,12 +116,14 @@ TEXT_FIELDS = (
     "det_normalisation",
     "det_coarse_side",
     "trim_punctuation",
+    "rec_direction",
 )
 BEFORE_READING_SETTINGS = {
     "det_dilation": True,
     "det_normalisation": "half",
     "det_coarse_side": 0,
     "trim_punctuation": False,
+    "rec_direction": False,
 }  # what maps without them used
 
 

@@ -24,6 +24,7 @@ from textinplace.config import num_threads
 
 DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
 RECOGNIZER_FILE = "PP-OCRv6_rec_small.onnx"
+DIRECTION_FILE = "ch_ppocr_mobile_v2.0_cls_mobile.onnx"  # the text direction classifier: 0 or 180 degrees
 
 
 def rapidocr_models_dir() -> Path:

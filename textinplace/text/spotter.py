@@ -21,7 +21,7 @@ import onnxruntime as ort
 from textinplace.config import ModelConfig
 from textinplace.images import resize_long_side
 from textinplace.text.normalize import trim_edge_punctuation
-from textinplace.text.onnx_models import DETECTOR_FILE, session, shipped_model
+from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, session, shipped_model
 from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
@@ -231,6 +231,41 @@ def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
     return get_rotate_crop_image(image, np.asarray(quad, np.float32))
 
 
+DIRECTION_SHAPE = (48, 192)  # the direction classifier's input (height, width)
+DIRECTION_THRESH = 0.9  # rapidocr's: a crop is turned when "180" has more confidence than this
+
+
+@cache
+def _direction_session() -> ort.InferenceSession:
+    return session(shipped_model(DIRECTION_FILE))
+
+
+def upright_lines(bgr: np.ndarray, quads: np.ndarray, crops: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """rapidocr's direction classifier over line crops: each crop it finds upside down (confidence over
+    :data:`DIRECTION_THRESH`) is cut again from the BGR (H, W, 3) image with its quad's (4, 2) corners
+    rotated by two, i.e. turned 180 degrees, so that the words' boxes follow the reading order.
+
+    Returns:
+        (quads (N, 4, 2), crops): the inputs with the turned lines replaced.
+    """
+    import cv2
+
+    height, width = DIRECTION_SHAPE
+    batch = np.zeros((len(crops), 3, height, width), np.float32)
+    for row, crop in enumerate(crops):
+        resized_w = min(width, int(np.ceil(height * crop.shape[1] / crop.shape[0])))
+        resized = cv2.resize(crop, (resized_w, height)).astype(np.float32).transpose(2, 0, 1) / 255
+        batch[row, :, :, :resized_w] = (resized - 0.5) / 0.5
+    direction = _direction_session()
+    upside_down = direction.run(None, {direction.get_inputs()[0].name: batch})[0][:, 1] > DIRECTION_THRESH
+    quads = np.array(quads, np.float32)
+    crops = list(crops)
+    for row in np.flatnonzero(upside_down):
+        quads[row] = quads[row][[2, 3, 0, 1]]
+        crops[row] = crop_quad(bgr, quads[row])
+    return quads, crops
+
+
 def _text_boxes(texts, scores: list[float], words, quads: np.ndarray) -> list[tuple[float, list[TextBox]]]:
     """Per line (confidence, its TextBox), or (confidence, one TextBox per word) when ``words`` are given."""
     if words is None:
@@ -248,7 +283,9 @@ class TextSpotter:
     Call :meth:`spot` with an image, and with the detector's probability map when the shared backbone
     has already produced it (the ``ppocr`` configuration); otherwise the detector runs on its own.
     A line is kept when the recogniser's confidence reaches ``min_score``; with ``trim_punctuation`` its
-    texts lose the punctuation at their ends (:func:`textinplace.text.normalize.trim_edge_punctuation`).
+    texts lose the punctuation at their ends (:func:`textinplace.text.normalize.trim_edge_punctuation`);
+    with ``direction`` the lines the direction classifier finds upside down are turned first
+    (:func:`upright_lines`).
     """
 
     def __init__(
@@ -258,12 +295,14 @@ class TextSpotter:
         split_words: bool = True,
         branch=None,
         trim_punctuation: bool = True,
+        direction: bool = False,
     ):
         self.detector = detector
         self.min_score = min_score
         self.split_words = split_words
         self.branch = branch  # a trained textinplace.text.bridge.TextBranch, or None for the recogniser as is
         self.trim_punctuation = trim_punctuation
+        self.direction = direction
 
     @classmethod
     def from_config(cls, model, detector: PPOCRDetector) -> TextSpotter:
@@ -271,7 +310,9 @@ class TextSpotter:
         from textinplace.text.bridge import load_text_branch
 
         branch = load_text_branch(model.text_branch, model.text_weights)
-        return cls(detector, model.rec_min_score, model.split_words, branch, model.trim_punctuation)
+        return cls(
+            detector, model.rec_min_score, model.split_words, branch, model.trim_punctuation, model.rec_direction
+        )
 
     def spot(
         self, image: np.ndarray, probability: np.ndarray | None = None, stages: list[np.ndarray] | None = None
@@ -290,6 +331,8 @@ class TextSpotter:
         crops = [crop_quad(bgr, q) for q in quads]
         if not crops:
             return []
+        if self.direction:
+            quads, crops = upright_lines(bgr, quads, crops)
         if self.branch is None:
             probabilities = shipped_probabilities
         else:
