@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from textinplace.backbones.effnet import CHANNELS, EffNetBackbone, _lite0
 from textinplace.backbones.resnet50 import BOQ_PREFIXES, ResNet50Backbone
 from textinplace.config import ModelConfig
 from textinplace.vpr.aggregators import BoQ, gem
@@ -29,6 +30,19 @@ def test_boq_resnet50_layout_gives_16384_unit_descriptors():
     assert torch.allclose(out.norm(dim=1), torch.ones(2), atol=1e-5)
     with pytest.raises(ValueError, match="1024"):
         boq(torch.rand(1, 512, 4, 4))
+
+
+@pytest.mark.parametrize("size", [(360, 640), (427, 320)])
+def test_effnet_features_in_onnxruntime_equal_torchs(size):
+    backbone = EffNetBackbone(long_side=max(size))
+    image = np.random.default_rng(0).integers(0, 255, size + (3,), dtype=np.uint8)
+    fast = backbone.shared(image)[0]
+    x = torch.from_numpy(((image.astype(np.float32) - 127.0) / 128.0).transpose(2, 0, 1)[None].copy())
+    with torch.inference_mode():
+        reference = _lite0().extract_features(x)
+    assert fast.shape == reference.shape and reference.shape[:2] == (1, CHANNELS)
+    assert torch.abs(fast - reference).max() <= 1e-4 * max(1.0, float(reference.abs().max()))
+    assert backbone.describe([fast]).shape == (CHANNELS,)
 
 
 def test_resnet50_backbone_shapes():

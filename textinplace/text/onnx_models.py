@@ -57,8 +57,8 @@ def shipped_model(file_name: str) -> onnx.ModelProto:
     return model
 
 
-def session(model: onnx.ModelProto | str) -> ort.InferenceSession:
-    """A CPU onnxruntime session of a model (or a file) with the project's thread settings."""
+def session(model: onnx.ModelProto | str | bytes) -> ort.InferenceSession:
+    """A CPU onnxruntime session of a model (a file's path, or its bytes) with the project's thread settings."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = num_threads()
     options.inter_op_num_threads = 1
