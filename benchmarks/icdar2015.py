@@ -1,7 +1,9 @@
 """ICDAR 2015 dev (images 1-250): detection and end-to-end precision/recall/h-mean at a few detector
 resolutions, with time per image, lines against words.
 
-    python benchmarks/icdar2015.py [--det-sides 960,1280,1600]
+    python benchmarks/icdar2015.py [--det-sides 960,1280,1600] [--direction] [--name icdar2015]
+
+``--direction`` turns the line crops the direction classifier finds upside down (``rec_direction``).
 """
 
 from __future__ import annotations
@@ -17,12 +19,15 @@ from textinplace.evaluation.spot_eval import evaluate_spotter
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--det-sides", default="960,1280,1600")
+    parser.add_argument("--direction", action="store_true", help="with the direction classifier")
+    parser.add_argument("--name", default="icdar2015")
     args = parser.parse_args()
     root = require(DATA / "icdar2015-dev")
     rows, runs = [], []
     for split_words in (False, True):
         for det_side in (int(v) for v in args.det_sides.split(",")):
-            result = evaluate_spotter(root, ModelConfig(det_side=det_side, split_words=split_words), progress=False)
+            model = ModelConfig(det_side=det_side, split_words=split_words, rec_direction=args.direction)
+            result = evaluate_spotter(root, model, progress=False)
             runs.append({"split_words": split_words, **result})
             rows.append(
                 ["words" if split_words else "lines", det_side]
@@ -34,7 +39,7 @@ def main() -> None:
             )
             print(rows[-1], flush=True)
     header = ["boxes", "det side", "det P", "det R", "det H", "e2e P", "e2e R", "e2e H", "ms/img"]
-    write("icdar2015", {"runs": runs}, markdown_table(header, rows))
+    write(args.name, {"runs": runs}, markdown_table(header, rows))
 
 
 if __name__ == "__main__":
