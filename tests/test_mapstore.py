@@ -4,6 +4,7 @@ configuration."""
 from __future__ import annotations
 
 import sys
+import threading
 import warnings
 
 import faiss
@@ -86,6 +87,32 @@ def test_a_second_writer_is_refused_instead_of_interleaving_its_batches(tmp_path
         first.add(records(1, start=5), unit(1, seed=2))
     assert [r.key for r in again.records()] == [f"img{i}.jpg" for i in range(5)] and len(again) == 5
     np.testing.assert_allclose(MapStore.open(tmp_path / "map").descriptors()[3:], unit(2, seed=1), atol=1e-6)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="no advisory locks on Windows")
+def test_writers_creating_one_new_map_at_once_all_get_it(tmp_path):
+    start = threading.Barrier(8)
+    stores, errors = [], []
+
+    def create(root):
+        start.wait()
+        try:
+            stores.append(MapStore.create(root, ModelConfig(), 8))
+        except Exception as error:  # noqa: BLE001 - the test reports whatever a creator raised
+            errors.append(error)
+
+    for attempt in range(5):  # each attempt a new folder, eight creators released together
+        root = tmp_path / f"map{attempt}"
+        threads = [threading.Thread(target=create, args=(root,)) for _ in range(8)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    assert errors == [] and len(stores) == 40
+    assert {store.fingerprint for store in stores} == {ModelConfig().fingerprint()}
+    store = MapStore.open(tmp_path / "map0")  # each one a map to add to
+    store.add(records(2), unit(2))
+    assert len(MapStore.open(tmp_path / "map0")) == 2
 
 
 @pytest.mark.parametrize("index", KINDS[1:], ids=lambda c: c.kind)

@@ -90,38 +90,26 @@ class MapStore:
                 than an ``index`` asked for.
         """
         root = Path(root)
-        if (root / DB_FILE).is_file():
-            store = cls.open(root)
-            wanted = model.fingerprint()
-            if store.fingerprint != wanted:
-                store.close()
-                raise MapError(
-                    f"{root}: this map was built with another configuration "
-                    f"({_describe(store.model, store.fingerprint)}); this run uses {_describe(model, wanted)}. "
-                    "Use another map folder, or the map's configuration"
-                )
-            if index is not None and index != store.index.config:
-                store.close()
-                raise MapError(
-                    f"{root}: this map has the index {store.index.config.kind} ({store.index.config}); "
-                    f"asked for {index.kind}. Convert it with `textinplace map convert {root} --index {index.kind}`"
-                )
-            return store
         root.mkdir(parents=True, exist_ok=True)
-        connection = sqlite3.connect(root / DB_FILE)
-        connection.executescript(_SCHEMA)
-        meta = {
-            "format_version": str(FORMAT_VERSION),
-            "fingerprint": model.fingerprint(),
-            "model": json.dumps(asdict(model), sort_keys=True),
-            "descriptor_dim": str(descriptor_dim),
-            "index": json.dumps(asdict(index or IndexConfig()), sort_keys=True),
-        }
-        connection.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
-        connection.commit()
-        search = open_index(root, index or IndexConfig(), descriptor_dim)
-        search.truncate(0)  # files a removed map may have left
-        return cls(root, connection, search, model, meta["fingerprint"])
+        with _writer_lock(root):  # two processes creating one map: the second opens the first's
+            if not (root / DB_FILE).is_file():
+                _write_empty_map(root, model, descriptor_dim, index or IndexConfig())
+        store = cls.open(root)
+        wanted = model.fingerprint()
+        if store.fingerprint != wanted:
+            store.close()
+            raise MapError(
+                f"{root}: this map was built with another configuration "
+                f"({_describe(store.model, store.fingerprint)}); this run uses {_describe(model, wanted)}. "
+                "Use another map folder, or the map's configuration"
+            )
+        if index is not None and index != store.index.config:
+            store.close()
+            raise MapError(
+                f"{root}: this map has the index {store.index.config.kind} ({store.index.config}); "
+                f"asked for {index.kind}. Convert it with `textinplace map convert {root} --index {index.kind}`"
+            )
+        return store
 
     @classmethod
     def open(cls, root: str | Path) -> MapStore:
@@ -247,6 +235,25 @@ class MapStore:
 
     def close(self) -> None:
         self._db.close()
+
+
+def _write_empty_map(root: Path, model: ModelConfig, descriptor_dim: int, index: IndexConfig) -> None:
+    """The database (the schema, then the meta rows in one transaction) and an empty index of a new map."""
+    meta = {
+        "format_version": str(FORMAT_VERSION),
+        "fingerprint": model.fingerprint(),
+        "model": json.dumps(asdict(model), sort_keys=True),
+        "descriptor_dim": str(descriptor_dim),
+        "index": json.dumps(asdict(index), sort_keys=True),
+    }
+    open_index(root, index, descriptor_dim).truncate(0)  # files a removed map may have left
+    connection = sqlite3.connect(root / DB_FILE)
+    try:
+        with connection:
+            connection.executescript(_SCHEMA)
+            connection.executemany("INSERT INTO meta VALUES (?, ?)", meta.items())
+    finally:
+        connection.close()
 
 
 @contextmanager
