@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 from common import WORK, markdown_table, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
@@ -32,19 +33,25 @@ ABLATION = [  # the last one is the default configuration
 
 def digit_texts_in_view(building: Path, per_query: list[dict]) -> dict:
     """Queries whose rendered ground truth (``gts/queries/<stem>.txt``) shows a legible word with a digit,
-    and how many of them keep a digit text after re-ranking's filters; the ceiling for "queries that keep
-    a text with a digit" (a word under the renderer's ``illegible_px`` is ``###``, never counted)."""
-    in_view = [
-        p
-        for p in per_query
-        if any(
-            not box.dont_care and any(c.isdigit() for c in box.text)
+    how many of them keep a digit text after re-ranking's filters (the ceiling for "queries that keep a
+    text with a digit": a word under the renderer's ``illegible_px`` is ``###``, never counted), and the
+    median height (px) of their tallest such word, for those that keep one and those that do not."""
+    tallest = {}
+    for p in per_query:
+        heights = [
+            float(np.linalg.norm(box.quad[3] - box.quad[0]) + np.linalg.norm(box.quad[2] - box.quad[1])) / 2
             for box in read_icdar_gt(building / "gts" / "queries" / f"{Path(p['query']).stem}.txt")
-        )
-    ]
+            if not box.dont_care and any(c.isdigit() for c in box.text)
+        ]
+        if heights:
+            tallest[p["query"]] = (max(heights), bool(p["query_texts"]))
+    kept = [h for h, keeps in tallest.values() if keeps]
+    lost = [h for h, keeps in tallest.values() if not keeps]
     return {
-        "queries_with_digit_in_view": len(in_view),
-        "of_them_keeping_text": sum(bool(p["query_texts"]) for p in in_view),
+        "queries_with_digit_in_view": len(tallest),
+        "of_them_keeping_text": len(kept),
+        "median_px_keeping": round(float(np.median(kept)), 1) if kept else None,
+        "median_px_not_keeping": round(float(np.median(lost)), 1) if lost else None,
     }
 
 
@@ -107,6 +114,7 @@ def main() -> None:
                     overall["rerank"]["R@10"],
                     result["queries_with_text"],
                     f"{runs[-1]['of_them_keeping_text']} of {runs[-1]['queries_with_digit_in_view']}",
+                    f"{runs[-1]['median_px_keeping']} / {runs[-1]['median_px_not_keeping']}",
                 ]
             )
             if name == ABLATION[0][0] or name == ABLATION[-1][0]:
@@ -148,6 +156,7 @@ def main() -> None:
                 "re-ranked R@10",
                 "queries keeping a text",
                 "of the queries showing a legible digit text",
+                "their tallest digit word, median px: keeping / not",
             ],
             ablation_rows,
         )

@@ -51,8 +51,8 @@ class ModelConfig:
             word that is only punctuation is dropped. Matching ignores punctuation anyway; the stored
             words are then the ICDAR annotators' words (end-to-end h-mean +1).
         rec_direction: turn the line crops that rapidocr's direction classifier (PP-OCR mobile v2.0, 0 or
-            180 degrees) finds upside down before reading them. Off: on ICDAR 2015 dev it turned 34 crops
-            at its 0.9 threshold, mostly wrongly, and read less (RESULTS.md, "Text branch speed").
+            180 degrees) finds upside down before reading them. Off: on ICDAR 2015 dev it reads less
+            with the default's boxes (end-to-end h-mean 53.4 -> 52.9; RESULTS.md, "Round 6").
     """
 
     backbone: BackboneName = "effnet"
