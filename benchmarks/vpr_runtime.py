@@ -21,7 +21,7 @@ import torch
 from common import ie_tower_dataset, markdown_table, write
 
 from textinplace.api import image_entries
-from textinplace.backbones.effnet import EffNetBackbone, _lite0
+from textinplace.backbones.effnet import EffNetBackbone, _lite0, _lite0_session
 from textinplace.images import load_image, resize_long_side
 
 TOP = 100
@@ -59,8 +59,9 @@ def main() -> None:
     dataset = ie_tower_dataset()
     _lite0()  # the torch model loaded first, so that the next line times the export and the session alone
     start = time.perf_counter()
-    backbone = EffNetBackbone()
+    _lite0_session()
     export_s = time.perf_counter() - start
+    backbone = EffNetBackbone()
     load = [os.getloadavg()[0]]
     db_paths = [e.path for e in image_entries(dataset / "database")][: args.database]
     q_paths = [e.path for e in image_entries(dataset / "queries")][: args.queries]

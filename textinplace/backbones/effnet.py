@@ -77,7 +77,6 @@ class EffNetBackbone(Backbone):
     name = "effnet"
 
     def __init__(self, aggregator: str = "gem", long_side: int = 640):
-        self.m1 = _lite0_session()
         agg, dim = make_aggregator(aggregator, CHANNELS, proj_channels=512, row_dim=8)
         self.vpr_branch = VPRBranch(agg, dim)
         self.long_side = long_side
@@ -85,4 +84,5 @@ class EffNetBackbone(Backbone):
     def shared(self, image: np.ndarray) -> list[torch.Tensor]:
         x = resize_long_side(image, self.long_side).astype(np.float32)
         x = np.ascontiguousarray(((x - 127.0) / 128.0).transpose(2, 0, 1)[None])
-        return [torch.from_numpy(self.m1.run(None, {"x": x})[0])]
+        m1 = _lite0_session()  # exported at first use: a process that never extracts exports nothing
+        return [torch.from_numpy(m1.run(None, {"x": x})[0])]

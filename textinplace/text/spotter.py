@@ -102,7 +102,6 @@ class PPOCRDetector:
         self.long_side = long_side
         self.coarse_side, self.coarse_thresh = coarse_side, coarse_thresh
         self._mean, self._std = NORMALISATIONS[normalisation]
-        self._backbone, self._head = _detector_parts()
         self._post = DBPostProcess(
             thresh=thresh,
             box_thresh=box_thresh,
@@ -173,11 +172,13 @@ class PPOCRDetector:
 
     def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
         """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
-        return self._backbone.run(None, {self._backbone.get_inputs()[0].name: network_input})
+        backbone, _ = _detector_parts()  # built at first use: a process that never reads builds none
+        return backbone.run(None, {backbone.get_inputs()[0].name: network_input})
 
     def probability(self, stages: list[np.ndarray]) -> np.ndarray:
         """Four stage maps -> the text probability map (1, 1, H, W) at the network input's size."""
-        return self._head.run(None, dict(zip(STAGE_OUTPUTS, stages)))[0]
+        _, head = _detector_parts()
+        return head.run(None, dict(zip(STAGE_OUTPUTS, stages)))[0]
 
     def whole_probability(self, network_input: np.ndarray) -> np.ndarray:
         """(1, 3, H, W) -> the text probability map (1, 1, H, W), the whole detector in one session: equal to
