@@ -21,7 +21,7 @@ import torch
 from common import ie_tower_dataset, markdown_table, write
 
 from textinplace.api import image_entries
-from textinplace.backbones.effnet import EffNetBackbone, _lite0, _lite0_session
+from textinplace.backbones.effnet import EffNetBackbone, _export_lite0, _lite0
 from textinplace.images import load_image, resize_long_side
 
 TOP = 100
@@ -57,9 +57,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = ie_tower_dataset()
-    _lite0()  # the torch model loaded first, so that the next line times the export and the session alone
+    _lite0()  # the torch model loaded first, so that the next line times the export alone
     start = time.perf_counter()
-    _lite0_session()
+    _export_lite0()
     export_s = time.perf_counter() - start
     backbone = EffNetBackbone()
     load = [os.getloadavg()[0]]
@@ -91,7 +91,7 @@ def main() -> None:
         f"{runs['torch_ms']:.1f} ms, onnxruntime {runs['onnxruntime_ms']:.1f} ms (resize and GeM included); "
         f"largest descriptor difference {runs['max_abs_diff']:.1e}, smallest cosine {runs['min_cosine']:.7f}; "
         f"{len(db_paths)} database and {len(q_paths)} query images; load average {load[0]:.2f} -> {load[1]:.2f}; "
-        f"exporting the model to onnxruntime and opening its session took {export_s:.2f} s.\n\n"
+        f"exporting the model to ONNX took {export_s:.2f} s.\n\n"
         + markdown_table(["against torch on both sides", "same VPR top-1", "same top 100"], rows)
     )
     write(args.name, runs, table)

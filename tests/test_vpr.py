@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from textinplace.backbones.effnet import CHANNELS, EffNetBackbone, _lite0
+from textinplace.backbones import effnet
+from textinplace.backbones.effnet import CHANNELS, EffNetBackbone, _lite0, _lite0_session, exported_lite0_file
 from textinplace.backbones.resnet50 import BOQ_PREFIXES, ResNet50Backbone
 from textinplace.config import ModelConfig
 from textinplace.vpr.aggregators import BoQ, gem
@@ -43,6 +44,25 @@ def test_effnet_features_in_onnxruntime_equal_torchs(size):
     assert fast.shape == reference.shape and reference.shape[:2] == (1, CHANNELS)
     assert torch.abs(fast - reference).max() <= 1e-4 * max(1.0, float(reference.abs().max()))
     assert backbone.describe([fast]).shape == (CHANNELS,)
+
+
+def test_the_effnet_export_is_kept_in_the_cache_and_used_from_there(tmp_path, monkeypatch):
+    monkeypatch.setenv("TEXTINPLACE_CACHE", str(tmp_path))
+    image = np.random.default_rng(1).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    _lite0_session.cache_clear()
+    try:
+        exported = EffNetBackbone(long_side=128).shared(image)[0]  # exports and writes the file
+        assert exported_lite0_file().parent == tmp_path and exported_lite0_file().is_file()
+        _lite0_session.cache_clear()
+        with monkeypatch.context() as no_export:
+            no_export.setattr(effnet, "_export_lite0", lambda: pytest.fail("exported again despite the cache"))
+            cached = EffNetBackbone(long_side=128).shared(image)[0]  # reads the file
+        assert torch.equal(exported, cached)
+        exported_lite0_file().write_bytes(b"not an onnx model")
+        _lite0_session.cache_clear()
+        assert torch.equal(EffNetBackbone(long_side=128).shared(image)[0], exported)  # a bad file: exported again
+    finally:
+        _lite0_session.cache_clear()  # later tests use the cache of their own environment
 
 
 def test_resnet50_backbone_shapes():

@@ -329,6 +329,12 @@ def _positive_env(name: str, default: int, what: str) -> int:
     return int(value)
 
 
+def cache_dir() -> Path:
+    """Where the project keeps what it derives and may derive again (exported models, maps of read-only
+    datasets): ``TEXTINPLACE_CACHE`` when set, else ``~/.cache/textinplace``."""
+    return Path(os.environ.get("TEXTINPLACE_CACHE") or Path.home() / ".cache" / "textinplace")
+
+
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"  # trained weights shipped inside the package
 
 

@@ -24,7 +24,7 @@ from textinplace.api import (
     index_images,
     known_extractions,
 )
-from textinplace.config import Config
+from textinplace.config import Config, cache_dir
 from textinplace.datasets.layout import load_eval_dataset, read_streams
 from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
 from textinplace.mapindex import index_label
@@ -33,12 +33,12 @@ from textinplace.stream import StreamFusion
 
 
 def default_cache_dir(dataset_dir: Path) -> Path:
-    """``DATASET/.textinplace`` when writable, else a folder under ``~/.cache/textinplace``."""
+    """``DATASET/.textinplace`` when writable, else a folder under :func:`~textinplace.config.cache_dir`."""
     local = dataset_dir / ".textinplace"
     if os.access(dataset_dir, os.W_OK) or local.is_dir():
         return local
     digest = hashlib.sha256(str(dataset_dir.resolve()).encode()).hexdigest()[:12]
-    return Path.home() / ".cache" / "textinplace" / f"{dataset_dir.name}-{digest}"
+    return cache_dir() / f"{dataset_dir.name}-{digest}"
 
 
 CONFIDENCE_THRESHOLDS = (0.3, 0.5, 0.7, 0.8, 0.9, 0.95)
