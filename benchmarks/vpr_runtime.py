@@ -22,7 +22,7 @@ from common import ie_tower_dataset, markdown_table, write
 
 from textinplace.api import image_entries
 from textinplace.backbones.effnet import EffNetBackbone, _export_lite0, _lite0
-from textinplace.images import load_image, resize_long_side
+from textinplace.images import load_image
 
 TOP = 100
 
@@ -33,8 +33,7 @@ def describe_both(backbone: EffNetBackbone, paths: list) -> tuple[np.ndarray, np
     for path in paths:
         image = load_image(path)
         start = time.perf_counter()
-        x = resize_long_side(image, backbone.long_side).astype(np.float32)
-        x = torch.from_numpy(np.ascontiguousarray(((x - 127.0) / 128.0).transpose(2, 0, 1)[None]))
+        x = torch.from_numpy(backbone.network_input(image))
         with torch.inference_mode():
             torch_out.append(backbone.describe([_lite0().extract_features(x)]))
         torch_ms.append(1000 * (time.perf_counter() - start))

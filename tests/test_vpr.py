@@ -38,7 +38,8 @@ def test_effnet_features_in_onnxruntime_equal_torchs(size):
     backbone = EffNetBackbone(long_side=max(size))
     image = np.random.default_rng(0).integers(0, 255, size + (3,), dtype=np.uint8)
     fast = backbone.shared(image)[0]
-    x = torch.from_numpy(((image.astype(np.float32) - 127.0) / 128.0).transpose(2, 0, 1)[None].copy())
+    x = torch.from_numpy(backbone.network_input(image))
+    assert np.array_equal(x.numpy(), ((image.astype(np.float32) - 127.0) / 128.0).transpose(2, 0, 1)[None])
     with torch.inference_mode():
         reference = _lite0().extract_features(x)
     assert fast.shape == reference.shape and reference.shape[:2] == (1, CHANNELS)

@@ -111,8 +111,11 @@ class EffNetBackbone(Backbone):
         self.vpr_branch = VPRBranch(agg, dim)
         self.long_side = long_side
 
-    def shared(self, image: np.ndarray) -> list[torch.Tensor]:
+    def network_input(self, image: np.ndarray) -> np.ndarray:
+        """RGB uint8 (H, W, 3) -> M1's input (1, 3, H', W'), resized to ``long_side``, (v - 127) / 128."""
         x = resize_long_side(image, self.long_side).astype(np.float32)
-        x = np.ascontiguousarray(((x - 127.0) / 128.0).transpose(2, 0, 1)[None])
+        return np.ascontiguousarray(((x - 127.0) / 128.0).transpose(2, 0, 1)[None])
+
+    def shared(self, image: np.ndarray) -> list[torch.Tensor]:
         m1 = _lite0_session()  # exported at first use: a process that never extracts exports nothing
-        return [torch.from_numpy(m1.run(None, {"x": x})[0])]
+        return [torch.from_numpy(m1.run(None, {"x": self.network_input(image)})[0])]

@@ -23,6 +23,7 @@ from textinplace.images import resize_long_side
 from textinplace.text.normalize import trim_edge_punctuation
 from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, session, shipped_model
 from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
+from textinplace.text.recognizer import prepare as prepare_crops
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
 STAGE_CHANNELS = (48, 96, 192, 384)
@@ -232,7 +233,7 @@ def crop_quad(image: np.ndarray, quad: np.ndarray) -> np.ndarray:
     return get_rotate_crop_image(image, np.asarray(quad, np.float32))
 
 
-DIRECTION_SHAPE = (48, 192)  # the direction classifier's input (height, width)
+DIRECTION_WIDTH = 192  # the direction classifier's input: 48 x 192, prepared as the recogniser's
 DIRECTION_THRESH = 0.9  # rapidocr's: a crop is turned when "180" has more confidence than this
 
 
@@ -249,14 +250,7 @@ def upright_lines(bgr: np.ndarray, quads: np.ndarray, crops: list[np.ndarray]) -
     Returns:
         (quads (N, 4, 2), crops): the inputs with the turned lines replaced.
     """
-    import cv2
-
-    height, width = DIRECTION_SHAPE
-    batch = np.zeros((len(crops), 3, height, width), np.float32)
-    for row, crop in enumerate(crops):
-        resized_w = min(width, int(np.ceil(height * crop.shape[1] / crop.shape[0])))
-        resized = cv2.resize(crop, (resized_w, height)).astype(np.float32).transpose(2, 0, 1) / 255
-        batch[row, :, :, :resized_w] = (resized - 0.5) / 0.5
+    batch, _ = prepare_crops(crops, DIRECTION_WIDTH)  # height 48, (v/255 - 0.5)/0.5, zeros to the right
     direction = _direction_session()
     upside_down = direction.run(None, {direction.get_inputs()[0].name: batch})[0][:, 1] > DIRECTION_THRESH
     quads = np.array(quads, np.float32)
