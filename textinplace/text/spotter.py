@@ -4,7 +4,7 @@ The detector ONNX file shipped by rapidocr is cut with ``onnx`` into the backbon
 outputs, strides 4/8/16/32) and the head (stages -> text probability map). The backbone is the shared
 part M1 of the ``ppocr`` configuration; the head, the DB post-processing and the recogniser form the
 rest of the branch. Where nobody needs the stage maps (the ``effnet`` default) the whole file runs as
-one session: the same map, without the stage maps' layout conversions at the cut (~5 % faster). The
+one session: the same map, without the stage maps' layout conversions at the cut (faster; RESULTS.md). The
 file's subnormal weights are flushed first (:mod:`textinplace.text.onnx_models`).
 Nothing is downloaded: every weight comes inside the rapidocr package.
 """
