@@ -80,6 +80,33 @@ def test_torch_recognizer_rejects_wrong_input(torch_recognizer):
         torch_recognizer(torch.zeros(1, 3, 32, 128))
 
 
+def test_the_whole_recogniser_trains_with_finite_gradients_and_frozen_constants(drawn_batch):
+    """trainable=True: the weights (first conv to CTC head) get finite gradients; the graph's one-element
+    constants (LayerNorm's exponent 2, epsilons) and the batch-norm statistics stay out of training."""
+    torch.manual_seed(0)
+    model = rec.TorchRecognizer(trainable=True)
+    batch, widths = drawn_batch
+    _, logits = model(torch.from_numpy(batch))
+    targets = [rec.encode(t) for t in ("Room 402", "EXIT", "B1")]
+    loss = torch.nn.functional.ctc_loss(
+        logits.log_softmax(-1).transpose(0, 1),
+        torch.tensor(sum(targets, [])),
+        torch.tensor([rec.valid_steps(w, logits.shape[1]) for w in widths]),
+        torch.tensor([len(t) for t in targets]),
+    )
+    loss.backward()
+    first_conv = model.body.initializer(rec.recognizer_model().graph.node[0].input[1])
+    assert first_conv.requires_grad and first_conv.grad is not None and first_conv.grad.abs().sum() > 0
+    assert model.head.weight.grad is not None and torch.isfinite(model.head.weight.grad).all()
+    statistics = [
+        n.input[k] for n in rec.recognizer_model().graph.node if n.op_type == "BatchNormalization" for k in (3, 4)
+    ]
+    assert statistics and all(model.body.initializer(name).grad is None for name in statistics)
+    for name, param in model.body.named_parameters():
+        assert param.requires_grad == (param.numel() > 1), name
+        assert param.grad is None or torch.isfinite(param.grad).all(), name
+
+
 def test_encode_and_decode_roundtrip():
     indices = rec.encode("Exit 2F")
     assert (
@@ -112,9 +139,14 @@ def test_read_crops_equals_rapidocr(rapidocr_recognizer):
 def test_batched_reading_equals_one_crop_at_a_time():
     """Eight crops of four input widths, four wider than 320 (two of them of one width), read in batches."""
     crops = [
-        word_image("Room 402"), word_image("EXIT", (90, 36)), word_image("B1", (60, 40)),
-        word_image("Stairs to 3F", (330, 40)), word_image("Stairs to 4F", (330, 40)),
-        word_image("Lift lobby 5", (360, 40)), word_image("402", (70, 40)), word_image("Way out 12", (400, 40)),
+        word_image("Room 402"),
+        word_image("EXIT", (90, 36)),
+        word_image("B1", (60, 40)),
+        word_image("Stairs to 3F", (330, 40)),
+        word_image("Stairs to 4F", (330, 40)),
+        word_image("Lift lobby 5", (360, 40)),
+        word_image("402", (70, 40)),
+        word_image("Way out 12", (400, 40)),
     ]
     assert len({rec.input_width(c.shape) for c in crops}) == 4
     calls = []

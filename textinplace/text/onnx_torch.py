@@ -1,8 +1,9 @@
 """A small ONNX-graph interpreter in PyTorch: an ONNX model as a trainable ``nn.Module``.
 
-Floating-point initializers become ``nn.Parameter`` (frozen or not, as the caller wishes), integer ones
-(shapes, axes) buffers; :meth:`OnnxModule.forward` executes the nodes in the file's order (ONNX requires
-topological order) with torch operations, keeping only the nodes that the requested outputs need. Only
+Floating-point initializers become ``nn.Parameter`` (frozen or not, as the caller wishes; one-element
+ones, the graph's constants, always frozen), integer ones (shapes, axes) buffers;
+:meth:`OnnxModule.forward` executes the nodes in the file's order (ONNX requires topological order) with
+torch operations, keeping only the nodes that the requested outputs need. Only
 the operators that the PP-OCRv6 recogniser uses are implemented (opset 11 semantics); any other raises
 ``NotImplementedError`` when the module is built, not at the first call.
 
@@ -101,7 +102,8 @@ def _average_pool(
 
 
 def _batch_norm(x, scale, bias, mean, var, *, epsilon=1e-5, momentum=0.9):
-    return F.batch_norm(x, mean, var, scale, bias, training=False, eps=epsilon)  # inference form: frozen statistics
+    # inference form: the running statistics stay frozen (and out of autograd) even when the weights train
+    return F.batch_norm(x, mean.detach(), var.detach(), scale, bias, training=False, eps=epsilon)
 
 
 def _reduce_mean(x, *, axes=None, keepdims=1):
@@ -218,7 +220,9 @@ class OnnxModule(nn.Module):
             slot = f"t{number}"
             self._slots[tensor.name] = slot
             if np.issubdtype(array.dtype, np.floating):
-                self.params[slot] = nn.Parameter(torch.from_numpy(array.copy()).float(), requires_grad=trainable)
+                # one-element initializers are the graph's constants (exponents, epsilons): never trained
+                learnable = trainable and array.size > 1
+                self.params[slot] = nn.Parameter(torch.from_numpy(array.copy()).float(), requires_grad=learnable)
             else:
                 self.register_buffer(slot, torch.from_numpy(array.astype(np.int64)), persistent=True)
         self._nodes = [(n.op_type, list(n.input), list(n.output), _attributes(n)) for n in graph.node]
