@@ -1,14 +1,20 @@
-"""Coarse to fine reading (issue 12): a detector pass at a small side over the whole frame, then the full
-side only where it finds text, against the full pass everywhere; side by side on ICDAR 2015 dev and on
-IE Tower dev's query frames.
+"""Coarse to fine reading (issue 12): a detector pass at one side over the whole frame, then a pass at the
+detector side only where it finds text, against the full pass everywhere; side by side on ICDAR 2015 dev,
+on IE Tower dev's query frames and on a rendered building's queries.
 
-    python benchmarks/coarse_to_fine.py [--coarse 0,480,640] [--dilation on,off] [--icdar 250] [--ie-tower 212]
+    python benchmarks/coarse_to_fine.py [--coarse 0,480,640,960@1600] [--dilation on,off] [--icdar 250]
+        [--ie-tower 212] [--synthetic runs/benchmarks/building-full-0] [--synthetic-every 5]
 
-For each detector setting (``det_coarse_side`` x ``det_dilation``, the rest the default configuration)
-the project's own spotter reads every image; the settings take turns image by image (alternating which
-goes first), so each sees the same machine load, and the text stage's seconds per image are timed.
-ICDAR: words, IoU >= 0.5, no lexicon. IE Tower: how many query frames keep a text with a digit (what
-re-ranking can use) and how many read exactly the texts of the full pass.
+``--coarse`` entries are ``C`` (a coarse pass at side C, 0 for none, then the default detector side) or
+``C@F`` (then side F: ``960@1600`` re-reads the text regions of the default's pass at 1600 px, for small
+plates; ``0@1600`` is the full pass at 1600). For each detector setting (x ``det_dilation``, the rest the
+default configuration) the project's own spotter reads every image; the settings take turns image by
+image (alternating which goes first), so each sees the same machine load, and the text stage's seconds
+per image are timed. ICDAR: words, IoU >= 0.5, no lexicon. IE Tower: how many query frames keep a text
+with a digit and how many read exactly the texts of the first setting. The rendered building (every
+``--synthetic-every``-th query): how many keep a digit text as re-ranking keeps it (confidence at least
+``RerankConfig.min_text_score``, the digits filter), and how many of those whose ground truth shows a
+legible word with a digit.
 """
 
 from __future__ import annotations
@@ -18,14 +24,17 @@ import os
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
-from common import DATA, ie_tower_dataset, markdown_table, require, write
+from common import DATA, digit_texts_in_view, ie_tower_dataset, markdown_table, require, write
 
-from textinplace.config import ModelConfig
+from textinplace.config import ModelConfig, RerankConfig
 from textinplace.datasets.layout import list_images
 from textinplace.evaluation.spotting import evaluate_spotting, load_icdar_folder, read_icdar_gt
 from textinplace.images import load_image
+from textinplace.text.filters import digit_filter
+from textinplace.text.normalize import normalize_text
 from textinplace.text.spotter import PPOCRDetector, TextSpotter
 
 
@@ -45,7 +54,7 @@ def read_all(spotters: dict[str, TextSpotter], paths: list) -> tuple[dict[str, l
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--coarse", default="0,480,640", help="coarse sides to compare (0: the full pass only)")
+    parser.add_argument("--coarse", default="0,480,640", help="C or C@F entries (0: the full pass only)")
     parser.add_argument(
         "--dilation",
         default="on" if ModelConfig.det_dilation else "off",
@@ -53,13 +62,19 @@ def main() -> None:
     )
     parser.add_argument("--icdar", type=int, default=250, help="ICDAR 2015 dev images (0: skip)")
     parser.add_argument("--ie-tower", type=int, default=212, help="IE Tower dev query frames (0: skip)")
+    parser.add_argument("--synthetic", type=Path, help="a rendered building (its queries/ and gts/queries/)")
+    parser.add_argument("--synthetic-every", type=int, default=5, help="read every N-th of its queries")
     parser.add_argument("--name", default="coarse_to_fine")
     args = parser.parse_args()
     models = {}
     for dilation in args.dilation.split(","):
-        for coarse in (int(c) for c in args.coarse.split(",")):
-            label = f"{'full pass' if not coarse else f'coarse {coarse}'}, dilation {dilation}"
-            models[label] = replace(ModelConfig(), det_coarse_side=coarse, det_dilation=dilation == "on")
+        for entry in args.coarse.split(","):
+            coarse, _, fine = entry.partition("@")
+            side = int(fine or ModelConfig.det_side)
+            passes = f"coarse {coarse} then {side}" if int(coarse) else f"full pass {side}"
+            models[f"{passes}, dilation {dilation}"] = replace(
+                ModelConfig(), det_coarse_side=int(coarse), det_side=side, det_dilation=dilation == "on"
+            )
     spotters = {name: TextSpotter.from_config(m, PPOCRDetector.for_model(m)) for name, m in models.items()}
     reference = next(iter(models))
     runs = {name: {"model": m.text_settings()} for name, m in models.items()}
@@ -85,9 +100,34 @@ def main() -> None:
                 "ms": round(1000 * float(np.median(seconds[name])), 1),
             }
         loads.append(os.getloadavg()[0])
+    if args.synthetic:
+        queries = list_images(require(args.synthetic / "queries"))[:: args.synthetic_every]
+        texts, seconds = read_all(spotters, queries)
+        rerank = RerankConfig()
+        for name in spotters:
+            per_query = [
+                {
+                    "query": path.name,
+                    "query_texts": digit_filter(
+                        [
+                            normalize_text(b.text, rerank.fix_confusions)
+                            for b in boxes
+                            if b.score >= rerank.min_text_score
+                        ]
+                    ),
+                }
+                for path, boxes in zip(queries, texts[name])
+            ]
+            runs[name]["synthetic"] = {
+                "queries": len(queries),
+                "keeping_digit_text": sum(bool(p["query_texts"]) for p in per_query),
+                **digit_texts_in_view(args.synthetic, per_query),
+                "ms": round(1000 * float(np.median(seconds[name])), 1),
+            }
+        loads.append(os.getloadavg()[0])
     rows = []
     for name, run in runs.items():
-        icdar, tower = run.get("icdar", {}), run.get("ie_tower", {})
+        icdar, tower, synth = run.get("icdar", {}), run.get("ie_tower", {}), run.get("synthetic", {})
         rows.append(
             [
                 name,
@@ -97,6 +137,9 @@ def main() -> None:
                 tower.get("frames_with_digit_text"),
                 tower.get("frames_as_full_pass"),
                 tower.get("ms"),
+                synth.get("keeping_digit_text"),
+                f"{synth['of_them_keeping_text']} of {synth['queries_with_digit_in_view']}" if synth else None,
+                synth.get("ms"),
             ]
         )
     header = [
@@ -107,9 +150,16 @@ def main() -> None:
         "IE Tower frames with a digit text",
         f"IE Tower frames as '{reference}'",
         "IE Tower ms/frame (median)",
+        "rendered queries keeping a digit text",
+        "of those showing a legible digit word",
+        "rendered ms/query (median)",
     ]
+    rendered = (
+        f"every {args.synthetic_every}-th query of {args.synthetic}" if args.synthetic else "no rendered building"
+    )
     table = markdown_table(header, rows) + (
-        f"\n\nICDAR 2015 dev images 1-{args.icdar}, IE Tower dev {args.ie_tower} query frames (1280x720); text stage "
+        f"\n\nICDAR 2015 dev images 1-{args.icdar}, IE Tower dev {args.ie_tower} query frames (1280x720), "
+        f"{rendered}; text stage "
         f"only, one thread; load average (1 min) at start and after each set: {', '.join(f'{v:.2f}' for v in loads)}."
         f"\n\nCommand: `python benchmarks/coarse_to_fine.py {' '.join(sys.argv[1:])}`"
     )

@@ -60,3 +60,31 @@ def write(name: str, payload: dict, table: str) -> None:
 def busy_process() -> subprocess.Popen:
     """Another process that keeps one core busy (``python -c "while True: pass"``); kill it when done."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def digit_texts_in_view(building: Path, per_query: list[dict]) -> dict:
+    """Queries whose rendered ground truth (``gts/queries/<stem>.txt``) shows a legible word with a digit,
+    how many of them keep a digit text after re-ranking's filters (the ceiling for "queries that keep a
+    text with a digit": a word under the renderer's ``illegible_px`` is ``###``, never counted), and the
+    median height (px) of their tallest such word, for those that keep one and those that do not."""
+    import numpy as np
+
+    from textinplace.evaluation.spotting import read_icdar_gt
+
+    tallest = {}
+    for p in per_query:
+        heights = [
+            float(np.linalg.norm(box.quad[3] - box.quad[0]) + np.linalg.norm(box.quad[2] - box.quad[1])) / 2
+            for box in read_icdar_gt(building / "gts" / "queries" / f"{Path(p['query']).stem}.txt")
+            if not box.dont_care and any(c.isdigit() for c in box.text)
+        ]
+        if heights:
+            tallest[p["query"]] = (max(heights), bool(p["query_texts"]))
+    kept = [h for h, keeps in tallest.values() if keeps]
+    lost = [h for h, keeps in tallest.values() if not keeps]
+    return {
+        "queries_with_digit_in_view": len(tallest),
+        "of_them_keeping_text": len(kept),
+        "median_px_keeping": round(float(np.median(kept)), 1) if kept else None,
+        "median_px_not_keeping": round(float(np.median(lost)), 1) if lost else None,
+    }

@@ -14,13 +14,11 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-from common import WORK, markdown_table, write
+from common import WORK, digit_texts_in_view, markdown_table, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.demo import ensure_building
 from textinplace.evaluation.run import evaluate
-from textinplace.evaluation.spotting import read_icdar_gt
 
 ABLATION = [  # the last one is the default configuration
     ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0)),
@@ -29,30 +27,6 @@ ABLATION = [  # the last one is the default configuration
     ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5)),
     ("defaults: digits + chars + floor evidence", RerankConfig()),
 ]
-
-
-def digit_texts_in_view(building: Path, per_query: list[dict]) -> dict:
-    """Queries whose rendered ground truth (``gts/queries/<stem>.txt``) shows a legible word with a digit,
-    how many of them keep a digit text after re-ranking's filters (the ceiling for "queries that keep a
-    text with a digit": a word under the renderer's ``illegible_px`` is ``###``, never counted), and the
-    median height (px) of their tallest such word, for those that keep one and those that do not."""
-    tallest = {}
-    for p in per_query:
-        heights = [
-            float(np.linalg.norm(box.quad[3] - box.quad[0]) + np.linalg.norm(box.quad[2] - box.quad[1])) / 2
-            for box in read_icdar_gt(building / "gts" / "queries" / f"{Path(p['query']).stem}.txt")
-            if not box.dont_care and any(c.isdigit() for c in box.text)
-        ]
-        if heights:
-            tallest[p["query"]] = (max(heights), bool(p["query_texts"]))
-    kept = [h for h, keeps in tallest.values() if keeps]
-    lost = [h for h, keeps in tallest.values() if not keeps]
-    return {
-        "queries_with_digit_in_view": len(tallest),
-        "of_them_keeping_text": len(kept),
-        "median_px_keeping": round(float(np.median(kept)), 1) if kept else None,
-        "median_px_not_keeping": round(float(np.median(lost)), 1) if lost else None,
-    }
 
 
 def head_label(checkpoint: str) -> str:
