@@ -8,7 +8,7 @@ The measure is word accuracy (case-insensitive) on the crops that ``holdout_spli
 shipped weights, on the other crops plus ``--pairs`` two-word lines made of them (``word_pairs``: the
 detector hands the recogniser lines), CTC loss, AdamW with a cosine schedule, batches of one input width:
 
-* **tail**: the SVTR neck and the CTC head (2.9 M weights), on the backbone's outputs computed once
+* **tail**: the SVTR neck and the CTC head (2.6 M weights), on the backbone's outputs computed once
   (the recogniser cut at its last pooling, in onnxruntime), lr 1e-4, batch 32, ``--tail-epochs`` epochs;
 * **whole**: every weight (7.5 M; batch-norm statistics and the graph's constants frozen), on the crops
   themselves, batch 16, ``--whole-steps`` steps at each learning rate of ``--whole-lrs``.

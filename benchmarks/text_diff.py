@@ -1,0 +1,73 @@
+"""What one reading adds to another: the digit texts that re-ranking would use, image by image, in two maps
+of the same images (e.g. a cached map of the default and one of a reading setting).
+
+    python benchmarks/text_diff.py MAP_A MAP_B [--name text_diff]
+
+A text counts when re-ranking would keep it from a query (confidence at least ``RerankConfig.min_text_score``,
+normalised, through the digits filter). Per image of A that B also holds: the texts B adds and drops;
+in all: how many of the added texts are one or two characters long (a "1" or "-4" tells no floor).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+
+from common import markdown_table, write
+
+from textinplace.config import RerankConfig
+from textinplace.mapstore import MapStore
+from textinplace.text.filters import digit_filter
+from textinplace.text.normalize import normalize_text
+
+
+def kept_texts(store: MapStore) -> dict[str, tuple[int, set[str]]]:
+    """{image key: (floor, the digit texts re-ranking keeps)}."""
+    rerank = RerankConfig()
+    kept = {}
+    for record in store.records():
+        words = [
+            normalize_text(t.text, rerank.fix_confusions) for t in record.texts if t.score >= rerank.min_text_score
+        ]
+        kept[record.key] = (record.pose.floor, set(digit_filter([w for w in words if w])))
+    return kept
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("map_a")
+    parser.add_argument("map_b")
+    parser.add_argument("--name", default="text_diff")
+    args = parser.parse_args()
+    a, b = kept_texts(MapStore.open(args.map_a)), kept_texts(MapStore.open(args.map_b))
+    rows, added, dropped = [], collections.Counter(), collections.Counter()
+    for key, (floor, texts) in a.items():
+        if key not in b or b[key][1] == texts:
+            continue
+        plus, minus = sorted(b[key][1] - texts), sorted(texts - b[key][1])
+        added.update(plus)
+        dropped.update(minus)
+        rows.append([key, floor, ", ".join(sorted(texts)), ", ".join(plus), ", ".join(minus)])
+    short = sum(n for t, n in added.items() if len(t) <= 2)
+    summary = {
+        "images_compared": sum(key in b for key in a),
+        "images_changed": len(rows),
+        "images_with_text_a": sum(bool(t) for _, t in a.values()),
+        "images_with_text_b": sum(bool(b[k][1]) for k in a if k in b),
+        "texts_added": sum(added.values()),
+        "texts_added_of_one_or_two_characters": short,
+        "texts_dropped": sum(dropped.values()),
+    }
+    table = markdown_table(["image", "floor", "texts in A", "added by B", "dropped by B"], rows) + (
+        "\n\n"
+        + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in summary.items())
+        + f"\n\nA: `{args.map_a}`, B: `{args.map_b}`"
+        + f"\n\nCommand: `python benchmarks/text_diff.py {' '.join(sys.argv[1:])}`"
+    )
+    print(table)
+    write(args.name, {"command": " ".join(sys.argv), **summary, "added": dict(added), "dropped": dict(dropped)}, table)
+
+
+if __name__ == "__main__":
+    main()
