@@ -12,8 +12,10 @@ fusion's settings), "test" (6, 8, B0, B4: never tuned on) and "dev" (all). The V
 with --trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set.
 
 Rows: single frame (VPR, re-ranked) and the ablation of the fusion: floor belief alone, carried texts
-alone, both (the default), both with place consistency. Maps are the evaluation's cached maps (the
-IE Tower ones are shared with benchmarks/ie_tower.py); only the fusion is recomputed per row.
+alone, both (the default: the fused answer, then the frame's own ranking), both with the fused list
+(every candidate on the believed floor first, the default before round 7), both with place
+consistency. Maps are the evaluation's cached maps (the IE Tower ones are shared with
+benchmarks/ie_tower.py); only the fusion is recomputed per row.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ ABLATION = {
     "belief alone": {"text_memory_s": 0.0},
     "carried texts alone": {"belief_weight": 0.0},
     "both (default)": {},
+    "both, fused list (before round 7)": {"alternatives": "fused"},
     "both + place consistency": {"sequence_weight": 1.0},
 }
 GRID = {
@@ -144,6 +147,7 @@ def main() -> None:
                     label,
                     result["vpr"]["R@1"],
                     result["rerank"]["R@1"],
+                    result["rerank"]["R@5"],
                     result["rerank_stream_exclusions"]["R@1"],
                     result["stream"]["R@1"],
                     result["stream"]["R@5"],
@@ -187,6 +191,7 @@ def main() -> None:
         "fusion",
         "VPR R@1",
         "one frame re-ranked R@1",
+        "one frame re-ranked R@5",
         "one frame, stream's exclusions R@1",
         "stream R@1",
         "stream R@5",

@@ -69,6 +69,25 @@ def test_a_floor_sign_keeps_the_floor_after_it_leaves_the_view():
     assert view.image_floors[int(retrieval(2, 5).indices[single.reranked.order[0]])] == 5
 
 
+def test_the_answer_is_fused_and_the_alternatives_are_the_frames_own():
+    """The belief and the carried plate (floor 4, read a frame earlier) pick the answer; the rest of the list
+    is the frame's own ranking (its VPR order here), so the top 2 still holds floor 5's look-alike, where
+    ``fused`` lists floor 4's three places first."""
+    reranker, view = twin_map()
+    lists = {}
+    for alternatives in ("frame", "fused"):
+        fusion = StreamFusion(reranker, view, StreamConfig(alternatives=alternatives))
+        fusion.observe("sign", 0.0, retrieval(0, favour_floor=5), [text("401")])
+        frame = retrieval(1, favour_floor=5)
+        fused = fusion.observe("next", 1.0, frame, [])
+        lists[alternatives] = [int(frame.indices[p]) for p in fused.reranked.order]
+    assert view.image_floors[lists["frame"][0]] == view.image_floors[lists["fused"][0]] == 4  # the same answer
+    assert lists["frame"] == [0, 4, 1, 2, 3, 5]  # floor 4's plate (the carried 401), then the frame's VPR order
+    assert view.image_floors[lists["fused"][:3]].tolist() == [4, 4, 4]  # the believed floor fills the top 3
+    with pytest.raises(ValueError, match="alternatives"):
+        StreamConfig(alternatives="floor")
+
+
 def test_carried_texts_match_and_support_the_answer():
     reranker, view = twin_map()
     fusion = StreamFusion(reranker, view)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from textinplace.config import LLMConfig
-from textinplace.rerank import rerank
+from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.filters import LLM_SYSTEM_PROMPT, IdfFilter, LLMFilter, compose, digit_filter
 from textinplace.text.normalize import fix_digit_confusions, normalize_text, trim_edge_punctuation
 from textinplace.text.scores import chars_score, fuzzy_score, get_score, paper_score, string_similarity
@@ -129,3 +129,15 @@ def test_floor_evidence_learns_room_number_hundreds_from_the_map():
     assert evidence.votes(["503", "EXIT2"]) == {5: 1.0}
     bonus = 0.5 * np.array([evidence.votes(["412"]).get(f, 0.0) for f in (5, 4, 5)])
     assert rerank(["412"], [["501"], ["401"], ["502"]], paper_score, bonus).order.tolist() == [1, 0, 2]
+
+
+def test_answer_first_keeps_the_answer_then_the_alternatives_order():
+    answer = Reranked(np.array([2, 0, 1, 3]), np.array([3.0, 2.0, 1.0, 0.0]), [["401"], [], [], []])
+    frame = Reranked(np.array([0, 1, 2, 3]), np.array([0.5, 0.0, 0.0, 0.0]), [["4"], [], [], []])
+    merged = answer_first(answer, frame)
+    assert merged.order.tolist() == [2, 0, 1, 3]
+    assert merged.scores.tolist() == [3.0, 0.5, 0.0, 0.0] and merged.matched == [["401"], ["4"], [], []]
+    empty = Reranked(np.zeros(0, int), np.zeros(0), [])
+    assert answer_first(empty, empty) is empty
+    with pytest.raises(ValueError, match="rankings of 4 and 0"):
+        answer_first(answer, empty)

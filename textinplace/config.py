@@ -15,6 +15,7 @@ FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
 NormalisationName = Literal["half", "imagenet"]
+AlternativesName = Literal["frame", "fused"]
 
 
 @dataclass(frozen=True)
@@ -249,6 +250,10 @@ class StreamConfig:
             (likelihood ``exp(text_strength * vote)``).
         belief_weight: weight of the floor belief (after the current frame; for a stream's first frame,
             before it) added to each candidate's score; 0 switches the belief out of the ranking.
+        alternatives: what follows the fused answer in the ranked list: ``frame`` (the frame's own
+            re-ranked order, as one-frame localisation ranks it: a hedge over floors) or ``fused`` (the
+            fused order, which lists every candidate on the believed floor first, so that a wrong belief
+            empties the whole top-K). The answer, and so Recall@1, is the same either way.
         text_memory_s: texts read in the last this many seconds join the current frame's texts.
         text_half_life_s: a carried text's weight halves every this many seconds (the current frame's is 1).
         place_radius_m: for the confidence, candidates within this distance of the top answer agree with it.
@@ -264,6 +269,7 @@ class StreamConfig:
     vpr_floor_floor: float = 0.5
     text_strength: float = 4.0
     belief_weight: float = 0.5
+    alternatives: AlternativesName = "frame"
     text_memory_s: float = 10.0
     text_half_life_s: float = 5.0
     place_radius_m: float = 10.0
@@ -271,6 +277,10 @@ class StreamConfig:
     sequence_radius_m: float = 15.0
     frame_interval_s: float = 1.0
     max_frames: int = 16
+
+    def __post_init__(self):
+        if self.alternatives not in ("frame", "fused"):
+            raise ValueError(f"stream alternatives {self.alternatives!r}: choose frame or fused")
 
 
 @dataclass(frozen=True)

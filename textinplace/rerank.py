@@ -59,3 +59,23 @@ def rerank(
         scores = scores + bonus
     order = np.argsort(-scores, kind="stable")
     return Reranked(order, scores[order], [matched[i] for i in order])
+
+
+def answer_first(answer: Reranked, alternatives: Reranked) -> Reranked:
+    """``answer``'s first candidate, then ``alternatives`` in their order without it (both rank the same K).
+
+    A stream's fused ranking puts every candidate on the believed floor first: when the belief is
+    wrong, so is its whole top-K. Keeping the fused answer and listing the frame's own ranking after it
+    leaves Recall@1 as fused and gives the rest of the list the frame's own hedge over floors.
+    """
+    if len(answer.order) != len(alternatives.order):
+        raise ValueError(f"rankings of {len(answer.order)} and {len(alternatives.order)} candidates")
+    if not len(answer.order):
+        return answer
+    first = answer.order[0]
+    rest = np.flatnonzero(alternatives.order != first)
+    return Reranked(
+        np.concatenate([[first], alternatives.order[rest]]),
+        np.concatenate([[answer.scores[0]], alternatives.scores[rest]]),
+        [answer.matched[0]] + [alternatives.matched[i] for i in rest],
+    )

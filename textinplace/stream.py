@@ -11,8 +11,9 @@ A door plate passed two seconds ago still tells the floor. Per stream this keeps
 
 The fused score of a candidate is its text score (current and carried texts), the frame's own floor
 votes (as one frame), ``belief_weight`` times the floor belief in the candidate's floor and the place
-consistency. A stream's first frame is ranked with the belief before it (uniform), so that it is
-answered exactly as :meth:`Localizer.localize` answers it. Only texts that tell a floor in this map
+consistency; that score picks the answer, and the list goes on with the frame's own re-ranked order
+(``StreamConfig.alternatives``). A stream's first frame is ranked with the belief before it (uniform),
+so that it is answered exactly as :meth:`Localizer.localize` answers it. Only texts that tell a floor in this map
 are carried ("0" misread on texture, "EXIT 2" seen on every floor are not).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
@@ -34,7 +35,7 @@ from textinplace.api import Extraction, FloorView, Localization, Localizer, Rera
 from textinplace.config import StreamConfig
 from textinplace.fusion import predict, similarity_weights
 from textinplace.images import ImageLoadError, load_image
-from textinplace.rerank import Reranked, rerank
+from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.spotter import TextBox
 
 
@@ -131,6 +132,8 @@ class StreamFusion:
             bonus = bonus + config.sequence_weight * self._place_consistency(indices, recent, timestamp)
         database_texts = [self.reranker.database_texts[i] for i in indices]
         reranked = rerank(query, database_texts, self.reranker.score, bonus, [(w, t) for w, t in carried if t])
+        if config.alternatives == "frame":
+            reranked = answer_first(reranked, rerank(query, database_texts, self.reranker.score, votes))
 
         support = []
         if len(reranked.order):
@@ -223,7 +226,14 @@ class Stream:
             fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts)
             seconds = {"retrieval": retrieved - start, "fusion": time.perf_counter() - retrieved}
             return self.localizer.answer(
-                name, extraction, retrieval, fused.query_texts, fused.reranked, fused.posterior, top, seconds,
+                name,
+                extraction,
+                retrieval,
+                fused.query_texts,
+                fused.reranked,
+                fused.posterior,
+                top,
+                seconds,
                 fused.support,
             )
 
