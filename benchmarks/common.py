@@ -88,3 +88,17 @@ def digit_texts_in_view(building: Path, per_query: list[dict]) -> dict:
         "median_px_keeping": round(float(np.median(kept)), 1) if kept else None,
         "median_px_not_keeping": round(float(np.median(lost)), 1) if lost else None,
     }
+
+
+def training_loop(args, seed: int) -> dict:
+    """The ``TrainConfig`` fields every training benchmark takes from its common options (--places,
+    --epochs, --augmentations, --iterations, --threads, --quiet) and its seed."""
+    return {
+        "places_per_batch": args.places,
+        "epochs": args.epochs,
+        "augmentations": args.augmentations,
+        "iterations_per_epoch": args.iterations,
+        "num_threads": args.threads,
+        "seed": seed,
+        "progress": not args.quiet,
+    }

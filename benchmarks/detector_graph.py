@@ -76,11 +76,25 @@ def main() -> None:
         fact["ms_median"] = round(1000 * float(np.median(seconds[name])), 1)
         fact["max_abs_diff"] = float(np.abs(outputs[name] - reference).max())
         rows.append(
-            [name, fact["opset"], fact["nodes"], fact["optimised_nodes"], fact["subnormal_weights"], fact["ms_median"],
-             f"{fact['max_abs_diff']:.1e}"]
+            [
+                name,
+                fact["opset"],
+                fact["nodes"],
+                fact["optimised_nodes"],
+                fact["subnormal_weights"],
+                fact["ms_median"],
+                f"{fact['max_abs_diff']:.1e}",
+            ]
         )
-    header = ["detector file", "opset", "nodes", "nodes after ORT optimisation", "subnormal weights",
-              "ms (1280x736, 1 thread, median)", "max abs diff of the map"]
+    header = [
+        "detector file",
+        "opset",
+        "nodes",
+        "nodes after ORT optimisation",
+        "subnormal weights",
+        "ms (1280x736, 1 thread, median)",
+        "max abs diff of the map",
+    ]
     table = markdown_table(header, rows) + (
         f"\n\n{args.runs} runs each, the files taking turns; load average {load:.2f} at the start.\n\n"
         f"Command: `python benchmarks/detector_graph.py {' '.join(sys.argv[1:])}`"

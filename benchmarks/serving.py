@@ -156,8 +156,17 @@ def main() -> None:
         process.wait(60)
     columns = ("clients", "requests", "ok", "requests_per_s", "p50_ms", "p95_ms")
     rows = [[level[c] for c in columns] + [level["memory_mb"]["rss"]] for level in levels]
-    rows.append(["CLI (1 call)", len(cli_seconds), len(cli_seconds), round(1 / np.median(cli_seconds), 2),
-                 round(1000 * float(np.median(cli_seconds)), 1), round(1000 * float(np.max(cli_seconds)), 1), "-"])
+    rows.append(
+        [
+            "CLI (1 call)",
+            len(cli_seconds),
+            len(cli_seconds),
+            round(1 / np.median(cli_seconds), 2),
+            round(1000 * float(np.median(cli_seconds)), 1),
+            round(1000 * float(np.max(cli_seconds)), 1),
+            "-",
+        ]
+    )
     table = markdown_table(["clients", "requests", "200", "requests/s", "p50 ms", "p95 ms", "service RSS MB"], rows)
     payload = {
         "map": map_dir.name,

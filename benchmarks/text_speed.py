@@ -72,7 +72,10 @@ class Worker:
         self.name = name
         self.process = subprocess.Popen(
             [sys.executable, "-c", WORKER, str(scratch / name.replace(" ", "_")), str(database)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
             cwd=scratch,  # python -c puts the working folder first on sys.path: never the repository's package
         )
         self.package = self._reply()["package"]
@@ -163,28 +166,48 @@ def main() -> None:
         }
         per_image = sum(index_s[name]) / len(index_s[name])
         run = {
-            "tree": name, "package": packages[name], "threads": threads or "default",
-            "idle_ms": round(1000 * idle, 1), "busy_ms": round(1000 * busy, 1), "busy_over_idle": round(busy / idle, 2),
-            "idle_stage_ms": stage_ms, "index_images_per_s": round(1 / per_image, 2),
+            "tree": name,
+            "package": packages[name],
+            "threads": threads or "default",
+            "idle_ms": round(1000 * idle, 1),
+            "busy_ms": round(1000 * busy, 1),
+            "busy_over_idle": round(busy / idle, 2),
+            "idle_stage_ms": stage_ms,
+            "index_images_per_s": round(1 / per_image, 2),
             "texts": texts[name],
         }
         runs.append(run)
         rows.append(
-            [name, run["threads"], stage_ms["extraction"], stage_ms["sts"], run["idle_ms"], run["busy_ms"],
-             run["busy_over_idle"], run["index_images_per_s"]]
+            [
+                name,
+                run["threads"],
+                stage_ms["extraction"],
+                stage_ms["sts"],
+                run["idle_ms"],
+                run["busy_ms"],
+                run["busy_over_idle"],
+                run["index_images_per_s"],
+            ]
         )
     reference = runs[0]
     same_texts = {r["tree"]: r["texts"] == reference["texts"] for r in runs[1:]}
-    header = ["tree", "threads", "extraction ms", "sts ms", "query ms (median)", "beside a busy process ms",
-              "busy / idle", "indexing img/s"]
+    header = [
+        "tree",
+        "threads",
+        "extraction ms",
+        "sts ms",
+        "query ms (median)",
+        "beside a busy process ms",
+        "busy / idle",
+        "indexing img/s",
+    ]
     table = markdown_table(header, rows) + (
         f"\n\nIE Tower dev, 1280x720, default configuration, {len(queries)} queries x {args.rounds} rounds per phase, "
         f"{args.database} database images indexed; trees taking turns image by image. Load average (1 min) before: "
         f"{load_before[0]:.2f}; per phase: {', '.join(str(p['load_average']) for p in phases)}. Query texts equal to "
         f"{reference['tree']}'s: {same_texts}.\n\nCommand: `python benchmarks/text_speed.py {' '.join(sys.argv[1:])}`"
     )
-    write(args.name, {"command": " ".join(sys.argv), "load_before": load_before, "phases": phases, "runs": runs},
-          table)
+    write(args.name, {"command": " ".join(sys.argv), "load_before": load_before, "phases": phases, "runs": runs}, table)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS, machine
+from common import RESULTS, machine, training_loop
 from train_ie_tower import EXCLUDE, ROWS, TEST_FLOORS, VAL_FLOORS, card_results, mean_sd, prepare, recalls
 from train_ie_tower import train_config as ie_tower_config
 
@@ -58,13 +58,7 @@ def train_config(args: argparse.Namespace, buildings: list[Path], row: str, seed
         val_dir=str(val),
         val_exclude=str(val / EXCLUDE),
         model=ModelConfig(backbone="ppocr", aggregator=aggregator),
-        places_per_batch=args.places,
-        epochs=args.epochs,
-        augmentations=args.augmentations,
-        iterations_per_epoch=args.iterations,
-        num_threads=args.threads,
-        seed=seed,
-        progress=not args.quiet,
+        **training_loop(args, seed),
         **overrides,
     )
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS
+from common import RESULTS, training_loop
 
 from textinplace.config import WEIGHTS_DIR, Config, ModelConfig
 from textinplace.datasets.importers import import_ie_tower
@@ -92,12 +92,16 @@ def train_config(work: Path, backbone: str, row: str, seed: int, args: argparse.
     overrides = dict(ROWS[row])
     aggregator = overrides.pop("aggregator", "gem")
     return TrainConfig(
-        source="videos", data=str(IE_TOWER / "dataset.csv"), labels=TRAIN, window=WINDOW,
-        out_dir=str(work / "runs" / f"{backbone}-{row}-s{seed}"), cache_dir=str(work / "features"),
-        val_dir=str(work / "val"), val_exclude=str(work / "val" / EXCLUDE),
+        source="videos",
+        data=str(IE_TOWER / "dataset.csv"),
+        labels=TRAIN,
+        window=WINDOW,
+        out_dir=str(work / "runs" / f"{backbone}-{row}-s{seed}"),
+        cache_dir=str(work / "features"),
+        val_dir=str(work / "val"),
+        val_exclude=str(work / "val" / EXCLUDE),
         model=ModelConfig(backbone=backbone, aggregator=aggregator),
-        places_per_batch=args.places, epochs=args.epochs, augmentations=args.augmentations,
-        iterations_per_epoch=args.iterations, num_threads=args.threads, seed=seed, progress=not args.quiet,
+        **training_loop(args, seed),
         **overrides,
     )
 
@@ -125,8 +129,11 @@ def full_eval(model: ModelConfig, test: Path, cache: Path) -> dict:
     results = {}
     for name, exclude in (("authors", None), ("window5", test / EXCLUDE)):
         report = evaluate(test, Config(model=model), exclude=exclude, cache_dir=cache, progress=False)
-        results[name] = {"vpr": report["results"]["all"]["vpr"], "rerank": report["results"]["all"]["rerank"],
-                         "latency_ms": report["latency_ms"]}
+        results[name] = {
+            "vpr": report["results"]["all"]["vpr"],
+            "rerank": report["results"]["all"]["rerank"],
+            "latency_ms": report["latency_ms"],
+        }
     return results
 
 
@@ -142,9 +149,13 @@ def run_row(work: Path, backbone: str, row: str, seed: int, args: argparse.Names
         checkpoint = train(config)
         history = [json.loads(line) for line in (Path(config.out_dir) / "history.jsonl").open()]
         seconds = [h["train_s"] for h in history if "train_s" in h]
-        result.update(checkpoint=str(checkpoint), train_wall_s=round(time.perf_counter() - tick, 1),
-                      epochs_run=len(seconds), best_epoch=card_results(checkpoint)["epoch"],
-                      epoch_s=round(float(np.mean(seconds)), 1) if seconds else None)
+        result.update(
+            checkpoint=str(checkpoint),
+            train_wall_s=round(time.perf_counter() - tick, 1),
+            epochs_run=len(seconds),
+            best_epoch=card_results(checkpoint)["epoch"],
+            epoch_s=round(float(np.mean(seconds)), 1) if seconds else None,
+        )
     result["test"] = recalls(config, checkpoint, val, test)
     if args.full_eval and config.head == "native" and seed == args.seeds[0]:
         model = replace(config.model, checkpoint=str(checkpoint) if checkpoint else None)
@@ -164,18 +175,33 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=30, help="iterations per epoch")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--full-eval", action="store_true", help="also run evaluate() where ModelConfig can")
-    parser.add_argument("--eval-cache", type=Path,
-                        help="maps for --full-eval/--evaluate; the whole IE Tower's cache (ie_tower.py's) holds the "
-                        "test floors already, and a trained head then reuses its texts (default WORK/eval-cache)")
-    parser.add_argument("--evaluate", nargs="+", metavar="CHECKPOINT",
-                        help="only run these checkpoints (files or shipped names) and the GeM of both backbones "
-                        "through evaluate() on the test floors, re-ranking included, at each --det-sides")
+    parser.add_argument(
+        "--eval-cache",
+        type=Path,
+        help="maps for --full-eval/--evaluate; the whole IE Tower's cache (ie_tower.py's) holds the "
+        "test floors already, and a trained head then reuses its texts (default WORK/eval-cache)",
+    )
+    parser.add_argument(
+        "--evaluate",
+        nargs="+",
+        metavar="CHECKPOINT",
+        help="only run these checkpoints (files or shipped names) and the GeM of both backbones "
+        "through evaluate() on the test floors, re-ranking included, at each --det-sides",
+    )
     parser.add_argument("--det-sides", nargs="+", type=int, default=[ModelConfig().det_side])
-    parser.add_argument("--ship", nargs=2, metavar=("BACKBONE/ROW", "NAME"),
-                        help="only copy the run of BACKBONE/ROW with the best validation (from the results file) "
-                        "to textinplace/weights/NAME.pt")
-    parser.add_argument("--results", type=Path, default=RESULTS / "train_ie_tower.json",
-                        help="results file, read first so runs accumulate; the table goes beside it (.md)")
+    parser.add_argument(
+        "--ship",
+        nargs=2,
+        metavar=("BACKBONE/ROW", "NAME"),
+        help="only copy the run of BACKBONE/ROW with the best validation (from the results file) "
+        "to textinplace/weights/NAME.pt",
+    )
+    parser.add_argument(
+        "--results",
+        type=Path,
+        default=RESULTS / "train_ie_tower.json",
+        help="results file, read first so runs accumulate; the table goes beside it (.md)",
+    )
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     if not IE_TOWER.is_dir():
@@ -233,13 +259,22 @@ def ship(results: dict, row_key: str, name: str, args: argparse.Namespace) -> Pa
     card = load_checkpoint(chosen["checkpoint"], backbone, aggregator_name(config))
     card.update(
         name=name,
-        split={"train": list(TRAIN), "val_floors": sorted(VAL_FLOORS), "test_floors": sorted(TEST_FLOORS),
-               "note": "IE Tower dev: do not evaluate on the train or val floors with this head"},
-        test={"authors": chosen["test"]["authors"], "window5": chosen["test"]["window5"],
-              "gem_baseline": next(r["test"] for r in results.values()
-                                   if r["backbone"] == chosen["backbone"] and r["row"] == "gem")},
-        selected="best validation score (mean of val R@1 and R@5) over seeds " + ", ".join(
-            str(r["seed"]) for r in runs) + f"; seed {chosen['seed']}",
+        split={
+            "train": list(TRAIN),
+            "val_floors": sorted(VAL_FLOORS),
+            "test_floors": sorted(TEST_FLOORS),
+            "note": "IE Tower dev: do not evaluate on the train or val floors with this head",
+        },
+        test={
+            "authors": chosen["test"]["authors"],
+            "window5": chosen["test"]["window5"],
+            "gem_baseline": next(
+                r["test"] for r in results.values() if r["backbone"] == chosen["backbone"] and r["row"] == "gem"
+            ),
+        },
+        selected="best validation score (mean of val R@1 and R@5) over seeds "
+        + ", ".join(str(r["seed"]) for r in runs)
+        + f"; seed {chosen['seed']}",
         command=" ".join(["python", "benchmarks/train_ie_tower.py", *sys.argv[1:]]),
     )
     path = save_checkpoint(WEIGHTS_DIR / f"{name}.pt", backbone, aggregator_name(config), card)
@@ -269,23 +304,35 @@ def tables(results: dict) -> str:
             groups.setdefault((result["backbone"], result["row"]), []).append(result)
     for (backbone, row), runs in groups.items():
         tests = [r["test"] for r in runs]
-        cells = [mean_sd([t[p][k] for t in tests]) for p, k in (("val", "R@1"), ("authors", "R@1"),
-                 ("authors", "R@5"), ("window5", "R@1"), ("window5", "R@5"))]
+        cells = [
+            mean_sd([t[p][k] for t in tests])
+            for p, k in (("val", "R@1"), ("authors", "R@1"), ("authors", "R@5"), ("window5", "R@1"), ("window5", "R@5"))
+        ]
         best = ", ".join(str(r["best_epoch"]) for r in runs) if "best_epoch" in runs[0] else "-"
         seconds = mean_sd([r["epoch_s"] for r in runs if r.get("epoch_s")]) if "epoch_s" in runs[0] else "-"
-        lines.append(f"| {backbone} | {row} | {tests[0]['dim']} | {tests[0]['params']:,} | {len(runs)} | {best} | "
-                     f"{seconds} | " + " | ".join(cells) + " |")
-    evaluated = {f"{r['backbone']}/{r['row']}/s{r['seed']}": r["evaluate"]
-                 for k, r in results.items() if k != "evaluate" and "evaluate" in r}
+        lines.append(
+            f"| {backbone} | {row} | {tests[0]['dim']} | {tests[0]['params']:,} | {len(runs)} | {best} | "
+            f"{seconds} | " + " | ".join(cells) + " |"
+        )
+    evaluated = {
+        f"{r['backbone']}/{r['row']}/s{r['seed']}": r["evaluate"]
+        for k, r in results.items()
+        if k != "evaluate" and "evaluate" in r
+    }
     evaluated.update(results.get("evaluate", {}))
     if evaluated:
-        lines += ["", "| configuration | split VPR R@1 | split re-ranked R@1 | split re-ranked R@5 | "
-                  "window VPR R@1 | window re-ranked R@1 | window re-ranked R@5 |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| configuration | split VPR R@1 | split re-ranked R@1 | split re-ranked R@5 | "
+            "window VPR R@1 | window re-ranked R@1 | window re-ranked R@5 |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for label, e in evaluated.items():
             a, w = e["authors"], e["window5"]
-            lines.append(f"| {label} | {a['vpr']['R@1']} | {a['rerank']['R@1']} | {a['rerank']['R@5']} | "
-                         f"{w['vpr']['R@1']} | {w['rerank']['R@1']} | {w['rerank']['R@5']} |")
+            lines.append(
+                f"| {label} | {a['vpr']['R@1']} | {a['rerank']['R@1']} | {a['rerank']['R@5']} | "
+                f"{w['vpr']['R@1']} | {w['rerank']['R@1']} | {w['rerank']['R@5']} |"
+            )
     return "\n".join(lines)
 
 

@@ -22,6 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
+from common import training_loop
 from train_ie_tower import EXCLUDE, ROWS, mean_sd, prepare, recalls, train_config
 
 from textinplace.config import ModelConfig
@@ -64,27 +65,37 @@ def main() -> None:
     results = {}
     for seed in args.seeds:
         on_synth = TrainConfig(
-            source="poses", data=str(synth), cell_m=CELL_M, heading_deg=HEADING_DEG,
-            out_dir=str(work / "runs" / f"synth-{args.backbone}-{args.row}-s{seed}"), cache_dir=str(work / "features"),
-            val_dir=str(val), val_exclude=str(val / EXCLUDE),
+            source="poses",
+            data=str(synth),
+            cell_m=CELL_M,
+            heading_deg=HEADING_DEG,
+            out_dir=str(work / "runs" / f"synth-{args.backbone}-{args.row}-s{seed}"),
+            cache_dir=str(work / "features"),
+            val_dir=str(val),
+            val_exclude=str(val / EXCLUDE),
             model=ModelConfig(backbone=args.backbone, aggregator=aggregator),
-            places_per_batch=args.places, epochs=args.epochs, augmentations=args.augmentations,
-            iterations_per_epoch=args.iterations, num_threads=args.threads, seed=seed, progress=not args.quiet,
+            **training_loop(args, seed),
             **overrides,
         )
         pretrained = train(on_synth)
         results[f"synth/s{seed}"] = recalls(on_synth, pretrained, val, test)
         ie = train_config(work, args.backbone, args.row, seed, args)
-        fine_tuned = replace(ie, out_dir=str(work / "runs" / f"synth+ie-{args.backbone}-{args.row}-s{seed}"),
-                             model=replace(ie.model, checkpoint=str(pretrained)), lr=5e-5)  # the paper's fine-tuning lr
+        fine_tuned = replace(
+            ie,
+            out_dir=str(work / "runs" / f"synth+ie-{args.backbone}-{args.row}-s{seed}"),
+            model=replace(ie.model, checkpoint=str(pretrained)),
+            lr=5e-5,
+        )  # the paper's fine-tuning lr
         results[f"synth+ie/s{seed}"] = recalls(fine_tuned, train(fine_tuned), val, test)
         for key in (f"synth/s{seed}", f"synth+ie/s{seed}"):
             print(key, json.dumps(results[key]), flush=True)
         (work / "synth_results.json").write_text(json.dumps(results, indent=1))
     for name in ("synth", "synth+ie"):
         runs = [v for k, v in results.items() if k.split("/")[0] == name]
-        cells = [mean_sd([r[p][k] for r in runs]) for p, k in (("val", "R@1"), ("authors", "R@1"), ("authors", "R@5"),
-                 ("window5", "R@1"), ("window5", "R@5"))]
+        cells = [
+            mean_sd([r[p][k] for r in runs])
+            for p, k in (("val", "R@1"), ("authors", "R@1"), ("authors", "R@5"), ("window5", "R@1"), ("window5", "R@5"))
+        ]
         print(f"| {args.backbone} | {args.row} ({name}) | {len(runs)} | " + " | ".join(cells) + " |")
 
 

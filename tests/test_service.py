@@ -122,8 +122,10 @@ def test_added_image_is_in_the_map_and_retrievable(client):
     assert thumbnail.status_code == 200 and thumbnail.headers["content-type"] == "image/jpeg"
     assert 0 < float(thumbnail.headers["x-scale"]) <= 1
     again = client.post(
-        "/v1/images", params={"name": "f3p0", "x": 0, "y": 0, "floor": 3, "heading": 90},
-        content=encode(image, "PNG"), headers={"Content-Type": "image/png"},
+        "/v1/images",
+        params={"name": "f3p0", "x": 0, "y": 0, "floor": 3, "heading": 90},
+        content=encode(image, "PNG"),
+        headers={"Content-Type": "image/png"},
     )
     assert again.status_code == 409
     by_name = client.post("/v1/images", files={"image": ("@30.00@0.00@3@0.0@f3p1@.jpg", encode(draw_place(1, 3)))})
@@ -216,9 +218,15 @@ def test_token_guards_every_endpoint_but_healthz(built, tmp_path):
     with running_service(built[1], log, env={"TEXTINPLACE_TOKEN": TOKEN}) as service:
         with service.client() as anonymous, service.client(TOKEN) as allowed, service.client("wrong") as wrong:
             assert anonymous.get("/healthz").status_code == 200
-            for method, path in (("GET", "/v1/map"), ("GET", "/metrics"), ("GET", "/openapi.json"),
-                                 ("POST", "/v1/localize"), ("POST", "/v1/images"), ("DELETE", "/v1/streams/a"),
-                                 ("GET", "/v1/thumbnails/x.jpg")):
+            for method, path in (
+                ("GET", "/v1/map"),
+                ("GET", "/metrics"),
+                ("GET", "/openapi.json"),
+                ("POST", "/v1/localize"),
+                ("POST", "/v1/images"),
+                ("DELETE", "/v1/streams/a"),
+                ("GET", "/v1/thumbnails/x.jpg"),
+            ):
                 for client in (anonymous, wrong):
                     response = client.request(method, path)
                     assert response.status_code == 401, (method, path)

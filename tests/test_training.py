@@ -73,9 +73,20 @@ def val_dir(tmp_path_factory) -> Path:
 
 def config_for(tmp_path: Path, videos: Path, **overrides) -> TrainConfig:
     settings = dict(
-        source="videos", data=str(videos), window=4, out_dir=str(tmp_path / "run"),
-        cache_dir=str(tmp_path.parent / "features"), model=SMALL, head="native", augmentations=1,
-        places_per_batch=4, epochs=2, lr=1e-3, seed=0, progress=False, device="cpu",
+        source="videos",
+        data=str(videos),
+        window=4,
+        out_dir=str(tmp_path / "run"),
+        cache_dir=str(tmp_path.parent / "features"),
+        model=SMALL,
+        head="native",
+        augmentations=1,
+        places_per_batch=4,
+        epochs=2,
+        lr=1e-3,
+        seed=0,
+        progress=False,
+        device="cpu",
     )
     settings.update(overrides)
     return TrainConfig(**settings)
@@ -96,8 +107,12 @@ def test_pose_samples_from_folder_and_csv(tmp_path):
     assert len(pose_samples(folder, floors=(2,), min_images=2).classes) == 3
     with pytest.raises(LayoutError, match="min_images"):
         pose_samples(folder, min_images=4)
-    rows = [("a.jpg", 0.5, 0.5, 10.0, 1), ("b.jpg", 1.5, 0.2, 20.0, 1), ("c.jpg", 2.5, 0.5, 10.0, 1),
-            ("d.jpg", 0.5, 0.5, 10.0, 2)]
+    rows = [
+        ("a.jpg", 0.5, 0.5, 10.0, 1),
+        ("b.jpg", 1.5, 0.2, 20.0, 1),
+        ("c.jpg", 2.5, 0.5, 10.0, 1),
+        ("d.jpg", 0.5, 0.5, 10.0, 2),
+    ]
     for name, *_ in rows:
         Image.fromarray(draw_place(0, 1, size=(200, 150))).save(tmp_path / name)
     with open(tmp_path / "poses.csv", "w", newline="") as handle:
@@ -267,8 +282,16 @@ def test_resume_continues_where_it_stopped(tmp_path, videos, monkeypatch):
 
 
 def test_early_stopping_on_a_flat_validation(tmp_path, videos, val_dir):
-    config = config_for(tmp_path, videos, model=replace(SMALL, aggregator="gem"),
-                        val_dir=str(val_dir), epochs=6, patience=2, iterations_per_epoch=1, lr=1e-6)
+    config = config_for(
+        tmp_path,
+        videos,
+        model=replace(SMALL, aggregator="gem"),
+        val_dir=str(val_dir),
+        epochs=6,
+        patience=2,
+        iterations_per_epoch=1,
+        lr=1e-6,
+    )
     train(config)
     history = [json.loads(line) for line in (tmp_path / "run" / "history.jsonl").open()]
     assert [h["epoch"] for h in history] == [0, 1, 2]  # the untrained head stays best; 2 epochs stop it
@@ -295,16 +318,55 @@ def test_train_command_end_to_end(tmp_path, videos, val_dir):
 
     runner = CliRunner()
     out = tmp_path / "run"
-    trained = runner.invoke(app, [
-        "--threads", "1", "train", str(videos), "--out", str(out), "--source", "videos", "--window", "4",
-        "--backbone", "effnet", "--head", "boq", "--head-dim", "64", "--boq-rows", "2", "--places", "4",
-        "--augmentations", "0", "--epochs", "1", "--val-dir", str(val_dir),
-    ])
+    trained = runner.invoke(
+        app,
+        [
+            "--threads",
+            "1",
+            "train",
+            str(videos),
+            "--out",
+            str(out),
+            "--source",
+            "videos",
+            "--window",
+            "4",
+            "--backbone",
+            "effnet",
+            "--head",
+            "boq",
+            "--head-dim",
+            "64",
+            "--boq-rows",
+            "2",
+            "--places",
+            "4",
+            "--augmentations",
+            "0",
+            "--epochs",
+            "1",
+            "--val-dir",
+            str(val_dir),
+        ],
+    )
     assert trained.exit_code == 0, trained.output
     assert (out / "best.pt").is_file() and "best checkpoint" in trained.output
-    evaluated = runner.invoke(app, [
-        "eval", str(val_dir), "--backbone", "effnet", "--aggregator", "boq", "--checkpoint", str(out / "best.pt"),
-        "--json", str(tmp_path / "eval.json"), "--cache", str(tmp_path / "maps"),
-    ])
+    evaluated = runner.invoke(
+        app,
+        [
+            "eval",
+            str(val_dir),
+            "--backbone",
+            "effnet",
+            "--aggregator",
+            "boq",
+            "--checkpoint",
+            str(out / "best.pt"),
+            "--json",
+            str(tmp_path / "eval.json"),
+            "--cache",
+            str(tmp_path / "maps"),
+        ],
+    )
     assert evaluated.exit_code == 0, evaluated.output
     assert json.loads((tmp_path / "eval.json").read_text())["results"]["all"]["num_queries"] > 0

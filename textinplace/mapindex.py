@@ -90,9 +90,11 @@ def build_index(root: Path, config: IndexConfig, descriptors: np.ndarray) -> Map
 
 def _same_file_rows(path: Path, descriptors: np.ndarray) -> bool:
     """Whether ``descriptors`` already is the memory map of ``path``."""
-    return isinstance(descriptors, np.memmap) and descriptors.filename is not None and Path(
-        descriptors.filename
-    ).resolve() == path.resolve()
+    return (
+        isinstance(descriptors, np.memmap)
+        and descriptors.filename is not None
+        and Path(descriptors.filename).resolve() == path.resolve()
+    )
 
 
 class FlatIndex(MapIndex):

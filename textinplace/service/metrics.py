@@ -19,12 +19,18 @@ class Metrics:
             "textinplace_requests", "HTTP requests by route and status", ["route", "status"], registry=self.registry
         )
         self.latency = Histogram(
-            "textinplace_request_seconds", "request latency by route", ["route"], buckets=BUCKETS,
+            "textinplace_request_seconds",
+            "request latency by route",
+            ["route"],
+            buckets=BUCKETS,
             registry=self.registry,
         )
         self.stages = Histogram(
-            "textinplace_stage_seconds", "seconds per pipeline stage (extraction, sts, retrieval, rerank, ...)",
-            ["stage"], buckets=BUCKETS, registry=self.registry,
+            "textinplace_stage_seconds",
+            "seconds per pipeline stage (extraction, sts, retrieval, rerank, ...)",
+            ["stage"],
+            buckets=BUCKETS,
+            registry=self.registry,
         )
         self.rejected = Counter(
             "textinplace_rejected", "requests answered 503 because a pool was full", ["pool"], registry=self.registry

@@ -65,9 +65,7 @@ async def localize(
     },
     summary="Add a mapping image with its pose",
 )
-async def add_image(
-    request: Request, options: Annotated[AddImageOptions, Query()], runtime: RuntimeDep
-) -> AddedImage:
+async def add_image(request: Request, options: Annotated[AddImageOptions, Query()], runtime: RuntimeDep) -> AddedImage:
     """Answers once the image is durably in the map and every later search can retrieve it."""
     return await runtime.add(await read_upload(request), options)
 

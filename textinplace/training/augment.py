@@ -22,7 +22,7 @@ def augment(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     crop_w, crop_h = max(1, round(width * scale)), max(1, round(height * scale))
     x0 = int(rng.integers(0, width - crop_w + 1))
     y0 = int(rng.integers(0, height - crop_h + 1))
-    crop = image[y0:y0 + crop_h, x0:x0 + crop_w]
+    crop = image[y0 : y0 + crop_h, x0 : x0 + crop_w]
     out = cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR).astype(np.float32)
     brightness, contrast, saturation = rng.uniform(1 - JITTER, 1 + JITTER, 3)
     out *= brightness

@@ -44,8 +44,8 @@ def epoch_batches(
             tail = set(order)
             order += [int(c) for c in rng.permutation(classes) if int(c) not in tail]
         chosen, order = order[:places], order[places:]
-        images = np.concatenate([
-            rng.choice(members[c], per_place, replace=len(members[c]) < per_place) for c in chosen
-        ])
+        images = np.concatenate(
+            [rng.choice(members[c], per_place, replace=len(members[c]) < per_place) for c in chosen]
+        )
         batches.append(Batch(images, rng.integers(0, copies, len(images)), labels[images]))
     return batches

@@ -190,11 +190,21 @@ def video_samples(source: str | Path, labels: Sequence[str] = (), window: int = 
 
 def gsv_image_name(row: dict[str, str]) -> str:
     """GSV-Cities' file name ``city_placeid_year_month_northdeg_lat_lon_panoid.jpg`` of a Dataframes row."""
-    return "_".join((
-        row["city_id"], str(int(row["place_id"])).zfill(7), str(int(row["year"])).zfill(4),
-        str(int(row["month"])).zfill(2), str(int(float(row["northdeg"]))).zfill(3),
-        str(float(row["lat"])), str(float(row["lon"])), row["panoid"],
-    )) + ".jpg"
+    return (
+        "_".join(
+            (
+                row["city_id"],
+                str(int(row["place_id"])).zfill(7),
+                str(int(row["year"])).zfill(4),
+                str(int(row["month"])).zfill(2),
+                str(int(float(row["northdeg"]))).zfill(3),
+                str(float(row["lat"])),
+                str(float(row["lon"])),
+                row["panoid"],
+            )
+        )
+        + ".jpg"
+    )
 
 
 def gsv_cities_samples(root: str | Path, cities: Sequence[str] = (), min_images: int = 4) -> Samples:

@@ -32,7 +32,7 @@ def describe(
     branch.eval()
     out = []
     for start in range(0, len(paths), batch_size):
-        chunk = paths[start:start + batch_size]
+        chunk = paths[start : start + batch_size]
         out.append(branch_forward(branch, cache.batch(chunk, [0] * len(chunk)).to(device)).float().cpu().numpy())
     return np.concatenate(out)
 
@@ -48,8 +48,12 @@ class RetrievalSet:
     """
 
     def __init__(
-        self, folder: str | Path, cache: FeatureCache, exclude: str | Path | None = None,
-        threshold_m: float = 10.0, progress: bool = True,
+        self,
+        folder: str | Path,
+        cache: FeatureCache,
+        exclude: str | Path | None = None,
+        threshold_m: float = 10.0,
+        progress: bool = True,
     ):
         dataset = load_eval_dataset(folder)
         self.cache = cache
@@ -58,7 +62,8 @@ class RetrievalSet:
         self.positives = positives(dataset.database_poses, dataset.query_poses, threshold_m)
         self.excluded = (
             read_exclusions(exclude, [p.name for p in self.queries], [p.name for p in self.database])
-            if exclude else [set() for _ in self.queries]
+            if exclude
+            else [set() for _ in self.queries]
         )
 
     def recall(self, branch: VPRBranch, device: str = "cpu", ks: tuple[int, ...] = (1, 5, 10)) -> dict[str, float]:
