@@ -13,8 +13,8 @@ The fused score of a candidate is its text score (current and carried texts), th
 votes (as one frame), ``belief_weight`` times the floor belief in the candidate's floor and the place
 consistency; that score picks the answer, and the list goes on with the frame's own re-ranked order
 (``StreamConfig.alternatives``). A stream's first frame is ranked with the belief before it (uniform),
-so that it is answered exactly as :meth:`Localizer.localize` answers it. Only texts that tell a floor in this map
-are carried ("0" misread on texture, "EXIT 2" seen on every floor are not).
+so that it is answered exactly as :meth:`Localizer.localize` answers it. Only texts that tell a floor in
+this map are carried ("0" misread on texture, "EXIT 2" seen on every floor are not).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
 adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
