@@ -27,14 +27,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from common import DATA, digit_texts_in_view, ie_tower_dataset, markdown_table, require, write
+from common import DATA, digit_texts_in_view, ie_tower_dataset, kept_digit_texts, markdown_table, require, write
 
-from textinplace.config import ModelConfig, RerankConfig
+from textinplace.config import ModelConfig
 from textinplace.datasets.layout import list_images
 from textinplace.evaluation.spotting import evaluate_spotting, load_icdar_folder, read_icdar_gt
 from textinplace.images import load_image
-from textinplace.text.filters import digit_filter
-from textinplace.text.normalize import normalize_text
 from textinplace.text.spotter import PPOCRDetector, TextSpotter
 
 
@@ -103,19 +101,9 @@ def main() -> None:
     if args.synthetic:
         queries = list_images(require(args.synthetic / "queries"))[:: args.synthetic_every]
         texts, seconds = read_all(spotters, queries)
-        rerank = RerankConfig()
         for name in spotters:
             per_query = [
-                {
-                    "query": path.name,
-                    "query_texts": digit_filter(
-                        [
-                            normalize_text(b.text, rerank.fix_confusions)
-                            for b in boxes
-                            if b.score >= rerank.min_text_score
-                        ]
-                    ),
-                }
+                {"query": path.name, "query_texts": kept_digit_texts(boxes)}
                 for path, boxes in zip(queries, texts[name])
             ]
             runs[name]["synthetic"] = {

@@ -14,24 +14,14 @@ import argparse
 import collections
 import sys
 
-from common import markdown_table, write
+from common import kept_digit_texts, markdown_table, write
 
-from textinplace.config import RerankConfig
 from textinplace.mapstore import MapStore
-from textinplace.text.filters import digit_filter
-from textinplace.text.normalize import normalize_text
 
 
 def kept_texts(store: MapStore) -> dict[str, tuple[int, set[str]]]:
     """{image key: (floor, the digit texts re-ranking keeps)}."""
-    rerank = RerankConfig()
-    kept = {}
-    for record in store.records():
-        words = [
-            normalize_text(t.text, rerank.fix_confusions) for t in record.texts if t.score >= rerank.min_text_score
-        ]
-        kept[record.key] = (record.pose.floor, set(digit_filter([w for w in words if w])))
-    return kept
+    return {record.key: (record.pose.floor, set(kept_digit_texts(record.texts))) for record in store.records()}
 
 
 def main() -> None:
