@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from common import DATA, markdown_table, require, write
+from common import DATA, command, markdown_table, require, write
 
 from textinplace.config import ModelConfig, num_threads
 from textinplace.evaluation.spot_eval import evaluate_spotter
@@ -105,9 +105,7 @@ def main() -> None:
         f"{split['train']} samples ({split.get('pairs', 0)} of them two-word lines made from the training crops; "
         f"+ {split['scene_words']} synthetic scene words for the bridge), epoch picked on "
         f"{split['val']} more. ICDAR 2015 dev = test images 1-250, IoU 0.5, no lexicon, words, det side "
-        f"{args.det_side}; {num_threads()} thread(s).\n\nCommand: `python benchmarks/{Path(sys.argv[0]).name} "
-        + " ".join(sys.argv[1:])
-        + "`"
+        f"{args.det_side}; {num_threads()} thread(s).\n\nCommand: `{command()}`"
     )
     payload = {"command": " ".join(sys.argv), "threads": num_threads(), "split": split, "runs": runs}
     payload["training_history"] = report["history"]

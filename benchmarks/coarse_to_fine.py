@@ -27,7 +27,16 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from common import DATA, digit_texts_in_view, ie_tower_dataset, kept_digit_texts, markdown_table, require, write
+from common import (
+    DATA,
+    command,
+    digit_texts_in_view,
+    ie_tower_dataset,
+    kept_digit_texts,
+    markdown_table,
+    require,
+    write,
+)
 
 from textinplace.config import ModelConfig
 from textinplace.datasets.layout import list_images
@@ -149,7 +158,7 @@ def main() -> None:
         f"\n\nICDAR 2015 dev images 1-{args.icdar}, IE Tower dev {args.ie_tower} query frames (1280x720), "
         f"{rendered}; text stage "
         f"only, one thread; load average (1 min) at start and after each set: {', '.join(f'{v:.2f}' for v in loads)}."
-        f"\n\nCommand: `python benchmarks/coarse_to_fine.py {' '.join(sys.argv[1:])}`"
+        f"\n\nCommand: `{command()}`"
     )
     write(args.name, {"command": " ".join(sys.argv), "runs": runs, "load_average": loads}, table)
 

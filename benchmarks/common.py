@@ -42,6 +42,11 @@ def machine() -> dict:
     }
 
 
+def command() -> str:
+    """The command line that reruns this benchmark: ``python benchmarks/SCRIPT.py ARGS``."""
+    return " ".join(["python", f"benchmarks/{Path(sys.argv[0]).name}", *sys.argv[1:]])
+
+
 def markdown_table(header: list[str], rows: list[list]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnxruntime as ort
-from common import markdown_table, write
+from common import command, markdown_table, write
 
 from textinplace.text.onnx_models import DETECTOR_FILE, flush_subnormals, rapidocr_models_dir, shipped_model
 
@@ -97,7 +97,7 @@ def main() -> None:
     ]
     table = markdown_table(header, rows) + (
         f"\n\n{args.runs} runs each, the files taking turns; load average {load:.2f} at the start.\n\n"
-        f"Command: `python benchmarks/detector_graph.py {' '.join(sys.argv[1:])}`"
+        f"Command: `{command()}`"
     )
     write("detector_graph", {"command": " ".join(sys.argv), "load_average": load, "files": facts}, table)
 

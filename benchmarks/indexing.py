@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from common import busy_process, ie_tower_dataset, markdown_table, write
+from common import busy_process, command, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import Extractor, image_entries, index_images
 from textinplace.config import ModelConfig
@@ -96,7 +95,7 @@ def main() -> None:
             "rounds": args.rounds,
             "runs": runs,
             "phases": phases,
-            "command": "python benchmarks/indexing.py " + " ".join(sys.argv[1:]),
+            "command": command(),
         },
         table,
     )

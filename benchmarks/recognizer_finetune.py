@@ -31,7 +31,7 @@ import numpy as np
 import onnx
 import torch
 import torch.nn.functional as F
-from common import DATA, markdown_table, require, write
+from common import DATA, command, markdown_table, require, write
 
 from textinplace.text.onnx_models import session
 from textinplace.text.onnx_torch import OnnxModule
@@ -190,7 +190,7 @@ def main() -> None:
     table = markdown_table(header, rows) + (
         f"\n\n{len(held)} held-apart ICDAR 2015 word-train crops, {len(samples)} training samples "
         f"({args.pairs} of them two-word lines); one thread.\n\nCommand: "
-        f"`python benchmarks/recognizer_finetune.py {' '.join(sys.argv[1:])}`"
+        f"`{command()}`"
     )
     write(args.name, {"command": " ".join(sys.argv), "shipped_accuracy": shipped, "runs": runs}, table)
 

@@ -14,7 +14,7 @@ import argparse
 import collections
 import sys
 
-from common import kept_digit_texts, markdown_table, write
+from common import command, kept_digit_texts, markdown_table, write
 
 from textinplace.mapstore import MapStore
 
@@ -53,9 +53,8 @@ def main() -> None:
         "\n\n"
         + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in summary.items())
         + f"\n\nA: `{args.map_a}`, B: `{args.map_b}`"
-        + f"\n\nCommand: `python benchmarks/text_diff.py {' '.join(sys.argv[1:])}`"
+        + f"\n\nCommand: `{command()}`"
     )
-    print(table)
     write(args.name, {"command": " ".join(sys.argv), **summary, "added": dict(added), "dropped": dict(dropped)}, table)
 
 

@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from common import DATA, markdown_table, require, write
+from common import DATA, command, markdown_table, require, write
 
 from textinplace.config import ModelConfig
 from textinplace.evaluation.spotting import evaluate_spotting, load_icdar_folder, read_icdar_gt
@@ -95,7 +95,7 @@ def main() -> None:
     table = markdown_table(header, rows) + (
         f"\n\nICDAR 2015 dev images 1-{len(images)}, words (split at the recogniser's CTC positions), IoU >= 0.5, "
         f"no lexicon; one thread. Kept: {kept.text_settings()}.\n\n"
-        f"Command: `python benchmarks/text_settings.py {' '.join(sys.argv[1:])}`"
+        f"Command: `{command()}`"
     )
     write(args.name, {"command": " ".join(sys.argv), "runs": runs}, table)
 

@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import busy_process, ie_tower_dataset, markdown_table, write
+from common import busy_process, command, ie_tower_dataset, markdown_table, write
 
 WORKER = r"""
 import json, sys, time
@@ -205,7 +205,7 @@ def main() -> None:
         f"\n\nIE Tower dev, 1280x720, default configuration, {len(queries)} queries x {args.rounds} rounds per phase, "
         f"{args.database} database images indexed; trees taking turns image by image. Load average (1 min) before: "
         f"{load_before[0]:.2f}; per phase: {', '.join(str(p['load_average']) for p in phases)}. Query texts equal to "
-        f"{reference['tree']}'s: {same_texts}.\n\nCommand: `python benchmarks/text_speed.py {' '.join(sys.argv[1:])}`"
+        f"{reference['tree']}'s: {same_texts}.\n\nCommand: `{command()}`"
     )
     write(args.name, {"command": " ".join(sys.argv), "load_before": load_before, "phases": phases, "runs": runs}, table)
 

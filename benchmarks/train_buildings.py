@@ -23,14 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS, machine, training_loop
+from common import RESULTS, command, machine, training_loop
 from train_ie_tower import EXCLUDE, ROWS, TEST_FLOORS, VAL_FLOORS, card_results, mean_sd, prepare, recalls
 from train_ie_tower import train_config as ie_tower_config
 
@@ -138,7 +137,7 @@ def ship(results: dict, key: str, name: str, args: argparse.Namespace) -> Path:
         selected="best validation score (mean of val R@1 and R@5) over seeds "
         + ", ".join(str(r["seed"]) for r in runs)
         + f"; seed {chosen['seed']}",
-        command=" ".join(["python", "benchmarks/train_buildings.py", *sys.argv[1:]]),
+        command=command(),
     )
     path = save_checkpoint(WEIGHTS_DIR / f"{name}.pt", backbone, aggregator_name(config), card)
     (WEIGHTS_DIR / f"{name}.json").write_text(json.dumps(card, indent=1) + "\n")

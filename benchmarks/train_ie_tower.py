@@ -23,14 +23,13 @@ import argparse
 import csv
 import json
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS, training_loop
+from common import RESULTS, command, training_loop
 
 from textinplace.config import WEIGHTS_DIR, Config, ModelConfig
 from textinplace.datasets.importers import import_ie_tower
@@ -275,7 +274,7 @@ def ship(results: dict, row_key: str, name: str, args: argparse.Namespace) -> Pa
         selected="best validation score (mean of val R@1 and R@5) over seeds "
         + ", ".join(str(r["seed"]) for r in runs)
         + f"; seed {chosen['seed']}",
-        command=" ".join(["python", "benchmarks/train_ie_tower.py", *sys.argv[1:]]),
+        command=command(),
     )
     path = save_checkpoint(WEIGHTS_DIR / f"{name}.pt", backbone, aggregator_name(config), card)
     (WEIGHTS_DIR / f"{name}.json").write_text(json.dumps(card, indent=1) + "\n")
