@@ -26,7 +26,6 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-import cv2
 import numpy as np
 import onnx
 import torch
@@ -36,7 +35,7 @@ from common import DATA, command, markdown_table, require, write
 from textinplace.text.onnx_models import session
 from textinplace.text.onnx_torch import OnnxModule
 from textinplace.text.recognizer import LOGITS, TorchRecognizer, encode, greedy_decode, prepare, recognizer_model
-from textinplace.training.text_branch import holdout_split, read_word_list, word_pairs
+from textinplace.training.text_branch import holdout_split, read_crop, read_word_list, word_pairs
 
 BACKBONE_OUTPUT = "p2o.pd_op.pool2d.1.0"  # (N, 384, 1, W/8): the recogniser's backbone, before the SVTR neck
 
@@ -45,14 +44,8 @@ Sample = tuple[np.ndarray, list[int], int, str]
 
 
 def crops_and_texts(indices: Sequence[int], items: Sequence) -> list[tuple[np.ndarray, str]]:
-    pairs = []
-    for i in indices:
-        path, text = items[i]
-        crop = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if crop is None:
-            raise SystemExit(f"{path}: unreadable word crop")
-        pairs.append((crop, text))
-    return pairs
+    """The BGR crops and transcriptions of ``items[i]`` ((path, text)) for ``indices``."""
+    return [(read_crop(items[i][0]), items[i][1]) for i in indices]
 
 
 def as_samples(pairs: list[tuple[np.ndarray, str]], transform: Callable[[np.ndarray], np.ndarray]) -> list[Sample]:

@@ -85,7 +85,8 @@ def _word_sample(crop_bgr: np.ndarray, text: str, maps=None, reading: np.ndarray
     return WordSample(features, widths[0], encode(text), text, crop)
 
 
-def _read_crop(path: str | Path) -> np.ndarray:
+def read_crop(path: str | Path) -> np.ndarray:
+    """A word crop file as BGR uint8 (H, W, 3); ValueError naming the file when it cannot be read."""
     crop = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if crop is None:
         raise ValueError(f"{path}: unreadable word crop")
@@ -103,7 +104,7 @@ def word_pairs(items: Sequence[tuple[Path, str]], count: int, seed: int = 0) -> 
     lines = []
     for _ in range(count):
         (path_a, text_a), (path_b, text_b) = (items[int(i)] for i in rng.choice(len(items), 2, replace=False))
-        a, b = _read_crop(path_a), _read_crop(path_b)
+        a, b = read_crop(path_a), read_crop(path_b)
         height = max(a.shape[0], b.shape[0])
         a, b = (cv2.resize(c, (max(1, round(c.shape[1] * height / c.shape[0])), height)) for c in (a, b))
         edge = np.concatenate([a[:, -1], b[:, 0]]).mean(0)
@@ -123,7 +124,7 @@ def lone_word_samples(
     """
     samples = []
     for source, text in items:
-        crop = source if isinstance(source, np.ndarray) else _read_crop(source)
+        crop = source if isinstance(source, np.ndarray) else read_crop(source)
         maps = reading = None
         if detector is not None:
             h, w = crop.shape[:2]
