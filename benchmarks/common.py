@@ -112,10 +112,8 @@ def training_loop(args, seed: int) -> dict:
 def kept_digit_texts(boxes) -> list[str]:
     """The texts of ``boxes`` (TextBox) that default re-ranking keeps from a query: read with at least
     ``RerankConfig.min_text_score``, normalised, through the digits filter (``Reranker.query_texts``)."""
+    from textinplace.api import normalised_texts
     from textinplace.config import RerankConfig
     from textinplace.text.filters import digit_filter
-    from textinplace.text.normalize import normalize_text
 
-    rerank = RerankConfig()
-    words = (normalize_text(b.text, rerank.fix_confusions) for b in boxes if b.score >= rerank.min_text_score)
-    return digit_filter([w for w in words if w])
+    return digit_filter(normalised_texts(boxes, RerankConfig()))

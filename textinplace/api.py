@@ -335,6 +335,13 @@ def place_key(pose: Pose, cell_m: float = 10.0) -> tuple[int, int, int]:
     return pose.floor, int(np.floor(pose.x / cell_m)), int(np.floor(pose.y / cell_m))
 
 
+def normalised_texts(texts: Iterable[TextBox], config: RerankConfig) -> list[str]:
+    """The normalised strings of the texts read with at least ``config.min_text_score`` confidence: what
+    re-ranking matches, before its filters."""
+    kept = (normalize_text(t.text, config.fix_confusions) for t in texts if t.score >= config.min_text_score)
+    return [t for t in kept if t]
+
+
 class Reranker:
     """Filters and the score of a :class:`RerankConfig`, with the map's texts normalised once.
 
@@ -375,10 +382,7 @@ class Reranker:
 
     def normalise(self, texts: Iterable[TextBox]) -> list[str]:
         """The normalised strings of the texts read with at least ``min_text_score`` confidence."""
-        kept = (
-            normalize_text(t.text, self.config.fix_confusions) for t in texts if t.score >= self.config.min_text_score
-        )
-        return [t for t in kept if t]
+        return normalised_texts(texts, self.config)
 
     def query_texts(self, texts: Iterable[TextBox]) -> list[str]:
         """The query-side texts that take part in re-ranking: normalised, then through every filter."""
