@@ -10,6 +10,7 @@ One image's way through the system::
 
 from __future__ import annotations
 
+import copy
 import threading
 import time
 import warnings
@@ -352,33 +353,62 @@ class Reranker:
     def __init__(self, config: RerankConfig, records: Sequence[MapRecord], cache_dir: Path | None = None):
         self.config = config
         self.score = get_score(config.score, config.fuzzy_min_ratio)
-        normalised = [self.normalise(r.texts) for r in records]
-        query_filters: list[TextFilter] = []
-        database_filters: list[TextFilter] = []
+        self.normalised = [self.normalise(r.texts) for r in records]
+        self.idf: IdfFilter | None = None
+        self.query_filters: list[TextFilter] = []
+        self.database_filters: list[TextFilter] = []
         for name in config.filters:
             if name == "digits":
-                query_filters.append(digit_filter)
-                database_filters.append(digit_filter)
+                self.query_filters.append(digit_filter)
+                self.database_filters.append(digit_filter)
             elif name == "idf":
-                idf = IdfFilter(
-                    ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, normalised)),
+                self.idf = IdfFilter(
+                    ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.normalised)),
                     config.idf_min_purity,
                     config.idf_max_places,
                 )
-                query_filters.append(idf)
-                database_filters.append(idf)
+                self.query_filters.append(self.idf)
+                self.database_filters.append(self.idf)
             elif name == "llm":
                 cache = cache_dir / "llm_cache.json" if cache_dir else None
-                query_filters.append(LLMFilter(config.llm, cache))
-                database_filters.append(digit_filter)
+                self.query_filters.append(LLMFilter(config.llm, cache))
+                self.database_filters.append(digit_filter)
             else:
                 raise ValueError(f"unknown filter '{name}'; choose digits, idf or llm")
-        self.query_filter = compose(query_filters)
-        self.database_texts = [compose(database_filters)(t) for t in normalised]
+        self.query_filter = compose(self.query_filters)
+        self.database_texts = [compose(self.database_filters)(t) for t in self.normalised]
         self.floors = np.array([r.pose.floor for r in records])
         self.floor_evidence = FloorEvidence(
             (r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts)
         )
+
+    def without(self, rows: Collection[int]) -> Reranker:
+        """This re-ranker as if database images ``rows`` were not in the map: the idf filter and the
+        floor evidence learned without them, the other images' texts through the filters so learned.
+
+        For evaluation protocols: a query that may not retrieve ``rows`` (its own video's neighbours,
+        its stream's frames) then uses nothing learned from them either. Costs what those rows hold,
+        not a rebuild; this re-ranker (the live map's) is left as it is.
+        """
+        rows = set(rows)
+        if not rows:
+            return self
+        reranker = copy.copy(self)
+        replaced: dict[int, list[str]] = {}
+        if self.idf is not None and (idf := self.idf.without(rows)) is not self.idf:
+            reranker.query_filters = [idf if f is self.idf else f for f in self.query_filters]
+            reranker.database_filters = [idf if f is self.idf else f for f in self.database_filters]
+            reranker.idf, reranker.query_filter = idf, compose(reranker.query_filters)
+            flipped = idf.dropped ^ self.idf.dropped
+            affected = {r for t in flipped for r in self.idf.counts.rows_of.get(t, ())} - rows
+            if affected:
+                database_filter = compose(reranker.database_filters)
+                replaced = {r: database_filter(self.normalised[r]) for r in sorted(affected)}
+                reranker.database_texts = list(self.database_texts)
+                for r, texts in replaced.items():
+                    reranker.database_texts[r] = texts
+        reranker.floor_evidence = self.floor_evidence.without(rows, replaced)
+        return reranker
 
     def normalise(self, texts: Iterable[TextBox]) -> list[str]:
         """The normalised strings of the texts read with at least ``min_text_score`` confidence."""

@@ -105,19 +105,30 @@ class StreamFusion:
         """The time of a frame pushed without one: one ``frame_interval_s`` after the last."""
         return 0.0 if self.last_timestamp is None else self.last_timestamp + self.config.frame_interval_s
 
-    def observe(self, name: str, timestamp: float, retrieval: Retrieval, texts: Sequence[TextBox]) -> Fused:
+    def observe(
+        self,
+        name: str,
+        timestamp: float,
+        retrieval: Retrieval,
+        texts: Sequence[TextBox],
+        reranker: Reranker | None = None,
+    ) -> Fused:
         """Fuse one frame: its retrieval (top-K, best first) and the texts read in it.
+
+        ``reranker``: this frame's, instead of the stream's (e.g. the map's without the images an
+        evaluation protocol leaves out, :meth:`~textinplace.api.Reranker.without`).
 
         Raises:
             ValueError: a timestamp earlier than the last frame's (the state is left as it was).
         """
         if self.last_timestamp is not None and timestamp < self.last_timestamp:
             raise ValueError(f"{name}: timestamp {timestamp} is earlier than the last frame's ({self.last_timestamp})")
+        reranker = reranker or self.reranker
         config, view = self.config, self.view
         elapsed = 0.0 if self.last_timestamp is None else timestamp - self.last_timestamp
         prior = predict(self.belief, elapsed, config.floor_change_per_s)
-        query = self.reranker.query_texts(texts)
-        posterior = view.posterior(retrieval, self.reranker.floor_evidence.votes(query), config, prior)
+        query = reranker.query_texts(texts)
+        posterior = view.posterior(retrieval, reranker.floor_evidence.votes(query), config, prior)
 
         indices = retrieval.indices
         recent = [m for m in self.memory if timestamp - m.timestamp <= config.text_memory_s]
@@ -125,27 +136,27 @@ class StreamFusion:
         floor_position = np.searchsorted(np.array(view.floors), view.image_floors[indices])
         belief = posterior if self.memory else prior  # a first frame is answered as one frame
         bonus = config.belief_weight * belief[floor_position]
-        votes = self.reranker.floor_bonus(query, indices)
+        votes = reranker.floor_bonus(query, indices)
         if votes is not None:
             bonus = bonus + votes
         if config.sequence_weight > 0 and recent:
             bonus = bonus + config.sequence_weight * self._place_consistency(indices, recent, timestamp)
-        database_texts = [self.reranker.database_texts[i] for i in indices]
-        reranked = rerank(query, database_texts, self.reranker.score, bonus, [(w, t) for w, t in carried if t])
+        database_texts = [reranker.database_texts[i] for i in indices]
+        reranked = rerank(query, database_texts, reranker.score, bonus, [(w, t) for w, t in carried if t])
         if config.alternatives == "frame":
-            reranked = answer_first(reranked, rerank(query, database_texts, self.reranker.score, votes))
+            reranked = answer_first(reranked, rerank(query, database_texts, reranker.score, votes))
 
         support = []
         if len(reranked.order):
             top_texts = database_texts[reranked.order[0]]
             for memory in recent:
-                shared = [t for t in memory.texts if self.reranker.score([t], top_texts)[0] > 0]
+                shared = [t for t in memory.texts if reranker.score([t], top_texts)[0] > 0]
                 if shared:
                     support.append(
                         {"frame": memory.name, "age_s": round(timestamp - memory.timestamp, 3), "texts": shared}
                     )
         weights = similarity_weights(retrieval.distances, config.vpr_temperature)
-        telling = tuple(t for t in query if self.reranker.floor_evidence.tells_floor(t))  # not "0", "EXIT 2"
+        telling = tuple(t for t in query if reranker.floor_evidence.tells_floor(t))  # not "0", "EXIT 2"
         self.memory.append(FrameMemory(name, timestamp, telling, indices.copy(), weights))
         self.belief, self.last_timestamp = posterior, timestamp
         return Fused(query, reranked, posterior, support)
@@ -201,7 +212,8 @@ class Stream:
 
         Args:
             timestamp: seconds; default one ``frame_interval_s`` after the last frame.
-            exclude: database indices this frame may not retrieve (evaluation protocols).
+            exclude: database indices this frame may not retrieve (evaluation protocols); what the
+                map learned (floor evidence, idf, which texts are carried) is learned without them too.
 
         Returns:
             The fused answer, or None for a frame that cannot be used (unreadable, or older than the
@@ -223,7 +235,8 @@ class Stream:
             start = time.perf_counter()
             retrieval = self.localizer.retrieve(extraction.descriptor, exclude)
             retrieved = time.perf_counter()
-            fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts)
+            left_out = self.localizer.reranker.without(exclude) if exclude else None  # learned without them too
+            fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts, left_out)
             seconds = {"retrieval": retrieved - start, "fusion": time.perf_counter() - retrieved}
             return self.localizer.answer(
                 name,

@@ -62,6 +62,11 @@ def evaluate(
     stream (its frames' and the query's) leaves out the stream's database frames, the query's exclusions
     and each frame's own rows of the ``exclude`` CSV.
 
+    Leave-out: everything a query's answer uses that is learned from the map (the idf filter, the
+    floor evidence, which texts a stream carries) is learned without the images that query (or its
+    stream) may not retrieve (:meth:`~textinplace.api.Reranker.without`), so that a text seen only in
+    excluded frames cannot vote for the right floor.
+
     Returns the dictionary written by ``textinplace eval --json`` (recalls in percent, latency in ms
     per query), with a ``per_query`` list for reports and ``calibration`` (precision and recall of the
     answers by confidence).
@@ -155,13 +160,14 @@ def evaluate(
     for q, key in enumerate(query_keys):
         ranking = retrievals[q].indices
         record = records["queries"][position["queries"][key]]
+        left_out = reranker.without(excluded[q])  # nothing it uses is learned from images it may not retrieve
         tick = time.perf_counter()
-        query_texts, reranked = reranker(record.texts, ranking)
+        query_texts, reranked = left_out(record.texts, ranking)
         rerank_s.append(time.perf_counter() - tick)
         new_ranking = ranking[reranked.order]
         vpr_rankings.append(ranking)
         rerank_rankings.append(new_ranking)
-        single_posterior = view.posterior(retrievals[q], reranker.floor_evidence.votes(query_texts), config.stream)
+        single_posterior = view.posterior(retrievals[q], left_out.floor_evidence.votes(query_texts), config.stream)
         entry = {
             "query": key,
             "floor": dataset.query_poses[q].floor,
@@ -172,8 +178,8 @@ def evaluate(
             "rerank_correct": bool(np.isin(new_ranking[:1], positive_sets[q]).any()),
             "rerank_confidence": view.confidence(retrievals[q], int(new_ranking[0]), single_posterior, config.stream),
             "matched_texts": reranked.matched[0] if len(reranked.matched) else [],
-            "vpr_top1_texts": reranker.database_texts[ranking[0]],
-            "rerank_top1_texts": reranker.database_texts[new_ranking[0]],
+            "vpr_top1_texts": left_out.database_texts[ranking[0]],
+            "rerank_top1_texts": left_out.database_texts[new_ranking[0]],
         }
         if stream:
             (
@@ -184,7 +190,16 @@ def evaluate(
                 confidence,
                 support,
                 s,
-            ) = _run_stream(key, streams.get(key), stream_excluded[q], describe, retrieve, reranker, view, config)
+            ) = _run_stream(
+                key,
+                streams.get(key),
+                stream_excluded[q],
+                describe,
+                retrieve,
+                reranker.without(stream_excluded[q]),
+                view,
+                config,
+            )
             fusion_s.append(s)
             stream_rankings.append(fused_ranking)
             single_rankings.append(single_ranking)
@@ -252,7 +267,8 @@ def evaluate(
 
 
 def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config):
-    """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion`.
+    """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion` over
+    ``reranker`` (the map's, without the stream's left-out images).
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
     exclusions, the frame keys, the floor posterior after each frame and the query, the answer's

@@ -11,16 +11,17 @@ Filters are composed in order; each maps a list of normalised strings to the kep
 
 from __future__ import annotations
 
+import copy
 import json
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from pathlib import Path
 
 import httpx
 
 from textinplace.atomic import write_atomically
 from textinplace.config import LLMConfig
-from textinplace.text.floors import text_statistics
+from textinplace.text.floors import TextCounts, TextStats
 from textinplace.text.normalize import normalize_text
 
 TextFilter = Callable[[Sequence[str]], list[str]]
@@ -56,8 +57,21 @@ class IdfFilter:
     def __init__(
         self, place_texts: Iterable[tuple[int, object, Sequence[str]]], min_purity: float = 0.8, max_places: int = 10
     ):
-        stats = text_statistics(place_texts)
-        self.dropped = {t for t, s in stats.items() if s.purity < min_purity or s.places > max_places}
+        self.counts = TextCounts(place_texts)
+        self.min_purity, self.max_places = min_purity, max_places
+        self.dropped = {t for t, s in self.counts.stats.items() if self._drops(s)}
+
+    def _drops(self, stats: TextStats | None) -> bool:
+        return stats is not None and (stats.purity < self.min_purity or stats.places > self.max_places)
+
+    def without(self, rows: Collection[int]) -> IdfFilter:
+        """This filter as if map images ``rows`` were not in the map (see :meth:`FloorEvidence.without`)."""
+        changed = self.counts.changes(rows)
+        if not changed:
+            return self
+        kept = copy.copy(self)
+        kept.dropped = {t for t in self.dropped if t not in changed} | {t for t, s in changed.items() if self._drops(s)}
+        return kept
 
     def __call__(self, texts: Sequence[str]) -> list[str]:
         return [t for t in texts if t not in self.dropped]

@@ -5,16 +5,23 @@ text (or a fragment of it, such as the hundreds of a room number: "401" and "412
 seen on one floor only tells the floor even when no candidate shows that very string, and a text
 seen on every floor ("EXIT", a hotline number) tells nothing. Both are learned here from the map's
 texts and floors, counting images, so that a rare misreading does not hide a strong cue.
+
+What is learned is kept as counts (:class:`TextCounts`), so that an evaluation can leave out the
+images a query may not retrieve (:meth:`FloorEvidence.without`) by subtracting their contributions,
+without learning everything again per query.
 """
 
 from __future__ import annotations
 
+import copy
 import re
 from collections import Counter, defaultdict
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 _DIGIT_RUN = re.compile(r"\d{3,}")
+
+PlaceTexts = tuple[int, object, Sequence[str]]  # one map image: its floor, its place key, its texts
 
 
 def fragments(text: str) -> set[str]:
@@ -24,6 +31,10 @@ def fragments(text: str) -> set[str]:
     for run in _DIGIT_RUN.findall(text):
         found.add(run[:-2] + "##")
     return found
+
+
+def _itself(text: str) -> set[str]:
+    return {text}
 
 
 @dataclass(frozen=True)
@@ -36,29 +47,92 @@ class TextStats:
     places: int
 
 
-def text_statistics(
-    images: Iterable[tuple[int, object, Sequence[str]]], expand: Callable[[str], set[str]] = lambda t: {t}
-) -> dict[str, TextStats]:
-    """Statistics of every text (or every fragment, with ``expand``) over ``(floor, place, texts)``."""
-    floors: dict[str, Counter] = defaultdict(Counter)
-    places: dict[str, set] = defaultdict(set)
-    for floor, place, texts in images:
-        for key in set().union(*(expand(t) for t in texts)) if texts else ():
-            floors[key][floor] += 1
-            places[key].add(place)
-    stats = {}
-    for key, counts in floors.items():
-        floor, count = counts.most_common(1)[0]
-        stats[key] = TextStats(floor, count / sum(counts.values()), len(places[key]))
-    return stats
+def _stats(floors: Counter, places: Counter) -> TextStats | None:
+    """The statistics of one key from its images per floor and per place (None: no image left)."""
+    floors, places = +floors, +places  # without the floors and places whose count fell to 0
+    if not floors:
+        return None
+    floor, count = floors.most_common(1)[0]
+    return TextStats(floor, count / sum(floors.values()), len(places))
+
+
+class TextCounts:
+    """Images per floor and per place of every text key over a map's ``(floor, place, texts)`` rows.
+
+    ``expand`` maps a text to the keys it counts under (the text itself by default; :func:`fragments`
+    for floor evidence); an image counts once per key however often it shows it.
+    """
+
+    def __init__(self, images: Iterable[PlaceTexts], expand: Callable[[str], set[str]] = _itself):
+        self.expand = expand
+        self.rows: list[tuple[int, object, frozenset[str]]] = []
+        self.floors: dict[str, Counter] = defaultdict(Counter)
+        self.places: dict[str, Counter] = defaultdict(Counter)
+        self.rows_of: dict[str, list[int]] = defaultdict(list)
+        for row, (floor, place, texts) in enumerate(images):
+            keys = self.keys(texts)
+            self.rows.append((floor, place, keys))
+            for key in keys:
+                self.floors[key][floor] += 1
+                self.places[key][place] += 1
+                self.rows_of[key].append(row)
+        self.stats = {key: _stats(self.floors[key], self.places[key]) for key in self.floors}
+
+    def keys(self, texts: Sequence[str]) -> frozenset[str]:
+        """The keys ``texts`` count under."""
+        return frozenset().union(*(self.expand(t) for t in texts))
+
+    def changes(
+        self, removed: Collection[int], replaced: Mapping[int, Sequence[str]] | None = None
+    ) -> dict[str, TextStats | None]:
+        """The statistics of every key that changes when rows ``removed`` leave the map and rows
+        ``replaced`` show other texts (row -> its new texts): key -> new statistics, None where no
+        image is left. Costs what those rows hold, not what the map holds."""
+        replaced = replaced or {}
+        floors: dict[str, Counter] = defaultdict(Counter)  # the changes only
+        places: dict[str, Counter] = defaultdict(Counter)
+        for row in {*removed, *replaced}:
+            floor, place, keys = self.rows[row]
+            for key in keys:
+                floors[key][floor] -= 1
+                places[key][place] -= 1
+        for row, texts in replaced.items():
+            if row in removed:
+                continue
+            floor, place, _ = self.rows[row]
+            for key in self.keys(texts):
+                floors[key][floor] += 1
+                places[key][place] += 1
+        changed = {}
+        for key, delta in floors.items():
+            if any(delta.values()):
+                base_floors, base_places = self.floors.get(key, Counter()), self.places.get(key, Counter())
+                changed[key] = _stats(base_floors + delta, base_places + places[key])  # + keeps counts > 0
+        return changed
 
 
 class FloorEvidence:
     """Fragments that point to one floor: at least ``min_purity`` of their images lie on it."""
 
-    def __init__(self, images: Iterable[tuple[int, object, Sequence[str]]], min_purity: float = 0.8):
-        stats = text_statistics(images, fragments)
-        self.floor_of = {key: (s.floor, s.purity) for key, s in stats.items() if s.purity >= min_purity}
+    def __init__(self, images: Iterable[PlaceTexts], min_purity: float = 0.8):
+        self.counts = TextCounts(images, fragments)
+        self.min_purity = min_purity
+        self.floor_of = {key: (s.floor, s.purity) for key, s in self.counts.stats.items() if s.purity >= min_purity}
+
+    def without(self, rows: Collection[int], replaced: Mapping[int, Sequence[str]] | None = None) -> FloorEvidence:
+        """This evidence as if map images ``rows`` were not in the map and images ``replaced`` (row ->
+        texts) showed other texts: for a query that may not retrieve ``rows``, nothing it uses is
+        learned from them. The map's own evidence is left as it was."""
+        changed = self.counts.changes(rows, replaced)
+        if not changed:
+            return self
+        evidence = copy.copy(self)  # the counts stay the map's
+        evidence.floor_of = dict(self.floor_of)
+        for key, stats in changed.items():
+            evidence.floor_of.pop(key, None)
+            if stats is not None and stats.purity >= self.min_purity:
+                evidence.floor_of[key] = (stats.floor, stats.purity)
+        return evidence
 
     def tells_floor(self, text: str) -> bool:
         """Whether ``text`` (or a fragment of it) points to one floor of the map."""
