@@ -14,7 +14,7 @@ from textinplace.config import ModelConfig
 from textinplace.datasets.layout import Pose, format_name
 from textinplace.distributed import build_map_on_ray
 from textinplace.distributed.ray_index import import_ray
-from textinplace.mapstore import MapError
+from textinplace.mapstore import MapError, MapStore
 
 MODEL = ModelConfig(vpr_side=320, det_side=640)  # small inputs keep the test short
 
@@ -48,6 +48,24 @@ def test_ray_map_equals_the_single_process_map(images, tmp_path, monkeypatch):
     assert len(build_map_on_ray(images, tmp_path / "ray", MODEL, progress=False)) == 4  # nothing left to do
     with pytest.raises(MapError, match="another configuration"):
         build_map_on_ray(images, tmp_path / "ray", ModelConfig(vpr_side=256), progress=False)
+
+
+def test_bare_ray_flag_on_the_command_line_indexes_locally(images, tmp_path):
+    pytest.importorskip("ray")
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+
+    common = ["--vpr-side", "320", "--det-side", "640"]
+    alone = CliRunner().invoke(app, ["index", str(images), str(tmp_path / "alone"), *common])
+    assert alone.exit_code == 0, alone.output
+    for name, flags in (("last", ["--ray"]), ("before", ["--ray", "--workers", "1"])):  # as README writes it
+        result = CliRunner().invoke(app, ["index", str(images), str(tmp_path / name), *common, *flags])
+        assert result.exit_code == 0, result.output
+        assert "4 images" in result.output
+        np.testing.assert_allclose(
+            MapStore.open(tmp_path / name).descriptors(), MapStore.open(tmp_path / "alone").descriptors(), atol=1e-5
+        )
 
 
 def test_without_ray_the_error_says_how_to_install_it(monkeypatch):

@@ -104,29 +104,23 @@ def index(
     skip_bad: Annotated[bool, typer.Option(help="skip unreadable images with a warning")] = False,
     index_kind: IndexKind = None,
     code_bytes: CodeBytes = INDEX.code_bytes,
-    ray: Annotated[
-        str | None,
-        typer.Option(
-            "--ray",
-            is_flag=False,
-            flag_value="local",
-            help="extract on Ray: alone, a local runtime on this machine; or a cluster's address (ray://HOST:10001)",
-        ),
+    ray: Annotated[bool, typer.Option("--ray", help="extract on Ray (a local runtime unless --ray-address)")] = False,
+    ray_address: Annotated[
+        str | None, typer.Option(help="a Ray cluster to extract on (ray://HOST:10001, or auto); implies --ray")
     ] = None,
     workers: Annotated[int, typer.Option(help="--ray: extraction actors (one Extractor each)")] = 2,
 ) -> None:
     """Index IMAGES_DIR (files named @x@y@floor@heading@name@.jpg) into the map MAP_DIR; resumes."""
     model = _model(backbone, aggregator, checkpoint, det_side, vpr_side)
     index_config = _index(index_kind, code_bytes)
-    if ray is None:
+    if not ray and ray_address is None:
         from textinplace.api import build_map
 
         store = _run(build_map, images_dir, map_dir, model, skip_bad=skip_bad, index=index_config)
     else:
         from textinplace.distributed import build_map_on_ray
 
-        address = None if ray == "local" else ray
-        store = _run(build_map_on_ray, images_dir, map_dir, model, address, workers, skip_bad, index_config)
+        store = _run(build_map_on_ray, images_dir, map_dir, model, ray_address, workers, skip_bad, index_config)
     console.print(f"{map_dir}: {len(store)} images, index {store.index.config.kind}, fingerprint {store.fingerprint}")
 
 
