@@ -168,3 +168,18 @@ def test_another_configuration_is_refused(tmp_path, index):
         MapStore.open(tmp_path / "elsewhere")
     with pytest.raises(MapError, match="empty"):
         MapStore.open(tmp_path / "map").search(unit(1), 3)
+
+
+def test_a_duplicate_key_is_refused_before_anything_is_written(tmp_path):
+    store = MapStore.create(tmp_path / "map", ModelConfig(), 8)
+    store.add(records(3), unit(3))
+    with pytest.raises(MapError, match=r"img2\.jpg already in the map"):
+        store.add(records(2, start=2), unit(2, seed=1))  # img2 is there, img3 is new
+    twice = records(1, start=5) * 2
+    with pytest.raises(MapError, match=r"img5\.jpg.*twice in this batch"):
+        store.add(twice, unit(2, seed=2))
+    assert len(store.index) == len(store.records()) == 3 and "img3.jpg" not in store
+    store.add(records(2, start=3), unit(2, seed=3))  # the map is consistent: a normal add works
+    again = MapStore.open(tmp_path / "map")
+    assert len(again.index) == len(again.records()) == 5
+    np.testing.assert_allclose(again.descriptors()[3:], unit(2, seed=3), atol=1e-6)

@@ -156,11 +156,16 @@ class MapStore:
         return key in self._keys
 
     def add(self, records: Sequence[MapRecord], descriptors: np.ndarray) -> None:
-        """Append records with their (N, D) descriptors, durably, as one step."""
+        """Append records with their (N, D) descriptors, durably, as one step.
+
+        Raises:
+            MapError: a key already in the map or twice in ``records`` (checked before anything is written).
+        """
         if len(records) != len(descriptors):
             raise ValueError(f"{len(records)} records but {len(descriptors)} descriptors")
         if not records:
             return
+        self._check_new_keys([r.key for r in records])
         with self._writing():
             start = len(self.index)
             self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
@@ -183,6 +188,19 @@ class MapStore:
             )
             self._db.commit()
             self._keys.update(r.key for r in records)
+
+    def _check_new_keys(self, keys: Sequence[str]) -> None:
+        """Refuse keys already in the map or repeated among ``keys``, naming them."""
+        present = sorted(set(keys) & self._keys)
+        if present:
+            raise MapError(
+                f"{self.root}: {_some(present)} already in the map; nothing was added. Give new images other "
+                "keys, or remove the old ones first (`textinplace map remove`)"
+            )
+        seen: set[str] = set()
+        repeated = sorted({k for k in keys if k in seen or seen.add(k)})
+        if repeated:
+            raise MapError(f"{self.root}: {_some(repeated)} twice in this batch; nothing was added. Keep one of each")
 
     def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """L2 k-NN: (Q, D) descriptors -> (Q, k') indices and exact squared distances, k' = min(k, size);
@@ -278,6 +296,12 @@ def indexed_copy(source: MapStore, root: str | Path, index: IndexConfig, chunk: 
         rows = missing[start : start + chunk]
         target.add(source.records(rows), source.descriptors(rows))
     return target
+
+
+def _some(keys: Sequence[str], shown: int = 5) -> str:
+    """The first ``shown`` of ``keys`` for a message, and how many more."""
+    more = f" and {len(keys) - shown} more" if len(keys) > shown else ""
+    return ", ".join(keys[:shown]) + more
 
 
 def _record(row: tuple) -> MapRecord:
