@@ -114,6 +114,29 @@ def test_fake_ie_tower(tmp_path: Path) -> None:
     assert counts["stream_frames"] == sum(len(s.frames) for s in streams.values()) == 4 + 4 + 4
 
 
+def test_whole_walk_streams_list_every_earlier_frame_of_the_video(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+
+    src = fake_ie_tower(tmp_path / "src")
+    result = CliRunner().invoke(app, ["import", "ie-tower", str(src), str(tmp_path / "all"), "--stream-length", "all"])
+    assert result.exit_code == 0, result.output
+    streams = read_streams(tmp_path / "all")
+    hallway_11 = next(k for k in streams if "hallway_main_frame_000011" in k)
+    frames = [int(k.split("_frame_")[1][:6]) for _, k in streams[hallway_11].frames]
+    assert frames == list(range(1, 11))  # the walk so far: frames 1-10 of its own video
+    assert streams[hallway_11].seconds == tuple(float(11 - f) for f in frames)
+    assert not any("stairs" in k for _, k in streams[hallway_11].frames)
+    import_ie_tower(src, tmp_path / "none", stream_length=0)
+    assert all(not s.frames for s in read_streams(tmp_path / "none").values())
+    bad = CliRunner().invoke(app, ["import", "ie-tower", str(src), str(tmp_path / "bad"), "--stream-length", "many"])
+    assert bad.exit_code != 0 and "give a number of frames or all" in bad.output
+    with pytest.raises(ValueError, match="stream length must be >= 0"):
+        import_ie_tower(src, tmp_path / "negative", stream_length=-1)
+    assert not (tmp_path / "negative").exists()
+
+
 def test_fake_ie_tower_copies_and_window_leaving_no_positive(tmp_path: Path) -> None:
     src = fake_ie_tower(tmp_path / "src", {("floor4", "f04_x"): 6, ("basement4", "b4_y"): 6})
     counts = import_ie_tower(src, tmp_path / "eval", window=5, link=False)

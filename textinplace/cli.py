@@ -36,6 +36,9 @@ IndexKind = Annotated[
     typer.Option("--index", help="map index: flat (exact), ivfpq or hnsw (compressed codes, exact re-ranking)"),
 ]
 CodeBytes = Annotated[int, typer.Option(help="ivfpq/hnsw: bytes of PQ code per image")]
+StreamLength = Annotated[
+    str, typer.Option(help="frames before each query in streams.csv: a number (0: no streams) or all (the walk so far)")
+]
 
 DEFAULTS = ModelConfig()
 RERANK = RerankConfig()
@@ -77,6 +80,16 @@ def _filters(filters: str) -> tuple[str, ...]:
 
 def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankConfig:
     return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
+
+
+def _stream_length(value: str) -> int | None:
+    """``--stream-length``: a number of frames, or ``all`` (None)."""
+    if value.strip().lower() == "all":
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        raise typer.BadParameter(f"'{value}': give a number of frames or all", param_hint="--stream-length") from None
 
 
 def _fail(error: Exception) -> None:
@@ -305,13 +318,14 @@ def import_ie_tower_command(
     src: Path,
     out: Path,
     window: Annotated[int, typer.Option(help="each query ignores its own video's frames within +-N")] = 5,
-    stream_length: Annotated[int, typer.Option(help="frames of its own video before each query in streams.csv")] = 4,
+    stream_length: StreamLength = "4",
     copy: Annotated[bool, typer.Option(help="copy the images instead of linking them")] = False,
 ) -> None:
     """IE Tower (dataset.csv + processed_frames/) -> the evaluation layout, floors from labels, and streams.csv."""
     from textinplace.datasets.importers import import_ie_tower
 
-    counts = _run(import_ie_tower, src, out, window=window, link=not copy, stream_length=stream_length)
+    length = _stream_length(stream_length)
+    counts = _run(import_ie_tower, src, out, window=window, link=not copy, stream_length=length)
     console.print(
         f"{out}: {counts['queries']} queries, {counts['database']} database images, "
         f"{counts['excluded_pairs']} excluded pairs in exclude_window{window}.csv, "
@@ -324,12 +338,14 @@ def import_vpr_bench_command(
     src: Path,
     out: Path,
     window: Annotated[int, typer.Option(help="frames within +-N are positives")] = 2,
+    stream_length: StreamLength = "4",
     copy: Annotated[bool, typer.Option(help="copy the images instead of linking them")] = False,
 ) -> None:
     """A VPR-Bench folder (query/, ref/, ground_truth_new.npy) -> the evaluation layout, pseudo-coordinates."""
     from textinplace.datasets.importers import import_vpr_bench
 
-    counts = _run(import_vpr_bench, src, out, positives_window=window, link=not copy)
+    length = _stream_length(stream_length)
+    counts = _run(import_vpr_bench, src, out, positives_window=window, link=not copy, stream_length=length)
     console.print(
         f"{out}: {counts['queries']} queries, {counts['database']} database images; "
         f"ground truth reproduced for {counts['queries_matching_gt']} queries"

@@ -97,6 +97,18 @@ def window_exclusions(
     ]
 
 
+def earlier_frames(index: int, stream_length: int | None) -> range:
+    """The frame indices of the stream before frame ``index``: the ``stream_length`` before it, or with
+    None every earlier frame of its walk (0 means no stream).
+
+    Raises:
+        ValueError: a negative length.
+    """
+    if stream_length is not None and stream_length < 0:
+        raise ValueError(f"stream length must be >= 0 (or all), got {stream_length}")
+    return range(0 if stream_length is None else index - stream_length, index)
+
+
 def _read_csv(csv_path: Path) -> list[dict[str, str]]:
     if not csv_path.is_file():
         raise LayoutError(f"{csv_path}: no such file; an IE Tower folder holds dataset.csv and processed_frames/")
@@ -155,10 +167,11 @@ def _write_side(folder: Path, pairs: list[tuple[Path, str]], link: bool) -> None
         _place(source, folder / name, link)
 
 
-def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True, stream_length: int = 4) -> dict:
+def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True, stream_length: int | None = 4) -> dict:
     """Write IE Tower (``src/dataset.csv``) to ``out`` in the evaluation layout, plus ``exclude_window{window}.csv``
     and ``streams.csv``: each query's stream is the ``stream_length`` frames of its own video that precede it
-    (1 s apart; gallery frames, or queries where a preceding frame is one). The exclusion file also lists, for
+    (1 s apart; gallery frames, or queries where a preceding frame is one; None: every earlier frame of
+    its video, the walk so far). The exclusion file also lists, for
     each stream frame, its own video's gallery frames within +-``window``, so that in a stream's evaluation no
     frame finds its own neighbours either.
 
@@ -203,8 +216,6 @@ def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True, st
             (src / p, format_name(Pose(0.0, 0.0, f, 0.0), safe_token(p), Path(p).suffix.lower())) for p, f, _ in entries
         ]
 
-    if stream_length < 0:
-        raise ValueError(f"stream length must be >= 0, got {stream_length}")
     database, queries = named(sides["gallery"]), named(sides["query"])
     _check_unique([n for _, n in database + queries], "image names after making them safe")
     gallery_frames = [e[2] for e in sides["gallery"]]
@@ -212,10 +223,10 @@ def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True, st
     name_of = {e[2]: n for e, (_, n) in zip(sides["gallery"] + sides["query"], database + queries)}
     streams = []
     for (_, _, (video, frame)), (_, name) in zip(sides["query"], queries):
-        before = [f for f in range(frame - stream_length, frame) if (video, f) in name_of]
+        before = [f for f in earlier_frames(frame, stream_length) if (video, f) in name_of]
         streams.append((name, [name_of[video, f] for f in before], [float(frame - f) for f in before]))
     stream_frames = sorted(
-        {(v, f) for (_, _, (v, frame)) in sides["query"] for f in range(frame - stream_length, frame)} & set(name_of)
+        {(v, f) for (_, _, (v, frame)) in sides["query"] for f in earlier_frames(frame, stream_length)} & set(name_of)
     )
     stream_pairs = window_exclusions(stream_frames, gallery_frames, window)
 
@@ -301,10 +312,11 @@ def import_vpr_bench(
     positives_window: int = 2,
     link: bool = True,
     threshold_m: float = DEFAULT_THRESHOLD_M,
-    stream_length: int = 4,
+    stream_length: int | None = 4,
 ) -> dict:
     """Write a VPR-Bench dataset (``query/``, ``ref/``, ``ground_truth_new.npy``) to ``out`` in the evaluation layout,
-    with ``streams.csv``: each query's stream is the ``stream_length`` query frames before it (one second apart).
+    with ``streams.csv``: each query's stream is the ``stream_length`` query frames before it (one second apart;
+    None: every earlier one).
 
     Frame i (its file stem) goes to x = i * threshold_m / (positives_window + 0.5), y = 0, floor 0, so at
     ``threshold_m`` the positives of query i are references i - window ... i + window. The pairs that this
@@ -333,12 +345,10 @@ def import_vpr_bench(
         return [(p, format_name(Pose(i * spacing, 0.0, 0, 0.0), p.stem, p.suffix.lower())) for i, p in images.items()]
 
     database, query_names = named(references), named(queries)
-    if stream_length < 0:
-        raise ValueError(f"stream length must be >= 0, got {stream_length}")
     name_of = {i: n for i, (_, n) in zip(queries, query_names)}
     streams = []
     for i in queries:  # the same names are in database/: say the side
-        before = [j for j in range(i - stream_length, i) if j in name_of]
+        before = [j for j in earlier_frames(i, stream_length) if j in name_of]
         streams.append((name_of[i], [f"queries/{name_of[j]}" for j in before], [float(i - j) for j in before]))
 
     def fill(tmp: Path) -> None:
