@@ -1,21 +1,29 @@
-"""Streams (issue 10): each query answered after the frames that precede it, against one frame alone.
+"""Streams: each query answered after the frames that precede it, against one frame alone.
 
-    python benchmarks/streams.py [--sets ie_tower,corridor,synthetic] [--synthetic DIR] [--tune]
-                                  [--det-side N] [--det-coarse-side N]
+    python benchmarks/streams.py [--sets ie_tower,corridor,synthetic] [--synthetic DIR] [--lengths 4,16,all]
+                                  [--tune] [--sweep] [--det-side N] [--det-coarse-side N]
 
-IE Tower dev: the stream is the query's own video's 4 preceding frames (1 s apart; gallery frames). Two
-protocols: the authors' split with only the stream's own frames excluded, and the +-5 window, where
-every retrieval of a query's stream leaves out its video's frames within [f-9, f+5]. Floors: "tune"
-(3, 4, 5, 7, 9, B2, B3: the training section's train and validation floors, where --tune chooses the
-fusion's settings), "test" (6, 8, B0, B4: never tuned on) and "dev" (all). The VPR-Bench corridor
-(stream: the 4 preceding query frames) checks the fusion does no harm; a synthetic building rendered
-with --trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set.
+IE Tower dev: the stream is the query's own video's N preceding frames (1 s apart; gallery frames), or
+with ``all`` every earlier frame of its video (the walk so far). Two protocols: the authors' split with
+only the stream's own frames excluded, and the +-5 window, where every retrieval of a query's stream
+leaves out its frames and its video's frames within +-5 of each. In both, everything learned from the
+map (floor evidence, idf, carried texts) is learned without the images the query may not retrieve
+(leave-out evidence, ``Reranker.without``). Query sets, each with the gallery it searches: "tune" (3, 4,
+5, 7, 9, B2, B3: the training section's train and validation floors, where --tune and --sweep choose
+the fusion's settings; gallery: those floors), "test" (6, 8, B0, B4: never tuned on; gallery: those four
+floors only, an easier search than a real building's), "test, all-floor gallery" (the same queries
+against all eleven floors) and "dev" (all queries, all floors). The VPR-Bench corridor (stream: the N
+preceding query frames) checks the fusion does no harm; a synthetic building rendered with
+--trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set.
 
-Rows: single frame (VPR, re-ranked) and the ablation of the fusion: floor belief alone, carried texts
-alone, both (the default: the fused answer, then the frame's own ranking), both with the fused list
-(every candidate on the believed floor first, the default before round 7), both with place
-consistency. Maps are the evaluation's cached maps (the IE Tower ones are shared with
-benchmarks/ie_tower.py); only the fusion is recomputed per row.
+Rows at the first length: single frame (VPR, re-ranked) and the ablation of the fusion: floor belief
+alone, carried texts alone, both (the default: the fused answer, then the frame's own ranking), both
+with the fused list (every candidate on the believed floor first, the default before round 7), both
+with place consistency; at the other lengths the default only. Maps are the evaluation's cached maps
+(the IE Tower ones are shared with benchmarks/ie_tower.py); only the fusion is recomputed per row.
+--tune saves every grid point's scores (one frame and 4-frame stream R@1, both protocols), --sweep the
+settings never tuned before (floor change rate, text memory, text half-life), one at a time around the
+chosen point, on the tune floors' whole walks; both on the tune floors only.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
-from common import DATA, WORK, markdown_table, require, write
+from common import DATA, WORK, command, markdown_table, require, write
 
 from textinplace.config import Config, ModelConfig, StreamConfig
 from textinplace.datasets.importers import import_ie_tower, import_vpr_bench
@@ -45,27 +53,34 @@ ABLATION = {
     "both + place consistency": {"sequence_weight": 1.0},
 }
 GRID = {
-    "vpr_temperature": (0.01, 0.02, 0.05),
+    "vpr_temperature": (0.01, 0.015, 0.02),
     "text_strength": (4.0, 8.0),
     "vpr_floor_floor": (0.2, 0.5),
     "belief_weight": (0.5, 1.0),
+    "first_frame_belief": (False, True),
+}
+SWEEP = {  # the settings no grid chose: each swept alone, the others at their default
+    "floor_change_per_s": (0.001, 0.003, 0.01, 0.03, 0.1),
+    "text_memory_s": (0.0, 5.0, 10.0, 20.0, 40.0),
+    "text_half_life_s": (1.0, 2.5, 5.0, 10.0, 20.0),
 }
 
 
-def floor_subset(full: Path, out: Path, floors: set[int]) -> Path:
-    """``full`` restricted to ``floors`` (links; streams.csv and the exclusion CSV filtered alike)."""
+def floor_subset(full: Path, out: Path, floors: set[int], gallery: set[int] | None = None) -> Path:
+    """``full`` with the queries of ``floors`` and the database images of ``gallery`` (default: the same
+    floors); links, streams.csv and the exclusion CSV filtered alike."""
     if (out / "queries").is_dir():
         return out
     kept: dict[str, set[str]] = {}
-    for side in ("database", "queries"):
+    for side, side_floors in (("database", gallery or floors), ("queries", floors)):
         (out / side).mkdir(parents=True)
         kept[side] = set()
         for path in list_images(full / side):
-            if parse_pose(path).floor in floors:
+            if parse_pose(path).floor in side_floors:
                 (out / side / path.name).symlink_to(path.resolve())
                 kept[side].add(path.name)
     streams = read_streams(full)
-    write_streams(
+    write_streams(  # a stream is its query's own video: on the query's floor, so in the subset
         out / "streams.csv",
         [(q, [k for _, k in s.frames], s.seconds) for q, s in streams.items() if q in kept["queries"]],
     )
@@ -108,41 +123,94 @@ def summary(result: dict) -> dict:
     }
 
 
-def tune(dataset: Path, exclude: Path, cache: Path, model: ModelConfig) -> StreamConfig:
-    """The grid point with the best sum of stream R@1 over both protocols on ``dataset`` (ties: the first)."""
-    best, best_score = StreamConfig(), -1.0
+def both_protocols(dataset: Path, config: StreamConfig, cache: Path, model: ModelConfig) -> dict[str, float]:
+    """One frame re-ranked and stream R@1 on ``dataset``, in the split and in the +-window protocol."""
+    scores = {}
+    for protocol, exclude in (("split", None), ("window", dataset / f"exclude_window{WINDOW}.csv")):
+        overall = run(dataset, config, exclude, cache, model)["results"]["all"]
+        scores |= {
+            f"{protocol} one frame R@1": overall["rerank"]["R@1"],
+            f"{protocol} stream R@1": overall["stream"]["R@1"],
+        }
+    return scores
+
+
+def tune(dataset: Path, cache: Path, model: ModelConfig) -> tuple[StreamConfig, list[dict]]:
+    """The grid point with the best sum of one-frame and stream R@1 over both protocols on ``dataset``
+    (ties: the first; the settings rank single frames too), and every point's scores."""
+    best, best_score, scores = StreamConfig(), -1.0, []
     for values in itertools.product(*GRID.values()):
-        config = StreamConfig(**dict(zip(GRID, values)))
-        scores = [run(dataset, config, e, cache, model)["results"]["all"]["stream"]["R@1"] for e in (None, exclude)]
-        print("tune", dict(zip(GRID, values)), scores, flush=True)
-        if sum(scores) > best_score:
-            best, best_score = config, sum(scores)
-    return best
+        point = dict(zip(GRID, values))
+        result = both_protocols(dataset, StreamConfig(**point), cache, model)
+        scores.append({**point, **result})
+        print("tune", scores[-1], flush=True)
+        if sum(result.values()) > best_score:
+            best, best_score = StreamConfig(**point), sum(result.values())
+    return best, scores
+
+
+def sweep(dataset: Path, base: StreamConfig, cache: Path, model: ModelConfig) -> list[dict]:
+    """Each of SWEEP's settings alone over its values, the others as in ``base``: both protocols' R@1."""
+    scores = []
+    for name, values in SWEEP.items():
+        for value in values:
+            scores.append(
+                {
+                    "setting": name,
+                    "value": value,
+                    **both_protocols(dataset, replace(base, **{name: value}), cache, model),
+                }
+            )
+            print("sweep", scores[-1], flush=True)
+    return scores
+
+
+def ie_tower_sets(length: int | None) -> dict[str, Path]:
+    """The IE Tower dev query sets (name -> dataset, named with their gallery) for streams of ``length``
+    frames (None: the walk so far), imported once under WORK."""
+    label = "all" if length is None else str(length)
+    full = WORK / ("ie-tower-stream" if length == 4 else f"ie-tower-stream-{label}")  # 4: the older name
+    if not (full / "queries").is_dir():
+        import_ie_tower(require(DATA / "ie-tower-dev"), full, window=WINDOW, stream_length=length)
+    every = TUNE_FLOORS | TEST_FLOORS
+    return {
+        "tune floors (gallery: tune floors)": floor_subset(full, WORK / f"{full.name}-tune", TUNE_FLOORS),
+        "test floors (gallery: test floors only)": floor_subset(full, WORK / f"{full.name}-test", TEST_FLOORS),
+        "test floors (gallery: all 11 floors)": floor_subset(full, WORK / f"{full.name}-test-all", TEST_FLOORS, every),
+        "dev, all 11 floors": full,
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sets", default="ie_tower,corridor,synthetic")
     parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
+    parser.add_argument("--lengths", default="4", help="IE Tower and corridor stream lengths: numbers or all")
     parser.add_argument("--tune", action="store_true", help="choose the fusion settings on the IE Tower tune floors")
+    parser.add_argument("--sweep", action="store_true", help="sweep the untuned settings on the tune floors")
     parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the detector's input side")
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
     parser.add_argument("--name", default="streams")
     args = parser.parse_args()
     model = ModelConfig(det_side=args.det_side, det_coarse_side=args.det_coarse_side)
+    lengths = [None if v.strip() == "all" else int(v) for v in args.lengths.split(",")]
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
-    rows, runs = [], []
+    rows, runs, payload = [], [], {}
     base = StreamConfig()
 
-    def add(set_name: str, protocol: str, dataset: Path, exclude: Path | None, cache: Path) -> None:
-        for label, overrides in ABLATION.items():
+    def add(set_name: str, protocol: str, length: int | None, dataset: Path, exclude: Path | None, cache: Path) -> None:
+        """The rows of one set and protocol (the ablation at the first length, else the default)."""
+        fusions = ABLATION if length == lengths[0] else {"both (default)": {}}
+        frames = "all" if length is None else length
+        for label, overrides in fusions.items():
             result = summary(run(dataset, replace(base, **overrides), exclude, cache, model))
-            runs.append({"set": set_name, "protocol": protocol, "fusion": label, **result})
+            runs.append({"set": set_name, "protocol": protocol, "length": frames, "fusion": label, **result})
             at95 = result["answered_at_95_precision"]
             rows.append(
                 [
                     set_name,
                     protocol,
+                    frames,
                     result["queries"],
                     label,
                     result["vpr"]["R@1"],
@@ -161,32 +229,31 @@ def main() -> None:
             print(rows[-1], flush=True)
 
     if "ie_tower" in args.sets:
-        source = require(DATA / "ie-tower-dev")
-        full = WORK / "ie-tower-stream"
-        if not (full / "queries").is_dir():
-            import_ie_tower(source, full, window=WINDOW, stream_length=4)
         cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py
-        subsets = {
-            "tune": floor_subset(full, WORK / "ie-tower-stream-tune", TUNE_FLOORS),
-            "test": floor_subset(full, WORK / "ie-tower-stream-test", TEST_FLOORS),
-            "dev": full,
-        }
+        tune_set = ie_tower_sets(4)["tune floors (gallery: tune floors)"]
         if args.tune:
-            base = tune(subsets["tune"], subsets["tune"] / f"exclude_window{WINDOW}.csv", cache, model)
+            base, payload["tune_grid"] = tune(tune_set, cache, model)
             print("chosen", base, flush=True)
-        for name, dataset in subsets.items():
-            add(f"IE Tower {name}", "split", dataset, None, cache)
-            add(f"IE Tower {name}", f"+-{WINDOW} window", dataset, dataset / f"exclude_window{WINDOW}.csv", cache)
+        if args.sweep:  # on whole walks, where how fast a belief may change and texts fade matters most
+            payload["sweep"] = sweep(ie_tower_sets(None)["tune floors (gallery: tune floors)"], base, cache, model)
+        for length in lengths:
+            for name, dataset in ie_tower_sets(length).items():
+                window = dataset / f"exclude_window{WINDOW}.csv"
+                add(f"IE Tower {name}", "split", length, dataset, None, cache)
+                add(f"IE Tower {name}", f"+-{WINDOW} window", length, dataset, window, cache)
     if "corridor" in args.sets:
-        corridor = WORK / "corridor-stream"
-        if not (corridor / "queries").is_dir():
-            import_vpr_bench(require(DATA / "vpr-bench-corridor"), corridor, stream_length=4)
-        add("corridor", "VPR-Bench", corridor, None, corridor / ".textinplace")
+        for length in lengths:
+            corridor = WORK / ("corridor-stream" if length == 4 else f"corridor-stream-{length or 'all'}")
+            if not (corridor / "queries").is_dir():
+                import_vpr_bench(require(DATA / "vpr-bench-corridor"), corridor, stream_length=length)
+            add("corridor", "VPR-Bench", length, corridor, None, WORK / "corridor-stream" / ".textinplace")
     if "synthetic" in args.sets and args.synthetic:
-        add(f"synthetic {args.synthetic.name}", "trajectories", args.synthetic, None, args.synthetic / ".textinplace")
+        synthetic = args.synthetic / ".textinplace"  # its streams as rendered (SynthConfig's stream_length, 4)
+        add(f"synthetic {args.synthetic.name}", "trajectories", 4, args.synthetic, None, synthetic)
     header = [
         "set",
         "protocol",
+        "stream frames",
         "queries",
         "fusion",
         "VPR R@1",
@@ -201,8 +268,8 @@ def main() -> None:
         "answered at 95 % precision (stream)",
         "fusion ms/frame",
     ]
-    payload = {"stream_config": vars(base), "model": model.text_settings(), "runs": runs}
-    write(args.name, payload, markdown_table(header, rows))
+    payload = {"stream_config": vars(base), "model": model.text_settings(), "command": command(), **payload}
+    write(args.name, {**payload, "runs": runs}, markdown_table(header, rows) + f"\n\n`{command()}`")
 
 
 if __name__ == "__main__":

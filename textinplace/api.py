@@ -30,7 +30,7 @@ from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.fusion import floor_mass, observation_likelihood, place_agreement, similarity_weights, update
 from textinplace.images import ImageLoadError, load_image
 from textinplace.mapstore import MapError, MapRecord, MapStore
-from textinplace.rerank import Reranked, rerank
+from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
 from textinplace.text.floors import FloorEvidence
 from textinplace.text.normalize import normalize_text
@@ -468,6 +468,10 @@ class FloorView:
         likelihood = observation_likelihood(mass, votes, self.floors, config.vpr_floor_floor, config.text_strength)
         return update(np.full(len(self.floors), 1.0 / len(self.floors)) if prior is None else prior, likelihood)
 
+    def floor_positions(self, indices: np.ndarray) -> np.ndarray:
+        """(K,) the position in :attr:`floors` of each of the (K,) database images' floors."""
+        return np.searchsorted(np.array(self.floors), self.image_floors[indices])
+
     def confidence(self, retrieval: Retrieval, top: int, posterior: np.ndarray, config: StreamConfig) -> float:
         """Belief in the floor of database image ``top`` times the place agreement of the top-K there."""
         weights = similarity_weights(retrieval.distances, config.vpr_temperature)
@@ -480,6 +484,28 @@ class FloorView:
             config.place_radius_m,
         )
         return float(posterior[self.floors.index(int(self.image_floors[top]))]) * agreement
+
+
+def rank_one_frame(
+    reranker: Reranker, view: FloorView, retrieval: Retrieval, texts: Sequence[TextBox], config: StreamConfig
+) -> tuple[list[str], Reranked, np.ndarray]:
+    """One frame alone: (its filtered texts, its re-ranked top-K, its (F,) floor posterior).
+
+    Re-ranked by text (and the floor votes of its texts); with ``config.first_frame_belief`` the answer
+    is the candidate whose score plus ``belief_weight`` times the frame's own posterior in its floor is
+    highest (its top-K's similarity mass per floor: a floor-level vote), and the list goes on in the text
+    order, as a stream's first frame is answered (:class:`~textinplace.stream.StreamFusion`).
+    """
+    query = reranker.query_texts(texts)
+    posterior = view.posterior(retrieval, reranker.floor_evidence.votes(query), config)
+    votes = reranker.floor_bonus(query, retrieval.indices)
+    database_texts = [reranker.database_texts[i] for i in retrieval.indices]
+    ranked = rerank(query, database_texts, reranker.score, votes)
+    if config.first_frame_belief and len(retrieval.indices):
+        belief = config.belief_weight * posterior[view.floor_positions(retrieval.indices)]
+        fused = rerank(query, database_texts, reranker.score, belief if votes is None else belief + votes)
+        ranked = answer_first(fused, ranked)
+    return query, ranked, posterior
 
 
 class Localizer:
@@ -586,9 +612,9 @@ class Localizer:
             start = time.perf_counter()
             retrieval = self.retrieve(extraction.descriptor, k=reranker.config.top_k)
             retrieved = time.perf_counter()
-            query_texts, reranked = reranker(extraction.texts, retrieval.indices)
-            votes = reranker.floor_evidence.votes(query_texts)
-            posterior = self.floor_view.posterior(retrieval, votes, self.stream_config)
+            query_texts, reranked, posterior = rank_one_frame(
+                reranker, self.floor_view, retrieval, extraction.texts, self.stream_config
+            )
             seconds = {"retrieval": retrieved - start, "rerank": time.perf_counter() - retrieved}
             return self.answer(
                 name, extraction, retrieval, query_texts, reranked, posterior, top, seconds, reranker=reranker

@@ -260,6 +260,9 @@ class StreamConfig:
         sequence_weight: weight of the place consistency along the stream (the recent frames' top-K near
             each candidate); 0 switches it off.
         sequence_radius_m: how far a recent frame's retrieved images may lie from a candidate to support it.
+        first_frame_belief: rank a single frame (and a stream's first) with its own floor posterior
+            (its top-K's similarity mass per floor and its texts' floor votes) as a stream ranks later
+            frames; off: with the uniform belief before it, i.e. by its text scores alone.
         frame_interval_s: the time step assumed for a frame pushed without a timestamp.
         max_frames: frames kept per stream (bounds the state).
     """
@@ -275,6 +278,7 @@ class StreamConfig:
     place_radius_m: float = 10.0
     sequence_weight: float = 0.0
     sequence_radius_m: float = 15.0
+    first_frame_belief: bool = False
     frame_interval_s: float = 1.0
     max_frames: int = 16
 

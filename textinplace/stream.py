@@ -133,8 +133,8 @@ class StreamFusion:
         indices = retrieval.indices
         recent = [m for m in self.memory if timestamp - m.timestamp <= config.text_memory_s]
         carried = [(0.5 ** ((timestamp - m.timestamp) / config.text_half_life_s), m.texts) for m in recent]
-        floor_position = np.searchsorted(np.array(view.floors), view.image_floors[indices])
-        belief = posterior if self.memory else prior  # a first frame is answered as one frame
+        floor_position = view.floor_positions(indices)
+        belief = posterior if self.memory or config.first_frame_belief else prior  # a first frame as one frame
         bonus = config.belief_weight * belief[floor_position]
         votes = reranker.floor_bonus(query, indices)
         if votes is not None:

@@ -23,6 +23,7 @@ from textinplace.api import (
     image_entries,
     index_images,
     known_extractions,
+    rank_one_frame,
 )
 from textinplace.config import Config, cache_dir
 from textinplace.datasets.layout import load_eval_dataset, read_streams
@@ -162,12 +163,13 @@ def evaluate(
         record = records["queries"][position["queries"][key]]
         left_out = reranker.without(excluded[q])  # nothing it uses is learned from images it may not retrieve
         tick = time.perf_counter()
-        query_texts, reranked = left_out(record.texts, ranking)
+        query_texts, reranked, single_posterior = rank_one_frame(
+            left_out, view, retrievals[q], record.texts, config.stream
+        )
         rerank_s.append(time.perf_counter() - tick)
         new_ranking = ranking[reranked.order]
         vpr_rankings.append(ranking)
         rerank_rankings.append(new_ranking)
-        single_posterior = view.posterior(retrievals[q], left_out.floor_evidence.votes(query_texts), config.stream)
         entry = {
             "query": key,
             "floor": dataset.query_poses[q].floor,
@@ -285,7 +287,7 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
     ranking = retrievals[-1].indices[fused.reranked.order]
-    single = retrievals[-1].indices[reranker(texts[-1], retrievals[-1].indices)[1].order]
+    single = retrievals[-1].indices[rank_one_frame(reranker, view, retrievals[-1], texts[-1], config.stream)[1].order]
     confidence = view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream)
     frames = [k for _, k, _ in items[:-1]]
     return ranking, single, frames, posteriors, confidence, fused.support, seconds / len(items)
