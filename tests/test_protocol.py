@@ -176,8 +176,9 @@ def random_records(seed: int, count: int = 60) -> list[MapRecord]:
 
 
 @pytest.mark.parametrize("filters", [("digits",), ("digits", "idf")])
-def test_leaving_images_out_equals_learning_without_them(filters):
-    config = RerankConfig(filters=filters, idf_max_places=3)
+@pytest.mark.parametrize("numbering", [False, True])
+def test_leaving_images_out_equals_learning_without_them(filters, numbering):
+    config = RerankConfig(filters=filters, idf_max_places=3, floor_numbering=numbering)
     for seed in range(20):
         records = random_records(seed)
         left_out = set(random.Random(seed).sample(range(len(records)), 15))
@@ -186,10 +187,12 @@ def test_leaving_images_out_equals_learning_without_them(filters):
         subtracted = full.without(left_out)
         rebuilt = Reranker(config, [records[i] for i in kept])
         assert subtracted.floor_evidence.floor_of == rebuilt.floor_evidence.floor_of
+        assert subtracted.floor_evidence.offsets == rebuilt.floor_evidence.offsets
+        assert subtracted.floor_evidence.mixed == rebuilt.floor_evidence.mixed
         assert [subtracted.database_texts[i] for i in kept] == rebuilt.database_texts
         if "idf" in filters:
             assert subtracted.idf.dropped == rebuilt.idf.dropped
-        probe = ["101", "2F", "EXIT", "312", "CAFE"]
+        probe = ["101", "2F", "EXIT", "312", "CAFE", "455", "1203"]
         assert subtracted.query_texts([TextBox(t, 0.99, QUAD) for t in probe]) == rebuilt.query_texts(
             [TextBox(t, 0.99, QUAD) for t in probe]
         )

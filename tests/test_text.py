@@ -131,6 +131,23 @@ def test_floor_evidence_learns_room_number_hundreds_from_the_map():
     assert rerank(["412"], [["501"], ["401"], ["502"]], paper_score, bonus).order.tolist() == [1, 0, 2]
 
 
+def test_floor_numbering_points_an_unseen_room_number_to_its_floor():
+    from textinplace.text.floors import FloorEvidence
+
+    images = [(f, (f, i), [f"{f}{i:02d}"]) for f in (3, 4, 6) for i in range(1, 4)]
+    images += [(5, (5, 0), ["LIFT"]), (5, (5, 1), ["601"])]  # floor 5 shows no room of its own; a stair sign
+    learned = FloorEvidence(images, numbering=True)
+    assert learned.offsets == {0: 9, -1: 1} and "6##" in learned.mixed  # 6## on floors 6 (3) and 5 (1)
+    assert learned.votes(["512"]) == {5: 1.0}  # never seen "5##": the rule says floor 5
+    assert learned.votes(["712"]) == {}  # no floor 7 in this map
+    assert FloorEvidence(images).votes(["512"]) == {}  # without the rule
+    assert learned.tells_floor("512") and not FloorEvidence(images).tells_floor("512")
+    assert learned.votes(["612"]) == {}  # the map shows 6## on two floors: the rule does not overrule it
+    odd = [(f, (f, i), [f"{f + 1}{i:02d}"]) for f in (1, 2, 3) for i in range(5)]  # rooms numbered one up
+    assert FloorEvidence(odd, numbering=True).votes(["450"]) == {3: 1.0}
+    assert FloorEvidence(odd[:4], numbering=True).votes(["450"]) == {}  # too few rooms to learn a rule
+
+
 def test_answer_first_keeps_the_answer_then_the_alternatives_order():
     answer = Reranked(np.array([2, 0, 1, 3]), np.array([3.0, 2.0, 1.0, 0.0]), [["401"], [], [], []])
     frame = Reranked(np.array([0, 1, 2, 3]), np.array([0.5, 0.0, 0.0, 0.0]), [["4"], [], [], []])

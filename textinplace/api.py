@@ -379,7 +379,8 @@ class Reranker:
         self.database_texts = [compose(self.database_filters)(t) for t in self.normalised]
         self.floors = np.array([r.pose.floor for r in records])
         self.floor_evidence = FloorEvidence(
-            (r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts)
+            ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts)),
+            numbering=config.floor_numbering,
         )
 
     def without(self, rows: Collection[int]) -> Reranker:

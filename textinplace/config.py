@@ -168,6 +168,9 @@ class RerankConfig:
             (both sides; OCR noise on texture reads as "0", "00", "1" at low confidence).
         floor_weight: weight of the map-learned floor evidence (:mod:`textinplace.text.floors`) added
             to each candidate's text score; 0 gives the paper's re-ranking.
+        floor_numbering: the floor evidence also learns how the map numbers its rooms (floor minus a
+            room number's leading digits), so a room number whose hundreds the map never showed still
+            points to its floor (:class:`~textinplace.text.floors.FloorEvidence`).
     """
 
     top_k: int = 100
@@ -179,6 +182,7 @@ class RerankConfig:
     fuzzy_min_ratio: float = 80.0
     min_text_score: float = 0.7
     floor_weight: float = 0.5
+    floor_numbering: bool = False
     llm: LLMConfig = field(default_factory=LLMConfig)
 
 

@@ -111,40 +111,92 @@ class TextCounts:
         return changed
 
 
-class FloorEvidence:
-    """Fragments that point to one floor: at least ``min_purity`` of their images lie on it."""
+_HUNDREDS = re.compile(r"^(\d+)##$")
+MIN_NUMBERING_IMAGES = 5  # room numbers the map must show before its numbering rule is trusted
 
-    def __init__(self, images: Iterable[PlaceTexts], min_purity: float = 0.8):
+
+def _numbering(rows: Iterable[tuple[int, frozenset[str]]]) -> Counter:
+    """(floor - the leading digits of a room number) over ``(floor, keys)`` rows, an image counting once
+    per room-number key it shows: how a building numbers its rooms ("412" on floor 4: offset 0)."""
+    offsets: Counter = Counter()
+    for floor, keys in rows:
+        for key in keys:
+            if match := _HUNDREDS.match(key):
+                offsets[floor - int(match[1])] += 1
+    return offsets
+
+
+class FloorEvidence:
+    """Fragments that point to one floor: at least ``min_purity`` of their images lie on it.
+
+    With ``numbering``, the map also learns how its rooms are numbered (the floor minus a room number's
+    leading digits, the same for most room numbers it shows); a room number whose leading digits the
+    map never shows ("412" where no "4##" was seen) then still points to its floor, weighted by the
+    share of the map's room numbers that follow the rule. A fragment the map shows on several floors
+    keeps telling nothing.
+    """
+
+    def __init__(self, images: Iterable[PlaceTexts], min_purity: float = 0.8, numbering: bool = False):
         self.counts = TextCounts(images, fragments)
-        self.min_purity = min_purity
+        self.min_purity, self.numbering = min_purity, numbering
+        self.floors = {floor for floor, _, _ in self.counts.rows}
         self.floor_of = {key: (s.floor, s.purity) for key, s in self.counts.stats.items() if s.purity >= min_purity}
+        self.mixed = {key for key, s in self.counts.stats.items() if s.purity < min_purity}
+        self.offsets = _numbering((floor, keys) for floor, _, keys in self.counts.rows) if numbering else Counter()
 
     def without(self, rows: Collection[int], replaced: Mapping[int, Sequence[str]] | None = None) -> FloorEvidence:
         """This evidence as if map images ``rows`` were not in the map and images ``replaced`` (row ->
         texts) showed other texts: for a query that may not retrieve ``rows``, nothing it uses is
         learned from them. The map's own evidence is left as it was."""
+        replaced = replaced or {}
         changed = self.counts.changes(rows, replaced)
         if not changed:
             return self
         evidence = copy.copy(self)  # the counts stay the map's
-        evidence.floor_of = dict(self.floor_of)
+        evidence.floor_of, evidence.mixed = dict(self.floor_of), set(self.mixed)
         for key, stats in changed.items():
             evidence.floor_of.pop(key, None)
+            evidence.mixed.discard(key)
             if stats is not None and stats.purity >= self.min_purity:
                 evidence.floor_of[key] = (stats.floor, stats.purity)
+            elif stats is not None:
+                evidence.mixed.add(key)
+        if self.numbering:
+            old = [(self.counts.rows[r][0], self.counts.rows[r][2]) for r in {*rows, *replaced}]
+            new = [(self.counts.rows[r][0], self.counts.keys(t)) for r, t in replaced.items() if r not in rows]
+            evidence.offsets = self.offsets - _numbering(old) + _numbering(new)
         return evidence
+
+    def _rule(self) -> tuple[int, float] | None:
+        """(offset, share of the map's room numbers that follow it), when the map shows enough of them
+        and at least ``min_purity`` follow one offset."""
+        total = sum(self.offsets.values())
+        if total < MIN_NUMBERING_IMAGES:
+            return None
+        offset, count = self.offsets.most_common(1)[0]
+        return (offset, count / total) if count / total >= self.min_purity else None
+
+    def _points_to(self, fragment: str, rule: tuple[int, float] | None) -> tuple[int, float] | None:
+        """(floor, weight) that ``fragment`` points to, or None."""
+        if fragment in self.floor_of:
+            return self.floor_of[fragment]
+        if rule is None or fragment in self.mixed or not (match := _HUNDREDS.match(fragment)):
+            return None
+        floor = int(match[1]) + rule[0]
+        return (floor, rule[1]) if floor in self.floors else None
 
     def tells_floor(self, text: str) -> bool:
         """Whether ``text`` (or a fragment of it) points to one floor of the map."""
-        return any(fragment in self.floor_of for fragment in fragments(text))
+        rule = self._rule()
+        return any(self._points_to(fragment, rule) for fragment in fragments(text))
 
     def votes(self, query_texts: Sequence[str]) -> dict[int, float]:
         """Per floor, the share of the query's floor-telling fragments that point to it (sums to 1 or 0)."""
         tally: Counter = Counter()
+        rule = self._rule()
         for text in query_texts:
             for fragment in fragments(text):
-                if fragment in self.floor_of:
-                    floor, purity = self.floor_of[fragment]
-                    tally[floor] += purity
+                if pointed := self._points_to(fragment, rule):
+                    tally[pointed[0]] += pointed[1]
         total = sum(tally.values())
         return {floor: weight / total for floor, weight in tally.items()} if total else {}
