@@ -114,6 +114,24 @@ def test_a_lift_ride_changes_the_belief():
     assert fusion.nbytes < 1_000_000
 
 
+def test_after_a_whole_walk_on_one_floor_a_lift_ride_moves_the_belief_within_a_few_frames():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view)
+    sizes = {}
+    for t in range(300):  # five minutes on floor 4, one frame a second
+        fusion.observe(f"floor4-{t}", float(t), retrieval(t % 3, favour_floor=4, margin=0.05), [])
+        sizes[t] = fusion.nbytes
+    assert fusion.belief[view.floors.index(4)] > 0.99
+    assert sizes[299] == sizes[fusion.config.max_frames] < 64_000  # the state stops growing with the walk
+    after = [
+        fusion.observe(f"floor5-{t}", 300.0 + t, retrieval(t % 3, favour_floor=5, margin=0.05), [])
+        for t in range(1, 31)
+    ]
+    moved = next(i for i, fused in enumerate(after, start=1) if fused.posterior[view.floors.index(5)] > 0.5)
+    assert moved <= 12  # however long the walk before, a few frames of the new floor's evidence suffice
+    assert after[-1].posterior[view.floors.index(5)] > 0.95
+
+
 def test_timestamps_must_not_go_back():
     reranker, view = twin_map()
     fusion = StreamFusion(reranker, view)
