@@ -122,7 +122,8 @@ def test_after_a_whole_walk_on_one_floor_a_lift_ride_moves_the_belief_within_a_f
         fusion.observe(f"floor4-{t}", float(t), retrieval(t % 3, favour_floor=4, margin=0.05), [])
         sizes[t] = fusion.nbytes
     assert fusion.belief[view.floors.index(4)] > 0.95
-    assert sizes[299] == sizes[fusion.config.max_frames] < 64_000  # the state stops growing with the walk
+    assert len(fusion.memory) == fusion.config.max_frames and max(sizes.values()) < 64_000
+    assert sizes[299] - sizes[fusion.config.max_frames] < 64  # it stops growing with the walk (names aside)
     after = [
         fusion.observe(f"floor5-{t}", 300.0 + t, retrieval(t % 3, favour_floor=5, margin=0.05), [])
         for t in range(1, 31)
