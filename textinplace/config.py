@@ -272,9 +272,9 @@ class StreamConfig:
     """
 
     floor_change_per_s: float = 0.01
-    vpr_temperature: float = 0.01
-    vpr_floor_floor: float = 0.5
-    text_strength: float = 4.0
+    vpr_temperature: float = 0.015
+    vpr_floor_floor: float = 0.2
+    text_strength: float = 8.0
     belief_weight: float = 0.5
     alternatives: AlternativesName = "frame"
     text_memory_s: float = 10.0
@@ -282,7 +282,7 @@ class StreamConfig:
     place_radius_m: float = 10.0
     sequence_weight: float = 0.0
     sequence_radius_m: float = 15.0
-    first_frame_belief: bool = False
+    first_frame_belief: bool = True
     frame_interval_s: float = 1.0
     max_frames: int = 16
 

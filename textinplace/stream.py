@@ -12,8 +12,8 @@ A door plate passed two seconds ago still tells the floor. Per stream this keeps
 The fused score of a candidate is its text score (current and carried texts), the frame's own floor
 votes (as one frame), ``belief_weight`` times the floor belief in the candidate's floor and the place
 consistency; that score picks the answer, and the list goes on with the frame's own re-ranked order
-(``StreamConfig.alternatives``). A stream's first frame is ranked with the belief before it (uniform),
-so that it is answered exactly as :meth:`Localizer.localize` answers it. Only texts that tell a floor in
+(``StreamConfig.alternatives``). A stream's first frame is answered exactly as one frame is
+(:func:`~textinplace.api.rank_one_frame`: with ``first_frame_belief``, its own floor posterior). Only texts that tell a floor in
 this map are carried ("0" misread on texture, "EXIT 2" seen on every floor are not).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
