@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 from common import (
     DATA,
+    SMOKE_BUILDING,
+    arguments,
     command,
     digit_texts_in_view,
     ie_tower_dataset,
@@ -72,7 +74,7 @@ def main() -> None:
     parser.add_argument("--synthetic", type=Path, help="a rendered building (its queries/ and gts/queries/)")
     parser.add_argument("--synthetic-every", type=int, default=5, help="read every N-th of its queries")
     parser.add_argument("--name", default="coarse_to_fine")
-    args = parser.parse_args()
+    args = arguments(parser, coarse="0@480,320@480", icdar=1, ie_tower=1, synthetic=SMOKE_BUILDING, synthetic_every=4)
     models = {}
     for dilation in args.dilation.split(","):
         for entry in args.coarse.split(","):

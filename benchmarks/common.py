@@ -1,19 +1,37 @@
-"""Shared by the benchmark scripts: where the real data lives, machine facts, writing results."""
+"""Shared by the benchmark scripts: where the real data lives, machine facts, writing results, and the
+smoke mode (``--smoke``): every script's own code path on tiny made-up data, in seconds.
+
+Under ``--smoke`` (read from the command line when this module is imported, since the scripts bind DATA,
+WORK and RESULTS when they import them) DATA is a stand-in for ``shared/data`` in the same layout (IE Tower
+dev, ICDAR 2015 dev and word-train, the VPR-Bench corridor), made once from one small rendered building
+under SMOKE (env ``TEXTINPLACE_SMOKE``, default ``runs/smoke``); WORK is ``SMOKE/work`` and the results go
+to ``SMOKE/results`` (or ``TEXTINPLACE_RESULTS``), never to ``benchmarks/results``.
+"""
 
 from __future__ import annotations
 
+import argparse
+import csv
 import datetime
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("TEXTINPLACE_DATA", REPO.parent / "shared" / "data"))
-RESULTS = REPO / "benchmarks" / "results"
-WORK = Path(os.environ.get("TEXTINPLACE_WORK", REPO / "runs" / "benchmarks"))
+SMOKE_MODE = "--smoke" in sys.argv[1:]
+SMOKE = Path(os.environ.get("TEXTINPLACE_SMOKE", REPO / "runs" / "smoke")).resolve()
+if SMOKE_MODE:
+    DATA, WORK, RESULTS = SMOKE / "data", SMOKE / "work", SMOKE / "results"
+else:
+    DATA = Path(os.environ.get("TEXTINPLACE_DATA", REPO.parent / "shared" / "data"))
+    WORK = Path(os.environ.get("TEXTINPLACE_WORK", REPO / "runs" / "benchmarks"))
+    RESULTS = REPO / "benchmarks" / "results"
+RESULTS = Path(os.environ.get("TEXTINPLACE_RESULTS", RESULTS))
+SMOKE_BUILDING = SMOKE / "work" / "building-smoke-0"  # `--preset smoke` (synth_preset) names it
 
 
 def require(path: Path) -> Path:
@@ -117,3 +135,102 @@ def kept_digit_texts(boxes) -> list[str]:
     from textinplace.text.filters import digit_filter
 
     return digit_filter(normalised_texts(boxes, RerankConfig()))
+
+
+IE_TOWER_LABELS = ("floor3", "floor4", "floor5", "floor6", "floor7", "floor8", "floor9")
+IE_TOWER_LABELS += ("basement0", "basement2", "basement3", "basement4")  # IE Tower dev's 11 floors
+
+
+def arguments(parser: argparse.ArgumentParser, **smoke) -> argparse.Namespace:
+    """``parser``'s arguments with ``--smoke``; under it the defaults become ``smoke`` (the smallest sizes
+    that still run every stage) and the stand-in data is made (once)."""
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help=f"run on tiny made-up data (made once under {SMOKE}); results under SMOKE/results or $TEXTINPLACE_RESULTS",
+    )
+    if SMOKE_MODE:
+        parser.set_defaults(**smoke)
+        make_smoke_data()
+    return parser.parse_args()
+
+
+def synth_preset(name: str):
+    """A ``textinplace.synth`` preset by name; ``smoke`` is the smoke mode's building (``tiny``, keyframes
+    8 m apart: 2 floors, 24 database views, ~15 queries)."""
+    from textinplace.synth import resolve_config
+
+    return (
+        resolve_config("tiny", name="smoke", database_spacing_m=8.0, query_spacing_m=9.0) if name == "smoke" else name
+    )
+
+
+def make_smoke_data(root: Path = SMOKE) -> Path:
+    """The smoke mode's data under ``root`` (made once): the building ``work/building-smoke-0`` and, made
+    from its views, ``data/`` in shared/data's layout: ``icdar2015-dev`` (its 4 queries with the most legible
+    words and their ground truth), ``icdar2015-word-train`` (the legible words of every query, cropped),
+    ``ie-tower-dev`` (dataset.csv: IE Tower's 11 floor labels, two videos each of one gallery frame and one
+    query frame) and ``vpr-bench-corridor`` (8 query and reference frames, positives within 2 frames)."""
+    import numpy as np
+    from PIL import Image
+
+    from textinplace.demo import ensure_building
+    from textinplace.evaluation.spotting import read_icdar_gt
+
+    data = root / "data"
+    if (data / "complete").is_file():
+        return data
+    building = ensure_building(root / "work" / "building-smoke-0", synth_preset("smoke"), 0)
+    database, queries = (sorted((building / side).iterdir()) for side in ("database", "queries"))
+    words = {
+        q: [b for b in read_icdar_gt(building / "gts" / "queries" / f"{q.stem}.txt") if not b.dont_care]
+        for q in queries
+    }
+    partial = root / "data.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+
+    icdar = partial / "icdar2015-dev"
+    for folder in ("images", "gts"):
+        (icdar / folder).mkdir(parents=True)
+    for number, query in enumerate(sorted(queries, key=lambda q: -len(words[q]))[:4], start=1):
+        shutil.copyfile(query, icdar / "images" / f"img_{number}.jpg")
+        shutil.copyfile(building / "gts" / "queries" / f"{query.stem}.txt", icdar / "gts" / f"gt_img_{number}.txt")
+
+    crops = partial / "icdar2015-word-train"
+    crops.mkdir()
+    lines = []
+    for query in queries:
+        image = Image.open(query)
+        for box in words[query]:
+            (x0, y0), (x1, y1) = box.quad.min(0), box.quad.max(0)
+            name = f"word_{len(lines) + 1}.png"
+            image.crop((int(x0), int(y0), int(np.ceil(x1)), int(np.ceil(y1)))).save(crops / name)
+            lines.append(f'{name}, "{box.text}"')
+    (crops / "gt.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+    tower, rows = partial / "ie-tower-dev", []
+    for label in IE_TOWER_LABELS:
+        for video in ("east", "west"):
+            for frame, split in ((1, "gallery"), (2, "query")):
+                path = f"processed_frames/{label}/{label}_{video}_frame_{frame:06d}.jpg"
+                (tower / path).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(database[len(rows) % len(database)], tower / path)
+                rows.append({"image_path": path, "label": label, "split": split})
+    with open(tower / "dataset.csv", "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, ["image_path", "label", "split", "device", "lighting", "area"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+    corridor = partial / "vpr-bench-corridor"
+    truth = np.empty((8, 2), dtype=object)
+    for i in range(8):
+        for side, images in (("query", queries), ("ref", database)):
+            (corridor / side).mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(images[i], corridor / side / f"{i:07d}.jpg")
+        truth[i] = i, list(range(max(0, i - 2), min(8, i + 3)))
+    np.save(corridor / "ground_truth_new.npy", truth, allow_pickle=True)
+
+    (partial / "complete").write_text(f"made from {building}\n")
+    shutil.rmtree(data, ignore_errors=True)
+    partial.rename(data)
+    return data

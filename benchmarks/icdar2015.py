@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 
-from common import DATA, markdown_table, require, write
+from common import DATA, arguments, markdown_table, require, write
 
 from textinplace.config import ModelConfig
 from textinplace.evaluation.spot_eval import evaluate_spotter
@@ -21,7 +21,7 @@ def main() -> None:
     parser.add_argument("--det-sides", default="960,1280,1600")
     parser.add_argument("--direction", action="store_true", help="with the direction classifier")
     parser.add_argument("--name", default="icdar2015")
-    args = parser.parse_args()
+    args = arguments(parser, det_sides="320")
     root = require(DATA / "icdar2015-dev")
     rows, runs = [], []
     for split_words in (False, True):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from common import ie_tower_dataset, markdown_table, write
+from common import arguments, ie_tower_dataset, markdown_table, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.evaluation.run import evaluate
@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
     parser.add_argument("--det-dilation", default="on" if ModelConfig.det_dilation else "off", choices=("on", "off"))
     parser.add_argument("--name", default="ie_tower", help="results/NAME.json and .md")
-    args = parser.parse_args()
+    args = arguments(parser, backbones="effnet", det_sides="320")
     dataset = ie_tower_dataset()
     rows, runs = [], []
     for backbone in args.backbones.split(","):

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import busy_process, command, ie_tower_dataset, markdown_table, write
+from common import arguments, busy_process, command, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import Extractor, image_entries, index_images
 from textinplace.config import ModelConfig
@@ -48,7 +48,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2, help="processes of the third scheme")
     parser.add_argument("--name", default="indexing")
-    args = parser.parse_args()
+    args = arguments(parser, images=2, rounds=1)
     entries = image_entries(ie_tower_dataset() / "database")[: args.images]
     schemes = {
         "in turn": (Extractor(ModelConfig(), side_by_side=False), 1),

@@ -14,7 +14,7 @@ import os
 import shutil
 import time
 
-from common import WORK, markdown_table, require, write
+from common import WORK, arguments, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import build_map
 from textinplace.config import ModelConfig
@@ -25,8 +25,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=100)
     parser.add_argument("--rounds", type=int, default=1)
-    args = parser.parse_args()
-    source = sorted(require(WORK / "ie-tower" / "database").glob("*.jpg"))[: args.images]
+    args = arguments(parser, images=2)
+    source = sorted((ie_tower_dataset() / "database").glob("*.jpg"))[: args.images]
     root = WORK / "ray-throughput"
     images = root / "images"
     shutil.rmtree(images, ignore_errors=True)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from common import markdown_table, write
+from common import SMOKE_BUILDING, arguments, markdown_table, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.evaluation.run import evaluate
@@ -25,12 +25,14 @@ VARIANTS = [
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("dataset")
+    parser.add_argument("dataset", nargs="?")
     parser.add_argument("--cache", default=None)
     parser.add_argument("--backbone", default=ModelConfig.backbone)
     parser.add_argument("--exclude", default=None)
     parser.add_argument("--name", default="rerank_variants")
-    args = parser.parse_args()
+    args = arguments(parser, dataset=str(SMOKE_BUILDING))
+    if args.dataset is None:
+        parser.error("the dataset (an evaluation-layout folder) is required")
     rows, runs = [], []
     for filters, score, floor_weight in VARIANTS:
         rerank = RerankConfig(filters=tuple(filters.split(",")), score=score, floor_weight=floor_weight)

@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from common import WORK, digit_texts_in_view, markdown_table, write
+from common import WORK, arguments, digit_texts_in_view, markdown_table, synth_preset, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.demo import ensure_building
@@ -43,11 +43,11 @@ def main() -> None:
     parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the text detector's input side")
     parser.add_argument("--checkpoints", nargs="*", default=[], help="trained VPR heads (files or shipped names)")
     parser.add_argument("--name", help="results/NAME.{json,md} (default synthetic_PRESET[_detSIDE])")
-    args = parser.parse_args()
+    args = arguments(parser, preset="smoke", backbones="effnet")
     building = WORK / f"building-{args.preset}-{args.seed}"
     start = time.perf_counter()
     fresh = not (building / "meta.json").is_file()
-    ensure_building(building, args.preset, args.seed)
+    ensure_building(building, synth_preset(args.preset), args.seed)
     render_s = time.perf_counter() - start if fresh else None
     meta = json.loads((building / "meta.json").read_text())
     per_floor_rows, ablation_rows, runs = [], [], []

@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from common import DATA, command, markdown_table, require, write
+from common import DATA, arguments, command, markdown_table, require, write
 
 from textinplace.config import ModelConfig
 from textinplace.evaluation.spotting import evaluate_spotting, load_icdar_folder, read_icdar_gt
@@ -52,7 +52,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--images", type=int, default=250)
     parser.add_argument("--name", default="text_settings")
-    args = parser.parse_args()
+    args = arguments(parser, images=1)
     pairs = load_icdar_folder(require(DATA / "icdar2015-dev"))[: args.images]
     images = [load_image(image_path) for image_path, _ in pairs]
     truths = [read_icdar_gt(gt_path) for _, gt_path in pairs]

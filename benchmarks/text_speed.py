@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import busy_process, command, ie_tower_dataset, markdown_table, write
+from common import arguments, busy_process, command, ie_tower_dataset, markdown_table, write
 
 WORKER = r"""
 import json, sys, time
@@ -106,12 +106,14 @@ def median(values: list[float]) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tree", action="append", required=True, help="NAME=PATH[:THREADS]")
+    parser.add_argument("--tree", action="append", help="NAME=PATH[:THREADS] (at least one)")
     parser.add_argument("--queries", type=int, default=20)
     parser.add_argument("--database", type=int, default=20)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--name", default="text_speed")
-    args = parser.parse_args()
+    args = arguments(parser, tree=["now=."], queries=1, database=1, rounds=1)
+    if not args.tree:
+        parser.error("give at least one --tree NAME=PATH[:THREADS]")
     root = ie_tower_dataset()
     queries = sorted((root / "queries").iterdir())[: args.queries]
     trees = []

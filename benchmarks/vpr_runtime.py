@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import torch
-from common import ie_tower_dataset, markdown_table, write
+from common import arguments, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import image_entries
 from textinplace.backbones.effnet import EffNetBackbone, _export_lite0, _lite0
@@ -53,7 +53,7 @@ def main() -> None:
     parser.add_argument("--database", type=int, default=1019)
     parser.add_argument("--queries", type=int, default=212)
     parser.add_argument("--name", default="vpr_runtime")
-    args = parser.parse_args()
+    args = arguments(parser, database=2, queries=2)
     torch.set_num_threads(1)
     dataset = ie_tower_dataset()
     _lite0()  # the torch model loaded first, so that the next line times the export alone

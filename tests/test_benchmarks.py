@@ -1,0 +1,61 @@
+"""Every benchmark script runs end to end in its smoke mode (``--smoke``: tiny data made from one small
+rendered building, benchmarks/common.py), so a script that no longer runs fails here."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+# script and its arguments -> (the results file it writes, under TEXTINPLACE_RESULTS; its top-level keys)
+RUNS: dict[str, tuple[str, set[str]]] = {
+    "coarse_to_fine.py": ("coarse_to_fine.json", {"command", "runs", "load_average"}),
+    "detector_graph.py": ("detector_graph.json", {"command", "load_average", "files"}),
+    "icdar2015.py": ("icdar2015.json", {"runs"}),
+    "ie_tower.py": ("ie_tower.json", {"runs"}),
+    "indexing.py": ("indexing.json", {"images", "rounds", "runs", "phases", "command"}),
+    "ray_throughput.py": ("ray_throughput.json", {"runs"}),
+    "rerank_variants.py": ("rerank_variants.json", {"dataset", "runs"}),
+    "synthetic.py": ("synthetic_smoke.json", {"preset", "seed", "det_side", "render_s", "runs"}),
+    "text_settings.py": ("text_settings.json", {"command", "runs"}),
+    "text_speed.py": ("text_speed.json", {"command", "load_before", "phases", "runs"}),
+    "vpr_runtime.py": ("vpr_runtime.json", {"export_s", "torch_ms", "onnxruntime_ms", "max_abs_diff"}),
+}
+ELSEWHERE = {"common.py", "scale.py", "streams.py"}  # not scripts / their smoke modes are issue 21's other parts
+
+
+@pytest.fixture(scope="session")
+def smoke_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """The environment of the smoke runs, the stand-in data made once for all of them."""
+    env = dict(os.environ, TEXTINPLACE_SMOKE=str(tmp_path_factory.mktemp("smoke")), TEXTINPLACE_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    command = [sys.executable, "-c", "import common; common.make_smoke_data()"]
+    subprocess.run(command, cwd=REPO / "benchmarks", env=env, check=True, capture_output=True)
+    return env
+
+
+def test_every_script_has_a_smoke_run() -> None:
+    scripts = {p.name for p in (REPO / "benchmarks").glob("*.py")} - ELSEWHERE
+    assert scripts == {run.split()[0] for run in RUNS}
+
+
+@pytest.mark.parametrize("run", sorted(RUNS))
+def test_smoke(run: str, smoke_env: dict[str, str], tmp_path: Path) -> None:
+    script, *arguments = run.split()
+    env = dict(smoke_env, TEXTINPLACE_RESULTS=str(tmp_path))
+    done = subprocess.run(
+        [sys.executable, f"benchmarks/{script}", "--smoke", *arguments],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    name, keys = RUNS[run]
+    results = json.loads((tmp_path / name).read_text())
+    assert keys | {"machine"} <= set(results), sorted(results)
