@@ -6,6 +6,7 @@ adapter + bridge.
         --scenes runs/bridge/building-demo-1      # after: textinplace synth runs/bridge/building-demo-1 --seed 1
     python benchmarks/bridge.py --train-dir runs/bridge/train [--det-side 960]
     python benchmarks/bridge.py --overhead 40      # time of the untrained (identity) modules
+    python benchmarks/bridge.py --smoke [--overhead 1]   # trains on the smoke words first (one epoch)
 
 The word accuracies come from the training run's report.json (same held-apart split); the end-to-end
 numbers are measured here with the weights it wrote.
@@ -15,10 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 from pathlib import Path
 
-from common import DATA, command, markdown_table, require, write
+from common import DATA, SMOKE_BUILDING, WORK, arguments, command, markdown_table, require, write
 
 from textinplace.config import ModelConfig, num_threads
 from textinplace.evaluation.spot_eval import evaluate_spotter
@@ -78,12 +80,17 @@ def main() -> None:
     parser.add_argument("--det-side", type=int, default=ModelConfig.det_side)
     parser.add_argument("--modes", default="off,adapter,bridge")
     parser.add_argument("--name", default="bridge", help="results/NAME.json and .md")
-    args = parser.parse_args()
+    args = arguments(parser, train_dir=WORK / "bridge-train", det_side=320)
     root = require(DATA / "icdar2015-dev")
     if args.overhead:
         return overhead(root, args.det_side, args.overhead)
     if args.train_dir is None:
         parser.error("--train-dir is required (the train-text output folder)")
+    if args.smoke and not (args.train_dir / "report.json").is_file():  # the docstring's train-text, tiny
+        words, scenes = str(require(DATA / "icdar2015-word-train")), str(SMOKE_BUILDING)
+        train_text = ["train-text", words, "--out", str(args.train_dir), "--scenes", scenes, "--epochs", "1"]
+        textinplace = Path(sys.executable).with_name("textinplace")
+        subprocess.run([str(textinplace), *train_text, "--pairs", "4", "--det-side", str(args.det_side)], check=True)
     report = json.loads((args.train_dir / "report.json").read_text())
     rows, runs = [], []
     for mode in args.modes.split(","):

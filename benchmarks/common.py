@@ -155,6 +155,16 @@ def arguments(parser: argparse.ArgumentParser, **smoke) -> argparse.Namespace:
     return parser.parse_args()
 
 
+def pose_class_options(parser: argparse.ArgumentParser) -> None:
+    """``--cell-m`` and ``--heading-deg``: the classes of a rendered building (M = 3 m, alpha = 90 degrees:
+    four keyframes 0.75 m apart share one); the smoke building's keyframes are 8 m apart, so under
+    ``--smoke`` a class is a 30 m cell of one floor, every heading."""
+    parser.add_argument("--cell-m", type=float, default=3.0, help="class cell side M (m)")
+    parser.add_argument("--heading-deg", type=float, default=90.0, help="class heading range alpha (degrees)")
+    if SMOKE_MODE:
+        parser.set_defaults(cell_m=30.0, heading_deg=360.0)
+
+
 def synth_preset(name: str):
     """A ``textinplace.synth`` preset by name; ``smoke`` is the smoke mode's building (``tiny``, keyframes
     8 m apart: 2 floors, 24 database views, ~15 queries)."""
@@ -169,8 +179,9 @@ def make_smoke_data(root: Path = SMOKE) -> Path:
     """The smoke mode's data under ``root`` (made once): the building ``work/building-smoke-0`` and, made
     from its views, ``data/`` in shared/data's layout: ``icdar2015-dev`` (its 4 queries with the most legible
     words and their ground truth), ``icdar2015-word-train`` (the legible words of every query, cropped),
-    ``ie-tower-dev`` (dataset.csv: IE Tower's 11 floor labels, two videos each of one gallery frame and one
-    query frame) and ``vpr-bench-corridor`` (8 query and reference frames, positives within 2 frames)."""
+    ``ie-tower-dev`` (dataset.csv: IE Tower's 11 floor labels, one video each: gallery frames 1-4 (a
+    training class) and 12 (outside the query's +-5 window), query frame 5) and ``vpr-bench-corridor``
+    (8 query and reference frames, positives within 2 frames)."""
     import numpy as np
     from PIL import Image
 
@@ -210,12 +221,11 @@ def make_smoke_data(root: Path = SMOKE) -> Path:
 
     tower, rows = partial / "ie-tower-dev", []
     for label in IE_TOWER_LABELS:
-        for video in ("east", "west"):
-            for frame, split in ((1, "gallery"), (2, "query")):
-                path = f"processed_frames/{label}/{label}_{video}_frame_{frame:06d}.jpg"
-                (tower / path).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(database[len(rows) % len(database)], tower / path)
-                rows.append({"image_path": path, "label": label, "split": split})
+        for frame in (1, 2, 3, 4, 5, 12):
+            path = f"processed_frames/{label}/{label}_hall_frame_{frame:06d}.jpg"
+            (tower / path).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(database[len(rows) % len(database)], tower / path)
+            rows.append({"image_path": path, "label": label, "split": "query" if frame == 5 else "gallery"})
     with open(tower / "dataset.csv", "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, ["image_path", "label", "split", "device", "lighting", "area"])
         writer.writeheader()

@@ -1,11 +1,13 @@
 """VPR-Bench corridor (Milford 2013): little readable text, mild repetition. Re-ranking must not hurt.
 
-python benchmarks/corridor.py
+python benchmarks/corridor.py [--backbones effnet,ppocr]
 """
 
 from __future__ import annotations
 
-from common import DATA, WORK, markdown_table, require, write
+import argparse
+
+from common import DATA, WORK, arguments, markdown_table, require, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig
 from textinplace.datasets.importers import import_vpr_bench
@@ -13,12 +15,15 @@ from textinplace.evaluation.run import evaluate
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--backbones", default="effnet,ppocr")
+    args = arguments(parser, backbones="effnet")
     source = require(DATA / "vpr-bench-corridor")
     dataset = WORK / "corridor"
     if not (dataset / "queries").is_dir():
         import_vpr_bench(source, dataset)
     rows, runs = [], []
-    for backbone in ("effnet", "ppocr"):
+    for backbone in args.backbones.split(","):
         for filters, score, floor_weight in (("digits", "chars", 0.0), ("digits,idf", "fuzzy", 0.5)):
             rerank = RerankConfig(filters=tuple(filters.split(",")), score=score, floor_weight=floor_weight)
             result = evaluate(

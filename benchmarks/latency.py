@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import DATA, WORK, ie_tower_dataset, markdown_table, write
+from common import DATA, SMOKE_BUILDING, WORK, arguments, ie_tower_dataset, markdown_table, write
 
 from textinplace.api import Extractor, Localizer, image_entries, index_images
 from textinplace.config import ModelConfig, RerankConfig
@@ -64,9 +64,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--images", type=int, default=40)
     parser.add_argument("--det-sides", default="640,960")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--building", type=Path, default=WORK.parent / "demo" / "building-demo-0", help="rendered when absent"
+    )
+    args = arguments(parser, images=2, det_sides="320", building=SMOKE_BUILDING)
     sets = {}
-    demo = ensure_building(WORK.parent / "demo" / "building-demo-0", "demo", 0)
+    demo = ensure_building(args.building, "demo", 0)
     sets["demo building 640x480"] = demo
     if (WORK / "ie-tower" / "queries").is_dir() or (DATA / "ie-tower-dev").is_dir():
         sets["IE Tower 1280x720"] = ie_tower_dataset()

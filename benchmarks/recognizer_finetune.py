@@ -30,7 +30,7 @@ import numpy as np
 import onnx
 import torch
 import torch.nn.functional as F
-from common import DATA, command, markdown_table, require, write
+from common import DATA, arguments, command, markdown_table, require, write
 
 from textinplace.text.onnx_models import session
 from textinplace.text.onnx_torch import OnnxModule
@@ -142,7 +142,7 @@ def main() -> None:
     parser.add_argument("--whole-lrs", default="2e-5")
     parser.add_argument("--every", type=int, default=60)
     parser.add_argument("--name", default="recognizer_finetune")
-    args = parser.parse_args()
+    args = arguments(parser, pairs=4, tail_epochs=1, whole_steps=1, every=1)
     torch.set_num_threads(int(os.environ.get("TEXTINPLACE_THREADS", "1")))
     root = require(DATA / "icdar2015-word-train")
     items = read_word_list(root)

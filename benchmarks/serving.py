@@ -23,7 +23,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from common import WORK, markdown_table, write
+from common import SMOKE_BUILDING, WORK, arguments, markdown_table, write
 
 from textinplace.api import build_map
 from textinplace.config import Config, ServiceConfig
@@ -115,8 +115,8 @@ def cli_call(map_dir: Path, photo: Path) -> float:
     return time.perf_counter() - start
 
 
-def default_map() -> tuple[Path, Path]:
-    building = ensure_building(WORK / "serving" / "building-tiny-0", "tiny", 0)
+def default_map(building: Path) -> tuple[Path, Path]:
+    building = ensure_building(building, "tiny", 0)
     model = Config().model
     map_dir = WORK / "serving" / f"map-{model.fingerprint()}"
     build_map(building / "database", map_dir, model)
@@ -127,13 +127,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--map", type=Path, help="a map to serve (default: the synthetic tiny building)")
     parser.add_argument("--queries", type=Path, help="its query photos (with --map)")
+    parser.add_argument(
+        "--building",
+        type=Path,
+        default=WORK / "serving" / "building-tiny-0",
+        help="without --map: rendered when absent",
+    )
     parser.add_argument("--levels", default="1,2,4", help="concurrent clients per level")
     parser.add_argument("--requests", type=int, default=24, help="requests per level")
     parser.add_argument("--workers", type=int, default=ServiceConfig().workers, help="the service's pool")
     parser.add_argument("--photos", type=int, default=8, help="distinct query photos cycled through")
     parser.add_argument("--name", default="serving", help="results/NAME.json and .md")
-    args = parser.parse_args()
-    map_dir, queries = (args.map, args.queries) if args.map else default_map()
+    args = arguments(parser, building=SMOKE_BUILDING, levels="1", requests=2, photos=1)
+    map_dir, queries = (args.map, args.queries) if args.map else default_map(args.building)
     store = MapStore.open(map_dir)
     model = store.model
     store.close()

@@ -2,6 +2,7 @@
 of the same images (e.g. a cached map of the default and one of a reading setting).
 
     python benchmarks/text_diff.py MAP_A MAP_B [--name text_diff]
+    python benchmarks/text_diff.py --smoke     # two maps of the smoke building, detector sides 320 and 480
 
 A text counts when re-ranking would keep it from a query (confidence at least ``RerankConfig.min_text_score``,
 normalised, through the digits filter). Per image of A that B also holds: the texts B adds and drops;
@@ -13,8 +14,9 @@ from __future__ import annotations
 import argparse
 import collections
 import sys
+from pathlib import Path
 
-from common import command, kept_digit_texts, markdown_table, write
+from common import SMOKE_BUILDING, WORK, arguments, command, kept_digit_texts, markdown_table, write
 
 from textinplace.mapstore import MapStore
 
@@ -26,10 +28,19 @@ def kept_texts(store: MapStore) -> dict[str, tuple[int, set[str]]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("map_a")
-    parser.add_argument("map_b")
+    parser.add_argument("map_a", nargs="?")
+    parser.add_argument("map_b", nargs="?")
     parser.add_argument("--name", default="text_diff")
-    args = parser.parse_args()
+    args = arguments(parser, map_a=str(WORK / "text-diff" / "det320"), map_b=str(WORK / "text-diff" / "det480"))
+    if args.map_b is None:
+        parser.error("two maps are required")
+    if args.smoke:
+        from textinplace.api import build_map
+        from textinplace.config import ModelConfig
+
+        for side, folder in ((320, args.map_a), (480, args.map_b)):
+            if not Path(folder).is_dir():
+                build_map(SMOKE_BUILDING / "database", folder, ModelConfig(det_side=side), progress=False)
     a, b = kept_texts(MapStore.open(args.map_a)), kept_texts(MapStore.open(args.map_b))
     rows, added, dropped = [], collections.Counter(), collections.Counter()
     for key, (floor, texts) in a.items():

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS, command, machine, training_loop
+from common import RESULTS, SMOKE_BUILDING, WORK, arguments, command, machine, pose_class_options, training_loop
 from train_ie_tower import EXCLUDE, ROWS, TEST_FLOORS, VAL_FLOORS, card_results, mean_sd, prepare, recalls
 from train_ie_tower import train_config as ie_tower_config
 
@@ -39,7 +39,6 @@ from textinplace.training.heads import aggregator_name, trainable_backbone
 from textinplace.training.loop import val_score
 from textinplace.vpr.checkpoint import load_checkpoint, save_checkpoint
 
-CELL_M, HEADING_DEG = 3.0, 90.0
 SHIPPED = "ppocr-boq-small-ietower"
 
 
@@ -50,8 +49,8 @@ def train_config(args: argparse.Namespace, buildings: list[Path], row: str, seed
     return TrainConfig(
         source="poses",
         data=tuple(str(b) for b in buildings),
-        cell_m=CELL_M,
-        heading_deg=HEADING_DEG,
+        cell_m=args.cell_m,
+        heading_deg=args.heading_deg,
         out_dir=str(args.work / "runs" / f"{row}-n{len(buildings)}-s{seed}"),
         cache_dir=str(args.work / "features"),
         val_dir=str(val),
@@ -215,7 +214,9 @@ def main() -> None:
     )
     parser.add_argument("--results", type=Path, default=RESULTS / "train_buildings.json")
     parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args()
+    pose_class_options(parser)
+    smoke = {"work": WORK / "train-buildings", "sizes": [1]}
+    args = arguments(parser, **smoke, epochs=1, places=2, augmentations=0, iterations=1)
     torch.set_num_threads(args.threads)
     results = json.loads(args.results.read_text()) if args.results.is_file() else {"runs": {}}
     if args.ship:
@@ -224,6 +225,9 @@ def main() -> None:
     from textinplace.synth.trainset import render_training_set
 
     load_before = round(os.getloadavg()[0], 2)
+    if args.smoke and not (args.work / "set" / "b0000").exists():  # the smoke building stands in for building 0
+        (args.work / "set").mkdir(parents=True, exist_ok=True)  # (a training set's building has ~270 views)
+        (args.work / "set" / "b0000").symlink_to(SMOKE_BUILDING)
     render_training_set(args.work / "set", max(args.sizes), args.preset, progress=not args.quiet)
     buildings = sorted((args.work / "set").glob("b[0-9][0-9][0-9][0-9]"))
     val, test = prepare(args.work)

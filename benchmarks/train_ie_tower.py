@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import RESULTS, command, training_loop
+from common import DATA, RESULTS, WORK, arguments, command, training_loop
 
 from textinplace.config import WEIGHTS_DIR, Config, ModelConfig
 from textinplace.datasets.importers import import_ie_tower
@@ -39,7 +39,7 @@ from textinplace.training.heads import aggregator_name, trainable_backbone
 from textinplace.training.loop import val_score
 from textinplace.vpr.checkpoint import load_checkpoint, save_checkpoint
 
-IE_TOWER = Path(__file__).resolve().parents[2] / "shared" / "data" / "ie-tower-dev"
+IE_TOWER = DATA / "ie-tower-dev"
 TRAIN = ("floor3", "floor5", "floor9", "basement2")
 VAL_FLOORS, TEST_FLOORS = {4, 7, -3}, {6, 8, 0, -4}
 WINDOW = 5
@@ -202,7 +202,10 @@ def main() -> None:
         help="results file, read first so runs accumulate; the table goes beside it (.md)",
     )
     parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args()
+    smoke = {"work": WORK / "train-ie-tower", "backbones": ["effnet"], "rows": ["gem", "boq-small"], "seeds": [0]}
+    args = arguments(
+        parser, **smoke, epochs=1, places=2, augmentations=0, iterations=1, full_eval=True, det_sides=[320]
+    )
     if not IE_TOWER.is_dir():
         raise SystemExit(f"{IE_TOWER} not found: this benchmark needs the IE Tower dev copy in shared/data")
     torch.set_num_threads(args.threads)

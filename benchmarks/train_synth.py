@@ -22,7 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from common import training_loop
+from common import SMOKE_BUILDING, WORK, arguments, pose_class_options, training_loop
 from train_ie_tower import EXCLUDE, ROWS, mean_sd, prepare, recalls, train_config
 
 from textinplace.config import ModelConfig
@@ -30,7 +30,6 @@ from textinplace.training import TrainConfig, pose_samples, train
 
 BUILDING_SEED = 7
 DATABASE_SPACING_M = 0.75
-CELL_M, HEADING_DEG = 3.0, 90.0
 
 
 def building(work: Path) -> Path:
@@ -54,12 +53,19 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args()
+    parser.add_argument("--building", type=Path, help="a rendered building (default: WORK/synth-demo-seed7, rendered)")
+    pose_class_options(parser)
+    smoke = {"work": WORK / "train-synth", "building": SMOKE_BUILDING, "backbone": "effnet", "seeds": [0]}
+    args = arguments(parser, **smoke, epochs=1, places=2, augmentations=0, iterations=1)
     torch.set_num_threads(args.threads)
     work = args.work
     val, test = prepare(work)
-    synth = building(work)
-    print("synthetic classes:", pose_samples(synth, cell_m=CELL_M, heading_deg=HEADING_DEG).summary(), flush=True)
+    synth = args.building or building(work)
+    print(
+        "synthetic classes:",
+        pose_samples(synth, cell_m=args.cell_m, heading_deg=args.heading_deg).summary(),
+        flush=True,
+    )
     overrides = dict(ROWS[args.row])
     aggregator = overrides.pop("aggregator", "gem")
     results = {}
@@ -67,8 +73,8 @@ def main() -> None:
         on_synth = TrainConfig(
             source="poses",
             data=str(synth),
-            cell_m=CELL_M,
-            heading_deg=HEADING_DEG,
+            cell_m=args.cell_m,
+            heading_deg=args.heading_deg,
             out_dir=str(work / "runs" / f"synth-{args.backbone}-{args.row}-s{seed}"),
             cache_dir=str(work / "features"),
             val_dir=str(val),

@@ -12,19 +12,31 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# script and its arguments -> (the results file it writes, under TEXTINPLACE_RESULTS; its top-level keys)
+# script and its arguments (RESULTS: the run's results folder) -> (the results file it writes under
+# TEXTINPLACE_RESULTS, top-level keys it must hold)
 RUNS: dict[str, tuple[str, set[str]]] = {
-    "coarse_to_fine.py": ("coarse_to_fine.json", {"command", "runs", "load_average"}),
-    "detector_graph.py": ("detector_graph.json", {"command", "load_average", "files"}),
-    "icdar2015.py": ("icdar2015.json", {"runs"}),
-    "ie_tower.py": ("ie_tower.json", {"runs"}),
-    "indexing.py": ("indexing.json", {"images", "rounds", "runs", "phases", "command"}),
-    "ray_throughput.py": ("ray_throughput.json", {"runs"}),
-    "rerank_variants.py": ("rerank_variants.json", {"dataset", "runs"}),
-    "synthetic.py": ("synthetic_smoke.json", {"preset", "seed", "det_side", "render_s", "runs"}),
-    "text_settings.py": ("text_settings.json", {"command", "runs"}),
-    "text_speed.py": ("text_speed.json", {"command", "load_before", "phases", "runs"}),
-    "vpr_runtime.py": ("vpr_runtime.json", {"export_s", "torch_ms", "onnxruntime_ms", "max_abs_diff"}),
+    "bridge.py": ("bridge.json", {"machine", "split", "runs", "training_history"}),
+    "bridge.py --overhead 1": ("bridge_overhead.json", {"machine", "threads", "runs"}),
+    "coarse_to_fine.py": ("coarse_to_fine.json", {"machine", "runs", "load_average"}),
+    "corridor.py": ("corridor.json", {"machine", "runs"}),
+    "detector_graph.py": ("detector_graph.json", {"machine", "load_average", "files"}),
+    "icdar2015.py": ("icdar2015.json", {"machine", "runs"}),
+    "ie_tower.py": ("ie_tower.json", {"machine", "runs"}),
+    "indexing.py": ("indexing.json", {"machine", "images", "runs", "phases", "command"}),
+    "latency.py": ("latency.json", {"machine", "runs"}),
+    "ray_throughput.py": ("ray_throughput.json", {"machine", "runs"}),
+    "recognizer_finetune.py": ("recognizer_finetune.json", {"machine", "shipped_accuracy", "runs"}),
+    "rerank_variants.py": ("rerank_variants.json", {"machine", "dataset", "runs"}),
+    "serving.py": ("serving.json", {"machine", "map_images", "levels", "cli_seconds", "memory_peak_mb"}),
+    "synthetic.py": ("synthetic_smoke.json", {"machine", "preset", "render_s", "runs"}),
+    "text_diff.py": ("text_diff.json", {"machine", "images_compared", "images_changed", "added", "dropped"}),
+    "text_settings.py": ("text_settings.json", {"machine", "runs"}),
+    "text_speed.py": ("text_speed.json", {"machine", "load_before", "phases", "runs"}),
+    "train_buildings.py --quiet": ("train_buildings.json", {"machine", "runs", "shipped", "effnet_gem"}),
+    "train_ie_tower.py --quiet": ("train_ie_tower.json", {"effnet/gem/s0", "effnet/boq-small/s0"}),
+    "train_ie_tower.py --quiet --evaluate ppocr-boq-small-ietower": ("train_ie_tower.json", {"evaluate"}),
+    "train_synth.py --quiet --work RESULTS": ("synth_results.json", {"synth/s0", "synth+ie/s0"}),
+    "vpr_runtime.py": ("vpr_runtime.json", {"machine", "export_s", "torch_ms", "onnxruntime_ms", "max_abs_diff"}),
 }
 ELSEWHERE = {"common.py", "scale.py", "streams.py"}  # not scripts / their smoke modes are issue 21's other parts
 
@@ -46,7 +58,7 @@ def test_every_script_has_a_smoke_run() -> None:
 
 @pytest.mark.parametrize("run", sorted(RUNS))
 def test_smoke(run: str, smoke_env: dict[str, str], tmp_path: Path) -> None:
-    script, *arguments = run.split()
+    script, *arguments = run.replace("RESULTS", str(tmp_path)).split()
     env = dict(smoke_env, TEXTINPLACE_RESULTS=str(tmp_path))
     done = subprocess.run(
         [sys.executable, f"benchmarks/{script}", "--smoke", *arguments],
@@ -58,4 +70,4 @@ def test_smoke(run: str, smoke_env: dict[str, str], tmp_path: Path) -> None:
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     name, keys = RUNS[run]
     results = json.loads((tmp_path / name).read_text())
-    assert keys | {"machine"} <= set(results), sorted(results)
+    assert keys <= set(results), sorted(results)
