@@ -103,15 +103,21 @@ def test_carried_texts_match_and_support_the_answer():
 def test_a_lift_ride_changes_the_belief():
     reranker, view = twin_map()
     fusion = StreamFusion(reranker, view)
+    sizes = []  # the state's bytes after each frame (names of one length: each frame's memory the same size)
     for t in range(5):
-        fusion.observe(f"floor4-{t}", float(t), retrieval(1, favour_floor=4, margin=0.1), [])
+        fusion.observe(f"floor4-{t:02d}", float(t), retrieval(1, favour_floor=4, margin=0.1), [])
+        sizes.append(fusion.nbytes)
     assert fusion.belief[view.floors.index(4)] > 0.9
     posterior = []
     for t in range(5, 40):  # after the lift: floor 5 views, every frame a little more on floor 5
-        fused = fusion.observe(f"floor5-{t}", float(t), retrieval(1, favour_floor=5, margin=0.1), [])
+        fused = fusion.observe(f"floor5-{t:02d}", float(t), retrieval(1, favour_floor=5, margin=0.1), [])
         posterior.append(fused.posterior[view.floors.index(5)])
+        sizes.append(fusion.nbytes)
     assert posterior[-1] > 0.9 and posterior[0] < posterior[-1]
-    assert fusion.nbytes < 1_000_000
+    kept = StreamConfig().max_frames  # 16 of the 40 frames: the state grows up to them, then no more
+    assert len(fusion.memory) == kept and [m.name for m in fusion.memory][0] == f"floor5-{40 - kept:02d}"
+    assert sizes[kept - 2] < sizes[kept - 1] and set(sizes[kept - 1 :]) == {sizes[kept - 1]}
+    assert fusion.nbytes < 4_000  # 16 frames of ~170 bytes (6 indices, 6 weights, a name); all 40: ~6.8 kB
 
 
 def test_timestamps_must_not_go_back():
