@@ -96,7 +96,12 @@ def test_boq_release_and_dataparallel_checkpoints_load(tmp_path):
     assert torch.equal(target.m1.conv1.weight, source.m1.conv1.weight)
     wrapped = tmp_path / "textinplace.pth"
     torch.save({"model_state_dict": {f"module.{k}": v for k, v in boq_release_state_dict(source).items()}}, wrapped)
-    load_checkpoint(wrapped, ResNet50Backbone(), "boq")
+    unwrapped = ResNet50Backbone()
+    load_checkpoint(wrapped, unwrapped, "boq")
+    for name, part in source.parts().items():  # every weight of the saved model, none left as initialised
+        loaded = unwrapped.parts()[name].state_dict()
+        assert all(torch.equal(loaded[k], v) for k, v in part.state_dict().items()), name
+    assert not torch.equal(ResNet50Backbone().vpr_branch.aggregator.fc.weight, source.vpr_branch.aggregator.fc.weight)
 
 
 def test_own_format_round_trip_and_refusals(tmp_path):
