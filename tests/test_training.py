@@ -19,9 +19,11 @@ from PIL import Image
 from scenes import draw_place, write_two_floor_dataset
 
 from textinplace.api import Extractor
+from textinplace.backbones.effnet import EffNetBackbone
 from textinplace.config import ModelConfig
 from textinplace.datasets.layout import LayoutError, Pose
 from textinplace.images import load_image
+from textinplace.mapstore import MapStore
 from textinplace.training import (
     FeatureCache,
     RetrievalSet,
@@ -38,6 +40,7 @@ from textinplace.training.cache import image_key
 from textinplace.training.heads import trainable_backbone
 from textinplace.training.sampler import epoch_batches
 from textinplace.vpr.checkpoint import load_checkpoint
+from textinplace.vpr.heads import build_branch
 
 SMALL = ModelConfig(backbone="effnet", aggregator="boq", vpr_side=160)
 
@@ -369,4 +372,17 @@ def test_train_command_end_to_end(tmp_path, videos, val_dir):
         ],
     )
     assert evaluated.exit_code == 0, evaluated.output
-    assert json.loads((tmp_path / "eval.json").read_text())["results"]["all"]["num_queries"] > 0
+    report = json.loads((tmp_path / "eval.json").read_text())
+    assert report["results"]["all"]["num_queries"] > 0
+    model = ModelConfig.from_dict(report["config"]["model"])
+    assert model.checkpoint == str(out / "best.pt")  # and its bytes are in the maps' fingerprint:
+    assert model.fingerprint() != replace(model, checkpoint=None).fingerprint()
+    store = MapStore.open(tmp_path / "maps" / f"database-{model.fingerprint()}")
+    assert store.descriptor_dim == 64 * 2  # the trained head's descriptors (BoQ, 2 rows of 64), not effnet's own
+    saved = torch.load(out / "best.pt", map_location="cpu", weights_only=True)
+    by_hand = EffNetBackbone("boq")  # the saved head and weights put in place here, not by load_checkpoint
+    by_hand.vpr_branch = build_branch(saved["card"]["head"])
+    by_hand.vpr_branch.load_state_dict({k.removeprefix("vpr_branch."): v for k, v in saved["state_dict"].items()})
+    record = store.records()[0]
+    expected = by_hand.describe(by_hand.shared(load_image(record.path)))
+    np.testing.assert_allclose(store.descriptors()[0], expected, atol=1e-5)
