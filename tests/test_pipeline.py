@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +81,34 @@ def test_another_index_reuses_the_cached_maps_and_small_maps_search_flat(dataset
     fingerprint = ModelConfig(backbone="effnet").fingerprint()
     copies = [p.name for p in (dataset / ".textinplace").glob(f"database-{fingerprint}-ivfpq*")]
     assert len(copies) == 1 and MapStore.open(dataset / ".textinplace" / copies[0]).index.config.kind == "ivfpq"
+
+
+def test_ivfpq_past_min_train_searches_its_codes_and_finds_what_flat_finds(tmp_path):
+    """262 drawn places (131 on each floor), past ``min_train``: the ivfpq copy of the map is trained and
+    searched (no fallback to exact search), and its recall stays within a few points of flat's. Small
+    views with their plates painted over: VPR alone, the text pass finds nothing to read (seconds, not a minute)."""
+    root = tmp_path / "many"
+    for side, jitter, places in (("database", 0, 131), ("queries", 6, 10)):
+        (root / side).mkdir(parents=True)
+        for floor in (1, 2):
+            for place in range(places):
+                image = draw_place(place, floor, jitter, size=(320, 240))
+                image[30:115, 240:] = image[20, 20]
+                name = format_name(Pose(30.0 * place, 0.0, floor, 0.0), f"f{floor}p{place}")
+                Image.fromarray(image).save(root / side / name, quality=90)
+    model = ModelConfig(backbone="effnet", vpr_side=160, det_side=64)
+    flat = evaluate(root, Config(model), recall_values=(1, 5), progress=False)
+    index = IndexConfig(kind="ivfpq", code_bytes=8, min_train=256, nlist=8, opq_iterations=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "fewer than the 256 the ivfpq quantisers need; searching exactly"
+        ivfpq = evaluate(root, Config(model, index=index), recall_values=(1, 5), progress=False)
+    (copy,) = (root / ".textinplace").glob(f"database-{model.fingerprint()}-ivfpq*")
+    store = MapStore.open(copy)
+    assert store.index.trained and store.index.index.ntotal == 262
+    same = np.mean([a["vpr_top1"] == b["vpr_top1"] for a, b in zip(flat["per_query"], ivfpq["per_query"])])
+    assert same >= 0.9, same
+    for k in ("R@1", "R@5"):
+        assert abs(ivfpq["results"]["all"]["vpr"][k] - flat["results"]["all"]["vpr"][k]) <= 5.0
 
 
 def test_map_convert_command(dataset, effnet_result, tmp_path):
