@@ -35,7 +35,7 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
-from common import DATA, WORK, command, markdown_table, require, write
+from common import DATA, WORK, arguments, command, markdown_table, require, write
 
 from textinplace.config import Config, ModelConfig, StreamConfig
 from textinplace.datasets.importers import import_ie_tower, import_vpr_bench
@@ -135,11 +135,13 @@ def both_protocols(dataset: Path, config: StreamConfig, cache: Path, model: Mode
     return scores
 
 
-def tune(dataset: Path, cache: Path, model: ModelConfig) -> tuple[StreamConfig, list[dict]]:
+def tune(dataset: Path, cache: Path, model: ModelConfig, points: int = 0) -> tuple[StreamConfig, list[dict]]:
     """The grid point with the best sum of one-frame and stream R@1 over both protocols on ``dataset``
-    (ties: the first; the settings rank single frames too), and every point's scores."""
+    (ties: the first; the settings rank single frames too), and every point's scores; ``points``: the
+    first that many grid points only (0: all)."""
     best, best_score, scores = StreamConfig(), -1.0, []
-    for values in itertools.product(*GRID.values()):
+    grid = list(itertools.product(*GRID.values()))
+    for values in grid[:points] if points else grid:
         point = dict(zip(GRID, values))
         result = both_protocols(dataset, StreamConfig(**point), cache, model)
         scores.append({**point, **result})
@@ -149,11 +151,12 @@ def tune(dataset: Path, cache: Path, model: ModelConfig) -> tuple[StreamConfig, 
     return best, scores
 
 
-def sweep(dataset: Path, base: StreamConfig, cache: Path, model: ModelConfig) -> list[dict]:
-    """Each of SWEEP's settings alone over its values, the others as in ``base``: both protocols' R@1."""
+def sweep(dataset: Path, base: StreamConfig, cache: Path, model: ModelConfig, values: int = 0) -> list[dict]:
+    """Each of SWEEP's settings alone over its values (the first ``values`` only; 0: all), the others
+    as in ``base``: both protocols' R@1."""
     scores = []
-    for name, values in SWEEP.items():
-        for value in values:
+    for name, settings in SWEEP.items():
+        for value in settings[:values] if values else settings:
             scores.append(
                 {
                     "setting": name,
@@ -190,8 +193,12 @@ def main() -> None:
     parser.add_argument("--sweep", action="store_true", help="sweep the untuned settings on the tune floors")
     parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the detector's input side")
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
+    parser.add_argument("--grid-points", type=int, default=0, help="--tune: the first N grid points (0: all)")
+    parser.add_argument("--sweep-values", type=int, default=0, help="--sweep: the first N values each (0: all)")
     parser.add_argument("--name", default="streams")
-    args = parser.parse_args()
+    args = arguments(
+        parser, sets="ie_tower,corridor", lengths="4,all", tune=True, sweep=True, grid_points=2, sweep_values=1
+    )
     model = ModelConfig(det_side=args.det_side, det_coarse_side=args.det_coarse_side)
     lengths = [None if v.strip() == "all" else int(v) for v in args.lengths.split(",")]
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
@@ -232,10 +239,11 @@ def main() -> None:
         cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py
         tune_set = ie_tower_sets(4)["tune floors (gallery: tune floors)"]
         if args.tune:
-            base, payload["tune_grid"] = tune(tune_set, cache, model)
+            base, payload["tune_grid"] = tune(tune_set, cache, model, args.grid_points)
             print("chosen", base, flush=True)
         if args.sweep:  # on whole walks, where how fast a belief may change and texts fade matters most
-            payload["sweep"] = sweep(ie_tower_sets(None)["tune floors (gallery: tune floors)"], base, cache, model)
+            whole_walks = ie_tower_sets(None)["tune floors (gallery: tune floors)"]
+            payload["sweep"] = sweep(whole_walks, base, cache, model, args.sweep_values)
         for length in lengths:
             for name, dataset in ie_tower_sets(length).items():
                 window = dataset / f"exclude_window{WINDOW}.csv"

@@ -28,6 +28,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "recognizer_finetune.py": ("recognizer_finetune.json", {"machine", "shipped_accuracy", "runs"}),
     "rerank_variants.py": ("rerank_variants.json", {"machine", "dataset", "runs"}),
     "serving.py": ("serving.json", {"machine", "map_images", "levels", "cli_seconds", "memory_peak_mb"}),
+    "streams.py": ("streams.json", {"machine", "stream_config", "tune_grid", "sweep", "runs"}),
     "synthetic.py": ("synthetic_smoke.json", {"machine", "preset", "render_s", "runs"}),
     "text_diff.py": ("text_diff.json", {"machine", "images_compared", "images_changed", "added", "dropped"}),
     "text_settings.py": ("text_settings.json", {"machine", "runs"}),
@@ -38,7 +39,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "train_synth.py --quiet --work RESULTS": ("synth_results.json", {"synth/s0", "synth+ie/s0"}),
     "vpr_runtime.py": ("vpr_runtime.json", {"machine", "export_s", "torch_ms", "onnxruntime_ms", "max_abs_diff"}),
 }
-ELSEWHERE = {"common.py", "scale.py", "streams.py"}  # not scripts / their smoke modes are issue 21's other parts
+ELSEWHERE = {"common.py", "scale.py"}  # not a script / its smoke mode comes with the map lifecycle work
 
 
 @pytest.fixture(scope="session")
