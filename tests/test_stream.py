@@ -139,6 +139,37 @@ def test_after_a_whole_walk_on_one_floor_a_lift_ride_moves_the_belief_within_a_f
     assert after[-1].posterior[view.floors.index(5)] > 0.95
 
 
+def test_the_belief_read_policy_skips_frames_while_sure_and_reads_after_a_floor_change():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view, StreamConfig(read_policy="belief", read_every=3))
+    reads = []
+    for t in range(9):  # floor 4, VPR agreeing: once the belief is sure, two of every three go unread
+        frame = retrieval(1, favour_floor=4, margin=0.1)
+        reads.append(fusion.wants_text(frame))
+        fusion.observe(f"f4-{t}", float(t), frame, [], read=reads[-1])
+    assert reads[0] and reads.count(True) < 6 and all(any(reads[i : i + 3]) for i in range(7))
+    assert fusion.wants_text(retrieval(1, favour_floor=5, margin=0.1))  # VPR now says floor 5: read
+    assert StreamFusion(reranker, view).wants_text(retrieval(1, favour_floor=4)) is True  # "always"
+    with pytest.raises(ValueError, match="read_policy"):
+        StreamConfig(read_policy="never")
+
+
+def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localizer, monkeypatch):
+    from textinplace.api import Extractor
+
+    reads = []
+    read = Extractor.read
+    monkeypatch.setattr(
+        Extractor, "read", lambda self, image, extraction: reads.append(1) or read(self, image, extraction)
+    )
+    stream = Stream(localizer, StreamConfig(read_policy="belief", read_confidence=0.5, read_every=4))
+    first = stream.push(draw_place(0, 2, jitter=6), 0.0)  # the plate "201": read, the belief is floor 2
+    answers = [stream.push(without_plate(1 + t % 2, 2), 1.0 + t) for t in range(7)]
+    assert first.floor == 2 and "201" in first.query_texts and all(a.floor == 2 for a in answers)
+    assert 2 <= len(reads) < 8  # the first frame and every 4th at least; not all of them
+    assert [a.seconds["sts"] == 0.0 for a in [first, *answers]].count(True) == 8 - len(reads)
+
+
 def test_timestamps_must_not_go_back():
     reranker, view = twin_map()
     fusion = StreamFusion(reranker, view)

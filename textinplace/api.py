@@ -71,13 +71,16 @@ class Extractor:
     def descriptor_dim(self) -> int:
         return self.backbone.descriptor_dim
 
-    def __call__(self, image: np.ndarray, known: Extraction | None = None) -> Extraction:
+    def __call__(self, image: np.ndarray, known: Extraction | None = None, read: bool = True) -> Extraction:
         """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` (M1 + VPR branch) and
         ``sts`` (the text branch, which may have run beside it).
 
         ``known``: this image's extraction by a configuration with the same :meth:`ModelConfig.text_settings`;
-        its texts and text-stage time are taken over and only the VPR branch runs.
+        its texts and text-stage time are taken over and only the VPR branch runs. ``read`` False: only
+        the VPR branch runs and no text is read (:meth:`read` reads it later).
         """
+        if not read:
+            known = Extraction(np.empty(0), [], {"sts": 0.0})
         start = time.perf_counter()
         beside = self._text_threads if known is None else None  # where the text branch runs, if not after
         reading = beside.submit(self._read, image, None) if beside and not self.backbone.shares_text else None
@@ -90,6 +93,11 @@ class Extractor:
             return Extraction(descriptor, known.texts, {**seconds, "sts": known.seconds["sts"]})
         texts, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared)
         return Extraction(descriptor, texts, seconds)
+
+    def read(self, image: np.ndarray, extraction: Extraction) -> Extraction:
+        """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read."""
+        texts, seconds = self._read(image, None)
+        return Extraction(extraction.descriptor, texts, {**extraction.seconds, "sts": seconds})
 
     def _read(self, image: np.ndarray, shared: list[torch.Tensor] | None) -> tuple[list[TextBox], float]:
         """The text branch on ``image`` (from M1's ``shared`` maps when the detector shares them): texts, seconds."""

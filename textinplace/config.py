@@ -16,6 +16,7 @@ ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
 NormalisationName = Literal["half", "imagenet"]
 AlternativesName = Literal["frame", "fused"]
+ReadPolicyName = Literal["always", "belief"]
 
 
 @dataclass(frozen=True)
@@ -267,6 +268,12 @@ class StreamConfig:
         first_frame_belief: rank a single frame (and a stream's first) with its own floor posterior
             (its top-K's similarity mass per floor and its texts' floor votes) as a stream ranks later
             frames; off: with the uniform belief before it, i.e. by its text scores alone.
+        read_policy: when a stream's frame is read (the text branch, most of a frame's cost): ``always``,
+            or ``belief``: not while the floor belief is at least ``read_confidence`` and the frame's own
+            VPR top-1 lies on the believed floor, but at least every ``read_every``-th frame (a stream's
+            first frame, and any frame after an uncertain or changing belief, are read).
+        read_confidence: with ``belief``, the belief at or above which a frame may go unread.
+        read_every: with ``belief``, the longest run of frames between two read ones (1: read every frame).
         frame_interval_s: the time step assumed for a frame pushed without a timestamp.
         max_frames: frames kept per stream (bounds the state).
     """
@@ -283,12 +290,19 @@ class StreamConfig:
     sequence_weight: float = 0.0
     sequence_radius_m: float = 15.0
     first_frame_belief: bool = True
+    read_policy: ReadPolicyName = "always"
+    read_confidence: float = 0.9
+    read_every: int = 4
     frame_interval_s: float = 1.0
     max_frames: int = 16
 
     def __post_init__(self):
         if self.alternatives not in ("frame", "fused"):
             raise ValueError(f"stream alternatives {self.alternatives!r}: choose frame or fused")
+        if self.read_policy not in ("always", "belief"):
+            raise ValueError(f"stream read_policy {self.read_policy!r}: choose always or belief")
+        if self.read_every < 1:
+            raise ValueError(f"stream read_every must be at least 1, got {self.read_every}")
 
 
 @dataclass(frozen=True)

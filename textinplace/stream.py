@@ -13,8 +13,10 @@ The fused score of a candidate is its text score (current and carried texts), th
 votes (as one frame), ``belief_weight`` times the floor belief in the candidate's floor and the place
 consistency; that score picks the answer, and the list goes on with the frame's own re-ranked order
 (``StreamConfig.alternatives``). A stream's first frame is answered exactly as one frame is
-(:func:`~textinplace.api.rank_one_frame`: with ``first_frame_belief``, its own floor posterior). Only texts that tell a floor in
-this map are carried ("0" misread on texture, "EXIT 2" seen on every floor are not).
+(:func:`~textinplace.api.rank_one_frame`: with ``first_frame_belief``, its own floor posterior). Only
+texts that tell a floor in this map are carried ("0" misread on texture, "EXIT 2" seen on every floor
+are not). With ``read_policy="belief"`` a frame is read only while the belief is unsure, the frame's
+VPR disagrees with it, or ``read_every`` frames have gone unread (:meth:`StreamFusion.wants_text`).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
 adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
@@ -86,6 +88,7 @@ class StreamFusion:
         self.belief = np.full(len(self.view.floors), 1.0 / max(1, len(self.view.floors)))
         self.memory: deque[FrameMemory] = deque(maxlen=self.config.max_frames)
         self.last_timestamp: float | None = None
+        self.unread = 0  # frames since the last one read
 
     def follow(self, reranker: Reranker, view: FloorView) -> None:
         """Go on over a map that grew (images appended, so remembered indices stay valid): the belief
@@ -105,6 +108,18 @@ class StreamFusion:
         """The time of a frame pushed without one: one ``frame_interval_s`` after the last."""
         return 0.0 if self.last_timestamp is None else self.last_timestamp + self.config.frame_interval_s
 
+    def wants_text(self, retrieval: Retrieval) -> bool:
+        """Whether the next frame, with this (K,) ``retrieval``, should be read (``config.read_policy``):
+        always, or with ``belief`` unless the belief so far is at least ``read_confidence``, the frame's
+        VPR top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread."""
+        config = self.config
+        if config.read_policy == "always" or not self.memory or self.unread + 1 >= config.read_every:
+            return True
+        believed = int(np.argmax(self.belief))
+        if self.belief[believed] < config.read_confidence or not len(retrieval.indices):
+            return True
+        return int(self.view.image_floors[retrieval.indices[0]]) != self.view.floors[believed]
+
     def observe(
         self,
         name: str,
@@ -112,11 +127,13 @@ class StreamFusion:
         retrieval: Retrieval,
         texts: Sequence[TextBox],
         reranker: Reranker | None = None,
+        read: bool = True,
     ) -> Fused:
         """Fuse one frame: its retrieval (top-K, best first) and the texts read in it.
 
         ``reranker``: this frame's, instead of the stream's (e.g. the map's without the images an
-        evaluation protocol leaves out, :meth:`~textinplace.api.Reranker.without`).
+        evaluation protocol leaves out, :meth:`~textinplace.api.Reranker.without`). ``read``: whether the
+        frame was read at all (its ``texts`` are then empty), for :meth:`wants_text`.
 
         Raises:
             ValueError: a timestamp earlier than the last frame's (the state is left as it was).
@@ -159,6 +176,7 @@ class StreamFusion:
         telling = tuple(t for t in query if reranker.floor_evidence.tells_floor(t))  # not "0", "EXIT 2"
         self.memory.append(FrameMemory(name, timestamp, telling, indices.copy(), weights))
         self.belief, self.last_timestamp = posterior, timestamp
+        self.unread = 0 if read else self.unread + 1
         return Fused(query, reranked, posterior, support)
 
     def _place_consistency(self, indices: np.ndarray, recent: Sequence[FrameMemory], timestamp: float) -> np.ndarray:
@@ -224,11 +242,18 @@ class Stream:
         if self.fusion.last_timestamp is not None and timestamp < self.fusion.last_timestamp:
             warnings.warn(f"{name}: skipped, its timestamp {timestamp} is before the last frame's", stacklevel=2)
             return None
+        deferred = not isinstance(frame, Extraction) and self.fusion.config.read_policy != "always"
         try:
-            extraction = frame if isinstance(frame, Extraction) else self.localizer.extractor(_image(frame))
+            image = None if isinstance(frame, Extraction) else _image(frame)
+            extraction = frame if image is None else self.localizer.extractor(image, read=not deferred)
         except (ImageLoadError, ValueError) as error:
             warnings.warn(f"{name}: skipped ({error}); the stream goes on", stacklevel=2)
             return None
+        read = True
+        if deferred:  # the VPR branch first: its retrieval decides whether the frame is read
+            read = self.fusion.wants_text(self.localizer.retrieve(extraction.descriptor, exclude))
+            if read:
+                extraction = self.localizer.extractor.read(image, extraction)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
             if self.fusion.reranker is not self.localizer.reranker:
                 self.fusion.follow(self.localizer.reranker, self.localizer.floor_view)
@@ -236,7 +261,7 @@ class Stream:
             retrieval = self.localizer.retrieve(extraction.descriptor, exclude)
             retrieved = time.perf_counter()
             left_out = self.localizer.reranker.without(exclude) if exclude else None  # learned without them too
-            fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts, left_out)
+            fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts, left_out, read)
             seconds = {"retrieval": retrieved - start, "fusion": time.perf_counter() - retrieved}
             return self.localizer.answer(
                 name,

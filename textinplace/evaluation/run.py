@@ -192,6 +192,7 @@ def evaluate(
                 confidence,
                 support,
                 s,
+                entry["stream_reads"],
             ) = _run_stream(
                 key,
                 streams.get(key),
@@ -250,6 +251,7 @@ def evaluate(
     }
     if stream:
         latency["fusion"] = round(1000.0 * float(np.mean(fusion_s)) if fusion_s else 0.0, 3)
+    reads = [read for p in per_query for read in p.get("stream_reads", ())]
     return {
         "dataset": str(dataset_dir),
         "num_queries": len(query_keys),
@@ -257,6 +259,7 @@ def evaluate(
         "threshold_m": threshold_m,
         "exclude": str(exclude) if exclude else None,
         "stream": stream,
+        "stream_frames_read": {"frames": len(reads), "read": int(sum(reads))} if stream else None,
         "floors": list(view.floors),
         "queries_with_text": int(sum(bool(p["query_texts"]) for p in per_query)),
         "queries_without_positive": int(sum(len(p) == 0 for p in positive_sets)),
@@ -274,20 +277,23 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
     exclusions, the frame keys, the floor posterior after each frame and the query, the answer's
-    confidence, the frames that supported it, the fusion's seconds per frame)."""
+    confidence, the frames that supported it, the fusion's seconds per frame, whether the read policy
+    read each frame and the query)."""
     fusion = StreamFusion(reranker, view, config.stream)
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
     vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
+    reads = []  # what the read policy reads (a frame it leaves unread gives no text)
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, texts):
         tick = time.perf_counter()
-        fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts)
+        reads.append(fusion.wants_text(retrieval))
+        fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
     ranking = retrievals[-1].indices[fused.reranked.order]
     single = retrievals[-1].indices[rank_one_frame(reranker, view, retrievals[-1], texts[-1], config.stream)[1].order]
     confidence = view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream)
     frames = [k for _, k, _ in items[:-1]]
-    return ranking, single, frames, posteriors, confidence, fused.support, seconds / len(items)
+    return ranking, single, frames, posteriors, confidence, fused.support, seconds / len(items), reads
