@@ -125,7 +125,7 @@ def _check_unique(names: list[str], what: str) -> None:
         raise LayoutError(f"{what}: {len(repeated)} repeated name(s), e.g. '{repeated[0]}'")
 
 
-def _write_atomically(out: Path, fill: Callable[[Path], None]) -> None:
+def write_folder_atomically(out: Path, fill: Callable[[Path], None]) -> None:
     """Call ``fill`` on a temporary sibling folder of ``out``, then rename it to ``out``."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise LayoutError(f"{out}: already exists and is not an empty folder; remove it or choose another")
@@ -229,7 +229,7 @@ def import_ie_tower(src: Path, out: Path, window: int = 5, link: bool = True, st
             writer.writerows((name_of[stream_frames[i]], database[j][1]) for i, j in stream_pairs)
         write_streams(tmp / STREAMS_FILE, streams)
 
-    _write_atomically(out, fill)
+    write_folder_atomically(out, fill)
     q_floors = np.array([f for _, f, _ in sides["query"]])
     db_floors = np.array([f for _, f, _ in sides["gallery"]])
     positives = q_floors[:, None] == db_floors[None, :]
@@ -355,7 +355,7 @@ def import_vpr_bench(
         {(i, j) for i, js in layout_sets.items() if i in truth for j in js},
         {(i, j) for i, js in truth.items() for j in js},
     )
-    _write_atomically(out, fill)
+    write_folder_atomically(out, fill)
     return {
         "queries": len(query_names),
         "database": len(database),
