@@ -153,14 +153,39 @@ def localize(
     ] = False,
     step: Annotated[float, typer.Option(help="--stream: seconds between frames (folder) or sampled (video)")] = 1.0,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] = False,
+    image_topic: Annotated[str | None, typer.Option(help="a bag: its image topic")] = None,
+    pose_topic: Annotated[str | None, typer.Option(help="a bag: its ground-truth poses (scores the run)")] = None,
+    tf: Annotated[tuple[str, str] | None, typer.Option(help="a bag: PARENT CHILD ground truth from /tf")] = None,
+    max_gap: MaxGap = 0.1,
+    out: Annotated[
+        Path | None, typer.Option(help="a bag: write the answers as a ROS 2 bag (.mcap, .db3, folder)")
+    ] = None,
+    reset_gap: Annotated[
+        float | None, typer.Option(help="a bag: start the stream over after a pause this long (s)")
+    ] = None,
+    threshold: Annotated[float, typer.Option(help="ground truth: correct within this many metres")] = 10.0,
+    camera_yaw: CameraYaw = 0.0,
+    floor: FloorOpt = None,
+    floor_height: Annotated[float | None, typer.Option(help="ground truth and answers: metres per floor")] = None,
+    floors: FloorsCsv = None,
 ) -> None:
     """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts.
 
-    With --stream, IMAGES is one folder of frames (in name order) or one video file, and each frame is
-    answered with the floor belief and texts carried over from the frames before it."""
+    With --stream, IMAGES is one folder of frames (in name order), one video file, or one ROS bag (a .bag,
+    a ROS 2 bag folder, a .db3/.mcap file; --image-topic), and each frame is answered with the floor
+    belief and texts carried over from the frames before it."""
     from textinplace.api import Localizer
+    from textinplace.recordings.bags import is_bag
 
     localizer = _run(Localizer, map_dir, _rerank(k, filters, score, fix_confusions))
+    if stream and len(images) == 1 and is_bag(images[0]):
+        truth = pose_topic or tf
+        options = {"camera_yaw_deg": camera_yaw, "threshold_m": threshold, "reset_gap_s": reset_gap, "top": top}
+        if floor_height is not None:
+            options["floor_height_m"] = floor_height
+        ground_truth = _run(_floors, floor, floor_height, floors) if truth else None
+        _localize_bag(localizer, images[0], (image_topic, pose_topic, tf, max_gap), out, ground_truth, options, as_json)
+        return
     if stream:
         _localize_stream(localizer, images, top, step, as_json)
         return
@@ -223,6 +248,43 @@ def _localize_stream(localizer, sources: list[Path], top: int, step: float, as_j
         print(json.dumps(answers, indent=2))
     else:
         console.print(table)
+
+
+def _localize_bag(localizer, bag: Path, topics, out, ground_truth, options: dict, as_json: bool) -> None:
+    """One fused answer per image of a bag; the answers bag and, with ground truth, the run's scores."""
+    from textinplace.evaluation.recording import localize_recording
+    from textinplace.recordings.bags import read_bag
+
+    image_topic, pose_topic, tf, max_gap = topics
+    if not image_topic:
+        _fail(ValueError(f"{bag} is a bag: say which images to localise with --image-topic"))
+    frames = read_bag(bag, image_topic, pose_topic, tf, max_gap)
+    result = _run(localize_recording, localizer, frames, out, ground_truth, **options)
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    table = Table(title=f"{bag} {image_topic}: one answer per frame, fused over the stream")
+    for column in ("t (s)", "floor", "confidence", "x", "y", "texts", "top image") + (
+        ("true floor", "error (m)") if ground_truth else ()
+    ):
+        table.add_column(column)
+    for a in result["answers"]:
+        row = [f"{a['t']:.2f}", str(a["floor"]), f"{a['confidence']:.2f}", f"{a['x']:.1f}", f"{a['y']:.1f}"]
+        row += [", ".join(a["texts"]) or "-", a["top"] or "-"]
+        if ground_truth:
+            row += [str(a["truth"]["floor"]), "-" if a["error_m"] is None else f"{a['error_m']:.1f}"]
+        table.add_row(*row)
+    console.print(table)
+    if out is not None:
+        console.print(f"wrote {result['messages']} answers to {out} (/textinplace/pose, /textinplace/floor)")
+    if ground_truth:
+        error, skipped = result["position_error_m"], result["selection"]["dropped"]["without_pose"]
+        console.print(
+            f"R@1 {result['recall_at_1']:.1f} % over {result['answered']} frames, floor right "
+            f"{result['floor_accuracy']:.1f} %, position error median {error['median']} m, mean {error['mean']} m; "
+            f"{skipped} frames without a ground-truth pose skipped",
+            highlight=False,
+        )
 
 
 def print_results(result: dict) -> None:
@@ -340,6 +402,155 @@ def import_vpr_bench_command(
         f"{out}: {counts['queries']} queries, {counts['database']} database images; "
         f"ground truth reproduced for {counts['queries_matching_gt']} queries"
     )
+
+
+EveryM = Annotated[float, typer.Option(help="keep a frame every N metres moved (0 and --every-deg 0: every frame)")]
+EveryDeg = Annotated[float, typer.Option(help="... or every N degrees turned")]
+Blur = Annotated[float, typer.Option(help="drop frames whose variance of the Laplacian is below this (0: keep)")]
+CameraYaw = Annotated[float, typer.Option(help="degrees added to every heading (a camera looking left: 90)")]
+FloorOpt = Annotated[int | None, typer.Option("--floor", help="the whole run is on this floor")]
+FloorHeight = Annotated[float | None, typer.Option(help="floor = round((z - z0) / H), z0 the first pose's height")]
+FloorsCsv = Annotated[Path | None, typer.Option("--floors", help="CSV of time ranges: start,end,floor (seconds)")]
+MaxGap = Annotated[float, typer.Option(help="seconds: an image with no pose this near is skipped")]
+Up = Annotated[str, typer.Option(help="the world's up axis: z, y or -y")]
+Scale = Annotated[float, typer.Option(help="metres per unit of the model")]
+Step = Annotated[float, typer.Option(help="seconds between frames (the file has no time)")]
+
+
+def _floors(floor: int | None, floor_height: float | None, floors: Path | None):
+    from textinplace.recordings.selection import FloorRule, read_floor_ranges
+
+    return FloorRule(floor, floor_height, read_floor_ranges(floors) if floors else ())
+
+
+def _recording_options():
+    """The options every ``import <recording>`` command takes after its reader's own: (name, annotation, default)."""
+    from textinplace.recordings.selection import SelectionConfig
+
+    defaults = SelectionConfig()
+    return [
+        ("side", Annotated[str, typer.Option(help="database (a mapping run) or queries (+ streams.csv)")], "database"),
+        ("every_m", EveryM, defaults.every_m),
+        ("every_deg", EveryDeg, defaults.every_deg),
+        ("blur", Blur, defaults.blur_threshold),
+        ("camera_yaw", CameraYaw, 0.0),
+        ("floor", FloorOpt, None),
+        ("floor_height", FloorHeight, None),
+        ("floors", FloorsCsv, None),
+        ("stream_length", Annotated[int, typer.Option(help="queries: frames before each query in streams.csv")], 4),
+    ]
+
+
+def recording_import(name: str):
+    """Register ``import NAME``: the decorated reader's arguments (it returns frames) plus the selection's
+    options, then :func:`~textinplace.recordings.runs.write_run` into OUT."""
+    import functools
+    import inspect
+
+    def register(read):
+        shared = _recording_options()
+        own = list(inspect.signature(read, eval_str=True).parameters.values())
+        out = inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Path)
+        extra = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=a) for n, a, d in shared]
+        positional = [p for p in own if p.default is inspect.Parameter.empty]
+        options = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if p not in positional]
+        parameters = positional + [out] + options + extra
+
+        @functools.wraps(read)
+        def command(**kwargs) -> None:
+            from textinplace.recordings.runs import write_run
+            from textinplace.recordings.selection import SelectionConfig
+
+            run = {n: kwargs.pop(n) for n, _, _ in shared}
+            target = kwargs.pop("out")
+            selection = _run(SelectionConfig, run["every_m"], run["every_deg"], run["blur"], run["camera_yaw"])
+            floors = _run(_floors, run["floor"], run["floor_height"], run["floors"])
+            source = " ".join(str(kwargs[p.name]) for p in positional)
+            frames = read(**kwargs)
+            report = _run(write_run, frames, target, source, run["side"], selection, floors, run["stream_length"])
+            console.print(f"{target}: {report['summary']}", highlight=False)
+
+        command.__signature__ = inspect.Signature(parameters)
+        command.__annotations__ = {p.name: p.annotation for p in parameters} | {"return": None}
+        import_app.command(name)(command)
+        return read
+
+    return register
+
+
+@recording_import("rosbag")
+def import_rosbag_command(
+    bag: Annotated[Path, typer.Argument(help="a ROS 1 .bag, a ROS 2 bag folder, or a .db3/.mcap file")],
+    image_topic: Annotated[str, typer.Option(help="sensor_msgs/Image or CompressedImage topic")] = "",
+    pose_topic: Annotated[str | None, typer.Option(help="nav_msgs/Odometry or geometry_msgs/Pose*Stamped")] = None,
+    tf: Annotated[tuple[str, str] | None, typer.Option(help="PARENT CHILD: the camera's pose from /tf")] = None,
+    max_gap: MaxGap = 0.1,
+):
+    """A robot's ROS bag -> OUT/database (or queries) in the layout: keyframes, poses, floors."""
+    from textinplace.recordings.bags import read_bag
+
+    if not image_topic:
+        _fail(ValueError("--image-topic is required"))
+    if not (pose_topic or tf):
+        _fail(ValueError("give --pose-topic or --tf PARENT CHILD: a map needs each image's pose"))
+    return read_bag(bag, image_topic, pose_topic, tf, max_gap)
+
+
+@recording_import("tum")
+def import_tum_command(
+    trajectory: Annotated[Path, typer.Argument(help="timestamp tx ty tz qx qy qz qw per line")],
+    images: Annotated[Path, typer.Argument(help="a folder of <timestamp>.png/.jpg, or a video")],
+    max_gap: MaxGap = 0.1,
+    video_start: Annotated[float | None, typer.Option(help="a video's first frame in the trajectory's clock")] = None,
+    up: Up = "z",
+):
+    """A TUM trajectory with its images or video -> the layout."""
+    from textinplace.recordings.files import read_tum
+
+    return read_tum(trajectory, images, max_gap, video_start, up)
+
+
+@recording_import("colmap")
+def import_colmap_command(
+    images_txt: Annotated[Path, typer.Argument(help="a COLMAP text model's images.txt")],
+    image_dir: Annotated[Path, typer.Argument(help="the folder its image names are relative to")],
+    step: Step = 1.0,
+    up: Up = "-y",
+    scale: Scale = 1.0,
+):
+    """A COLMAP model (world-to-camera, wxyz) -> the layout."""
+    from textinplace.recordings.files import read_colmap
+
+    return read_colmap(images_txt, image_dir, step, up, scale)
+
+
+@recording_import("nerfstudio")
+def import_nerfstudio_command(
+    transforms: Annotated[Path, typer.Argument(help="nerfstudio's transforms.json")],
+    step: Step = 1.0,
+    up: Up = "z",
+    scale: Scale = 1.0,
+):
+    """A nerfstudio capture (camera-to-world, OpenGL axes) -> the layout."""
+    from textinplace.recordings.files import read_nerfstudio
+
+    return read_nerfstudio(transforms, step, up, scale)
+
+
+@recording_import("stray")
+def import_stray_command(folder: Annotated[Path, typer.Argument(help="holds rgb.mp4 and odometry.csv")]):
+    """A Stray Scanner export (ARKit poses) -> the layout."""
+    from textinplace.recordings.files import read_stray
+
+    return read_stray(folder)
+
+
+@recording_import("record3d")
+def import_record3d_command(folder: Annotated[Path, typer.Argument(help="holds metadata.json and rgbd/")]):
+    """A Record3D export (ARKit poses) -> the layout."""
+    from textinplace.recordings.files import read_record3d
+
+    return read_record3d(folder)
 
 
 @app.command("spot-eval")
