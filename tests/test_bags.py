@@ -271,3 +271,31 @@ def test_round_trip_bag_to_map_to_answers_bag(recorded, tmp_path):
         ],
     )
     assert again.exit_code == 2 and "already exists" in again.output
+
+
+def test_benchmark_smoke_runs_and_writes_its_figures(tmp_path):
+    """benchmarks/recordings.py --smoke: drawn scenes through bags, import, map, stream and eval."""
+    import os
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    env = os.environ | {"TEXTINPLACE_WORK": str(tmp_path), "PYTHONPATH": str(repo), "TEXTINPLACE_THREADS": "1"}
+    name = "recordings_smoke_test"
+    try:
+        done = subprocess.run(
+            [sys.executable, "benchmarks/recordings.py", "--smoke", "--name", name],
+            cwd=repo,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert done.returncode == 0, done.stderr[-2000:]
+        result = json.loads((repo / "benchmarks" / "results" / f"{name}.json").read_text())
+    finally:
+        for suffix in (".json", ".md"):
+            (repo / "benchmarks" / "results" / f"{name}{suffix}").unlink(missing_ok=True)
+    assert result["queries"] == result["answers_written"] == 6
+    assert 0 < result["import_s"] < result["build_map_s"]
+    assert result["r1_difference_queries"] <= 1

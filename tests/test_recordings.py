@@ -140,6 +140,8 @@ def test_a_z_jump_changes_the_floor_and_is_reported(tmp_path):
     assert [pose.floor for _, pose, _ in kept] == [0, 1]  # the same spot, kept again on the new floor
     assert summary.floor_changes == [{"t": 3.0, "from": 0, "to": 1, "z_from": 0.1, "z_to": pytest.approx(3.7)}]
     assert "floor 0 -> 1 at t=3.0 s (z 0.10 -> 3.70 m)" in summary.line()
+    zero = FloorRule(floor_height_m=3.5, floor_zero_m=-3.4)  # floor 0 is a floor below where the run starts
+    assert [p.floor for _, p, _ in select_frames(walk_frames(poses), SelectionConfig(), zero, Summary())] == [1, 2]
     table = tmp_path / "floors.csv"
     table.write_text("start,end,floor\n0,2.5,4\n2.5,4,5\n")
     ranges = Summary()
@@ -166,6 +168,10 @@ def test_write_run_is_all_or_nothing(tmp_path):
     ]
     streams = read_streams(tmp_path / "run")
     assert streams[dataset[3].name].seconds == (3.0, 2.0, 1.0)
+    paused = [(t + (10.0 if t >= 2 else 0.0), pose) for t, pose in poses]  # a 11 s pause before the third frame
+    write_run(walk_frames(paused), tmp_path / "paused", "test", side="queries", stream_gap_s=5.0)
+    paused_streams = read_streams(tmp_path / "paused")
+    assert [len(paused_streams[n].frames) for n in sorted(paused_streams)] == [0, 1, 0, 1]
     assert report["selection"]["kept"] == 4 and json.loads((tmp_path / "run" / "import.json").read_text()) == report
 
     def failing():
@@ -310,3 +316,17 @@ def test_a_capture_imports_into_the_layout(tmp_path):
     assert report["selection"]["kept"] == 4
     poses = [parse_pose(p) for p in sorted((tmp_path / "map" / "database").iterdir())]
     assert [(p.x, p.floor, p.heading) for p in poses] == [(float(t), 1, 90.0) for t in range(4)]
+    from typer.testing import CliRunner
+
+    from textinplace.cli import app
+
+    args = ["import", "tum", str(tmp_path / "traj.txt"), str(tmp_path / "rgb"), str(tmp_path / "cli")]
+    result = CliRunner().invoke(app, args + ["--every-m", "1.5", "--floor", "4", "--camera-yaw", "-90"])
+    assert result.exit_code == 0, result.output
+    assert (
+        "kept 2 of 4 frames (floor 4: 2); dropped 0 without a pose, 0 outside the floors table, 2 near" in result.output
+    )
+    poses = [parse_pose(p) for p in sorted((tmp_path / "cli" / "database").iterdir())]
+    assert [(p.x, p.floor, p.heading) for p in poses] == [(0.0, 4, 0.0), (2.0, 4, 0.0)]
+    bad = CliRunner().invoke(app, args[:-1] + [str(tmp_path / "cli2"), "--floor", "1", "--floor-height", "3"])
+    assert bad.exit_code == 2 and "not several" in bad.output

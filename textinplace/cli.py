@@ -189,6 +189,8 @@ def localize(
     if stream:
         _localize_stream(localizer, images, top, step, as_json)
         return
+    if any(is_bag(image) for image in images):
+        _fail(ValueError("a bag is a stream of frames: localise it with --stream --image-topic TOPIC"))
     answers = [_run(localizer.localize, image, top) for image in images]
     if as_json:
         print(json.dumps([a.to_dict() for a in answers], indent=2))
@@ -417,10 +419,10 @@ Scale = Annotated[float, typer.Option(help="metres per unit of the model")]
 Step = Annotated[float, typer.Option(help="seconds between frames (the file has no time)")]
 
 
-def _floors(floor: int | None, floor_height: float | None, floors: Path | None):
+def _floors(floor: int | None, floor_height: float | None, floors: Path | None, floor_zero: float | None = None):
     from textinplace.recordings.selection import FloorRule, read_floor_ranges
 
-    return FloorRule(floor, floor_height, read_floor_ranges(floors) if floors else ())
+    return FloorRule(floor, floor_height, read_floor_ranges(floors) if floors else (), floor_zero)
 
 
 def _recording_options():
@@ -437,8 +439,13 @@ def _recording_options():
         ("floor", FloorOpt, None),
         ("floor_height", FloorHeight, None),
         ("floors", FloorsCsv, None),
+        ("floor_zero", Annotated[float | None, typer.Option(help="--floor-height: z of floor 0 (default: z0)")], None),
         ("stream_length", Annotated[int, typer.Option(help="queries: frames before each query in streams.csv")], 4),
     ]
+
+
+def _is_option(annotation) -> bool:
+    return any(isinstance(m, typer.models.OptionInfo) for m in getattr(annotation, "__metadata__", ()))
 
 
 def recording_import(name: str):
@@ -450,9 +457,12 @@ def recording_import(name: str):
     def register(read):
         shared = _recording_options()
         own = list(inspect.signature(read, eval_str=True).parameters.values())
-        out = inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Path)
+        target = Annotated[
+            Path, typer.Argument(help="where the run goes: OUT/database or OUT/queries, OUT/import.json")
+        ]
+        out = inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=target)
         extra = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=a) for n, a, d in shared]
-        positional = [p for p in own if p.default is inspect.Parameter.empty]
+        positional = [p for p in own if p.default is inspect.Parameter.empty and not _is_option(p.annotation)]
         options = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if p not in positional]
         parameters = positional + [out] + options + extra
 
@@ -464,7 +474,7 @@ def recording_import(name: str):
             run = {n: kwargs.pop(n) for n, _, _ in shared}
             target = kwargs.pop("out")
             selection = _run(SelectionConfig, run["every_m"], run["every_deg"], run["blur"], run["camera_yaw"])
-            floors = _run(_floors, run["floor"], run["floor_height"], run["floors"])
+            floors = _run(_floors, run["floor"], run["floor_height"], run["floors"], run["floor_zero"])
             source = " ".join(str(kwargs[p.name]) for p in positional)
             frames = read(**kwargs)
             report = _run(write_run, frames, target, source, run["side"], selection, floors, run["stream_length"])
@@ -481,7 +491,7 @@ def recording_import(name: str):
 @recording_import("rosbag")
 def import_rosbag_command(
     bag: Annotated[Path, typer.Argument(help="a ROS 1 .bag, a ROS 2 bag folder, or a .db3/.mcap file")],
-    image_topic: Annotated[str, typer.Option(help="sensor_msgs/Image or CompressedImage topic")] = "",
+    image_topic: Annotated[str, typer.Option(help="sensor_msgs/Image or CompressedImage topic")],
     pose_topic: Annotated[str | None, typer.Option(help="nav_msgs/Odometry or geometry_msgs/Pose*Stamped")] = None,
     tf: Annotated[tuple[str, str] | None, typer.Option(help="PARENT CHILD: the camera's pose from /tf")] = None,
     max_gap: MaxGap = 0.1,
@@ -489,8 +499,6 @@ def import_rosbag_command(
     """A robot's ROS bag -> OUT/database (or queries) in the layout: keyframes, poses, floors."""
     from textinplace.recordings.bags import read_bag
 
-    if not image_topic:
-        _fail(ValueError("--image-topic is required"))
     if not (pose_topic or tf):
         _fail(ValueError("give --pose-topic or --tf PARENT CHILD: a map needs each image's pose"))
     return read_bag(bag, image_topic, pose_topic, tf, max_gap)

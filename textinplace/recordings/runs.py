@@ -1,7 +1,7 @@
 """A recording's selected frames written as one side of the evaluation layout, all or nothing.
 
 ``OUT/database/`` (a mapping run) or ``OUT/queries/`` plus ``OUT/streams.csv`` (a query run: each
-query's stream is the frames kept before it), images named ``@x@y@floor@heading@NNNNNN_name@.jpg``,
+query's stream is the frames kept before it), images named ``@x@y@floor@heading@NNNNNN_name@.jpg`` (or ``.png``),
 and ``OUT/import.json``: the source and the selection's summary. ``OUT`` appears only when complete.
 """
 
@@ -30,7 +30,9 @@ def write_run(
     selection: SelectionConfig | None = None,
     floors: FloorRule | None = None,
     stream_length: int = 4,
+    stream_gap_s: float | None = None,
     quality: int = 95,
+    suffix: str = ".jpg",
 ) -> dict:
     """Select ``frames`` (:func:`~textinplace.recordings.selection.select_frames`) and write them to ``out``.
 
@@ -38,6 +40,8 @@ def write_run(
         source: what the frames came from, for ``import.json`` and messages.
         side: ``database`` or ``queries``.
         stream_length: queries: how many kept frames before each query its stream lists.
+        stream_gap_s: queries: a pause longer than this starts a new stream (no frame before it is listed).
+        suffix: ``.jpg`` (at ``quality``) or ``.png`` (lossless: the frames exactly as the recording decoded them).
 
     Returns:
         ``import.json``'s content: ``{"source", "side", "selection": Summary.to_dict(), "summary": line}``.
@@ -45,6 +49,8 @@ def write_run(
     Raises:
         RecordingError: no frame kept (the message says why they were dropped); LayoutError: a non-empty ``out``.
     """
+    if suffix not in (".jpg", ".png"):
+        raise ValueError(f"image suffix {suffix!r}: choose .jpg or .png")
     if side not in SIDES:
         raise ValueError(f"side {side!r}: choose database or queries")
     if stream_length < 0:
@@ -58,15 +64,17 @@ def write_run(
         folder.mkdir()
         kept: list[tuple[str, float]] = []
         for frame, pose, image in select_frames(frames, selection, floors, summary):
-            name = format_name(pose, f"{len(kept):06d}_{frame.name}")
-            Image.fromarray(image).save(folder / name, quality=quality)
+            name = format_name(pose, f"{len(kept):06d}_{frame.name}", suffix)
+            Image.fromarray(image).save(folder / name, quality=quality)  # PNG ignores the quality
             kept.append((name, frame.timestamp))
         if not kept:
             raise RecordingError(f"{source}: no frame kept: {summary.line()}")
         if side == "queries":
-            rows = []
+            rows, start = [], 0
             for i, (name, t) in enumerate(kept):
-                before = [(n, t - s) for n, s in kept[max(0, i - stream_length) : i] if s < t]
+                if stream_gap_s is not None and i and t - kept[i - 1][1] > stream_gap_s:
+                    start = i
+                before = [(n, t - s) for n, s in kept[max(start, i - stream_length) : i] if s < t]
                 rows.append((name, [n for n, _ in before], [s for _, s in before]))
             write_streams(tmp / STREAMS_FILE, rows)
         report.update(source=source, side=side, selection=summary.to_dict(), summary=summary.line())

@@ -10,7 +10,7 @@ walkthroughs, 1280x720): it drops 2 % of them, and 12 / 16 / 24 % of the same fr
 threshold catches only badly blurred frames; ``python benchmarks/recordings.py --blur`` reruns it).
 
 Floors, which no recording carries: one floor for the whole run, ``round((z - z0) / floor_height_m)``
-with z0 the first pose's height, or a table of time ranges; every floor change along the run (a lift
+with z0 the first pose's height (or a given one), or a table of time ranges; every floor change along the run (a lift
 ride shows as a z jump) is reported with its time and heights.
 """
 
@@ -57,12 +57,14 @@ class SelectionConfig:
 
 @dataclass(frozen=True)
 class FloorRule:
-    """How frames get their floor: ``floor`` for the whole run, ``floor_height_m`` from z, or ``ranges``
-    of (start s, end s, floor), first match; at most one of them (none: floor 0)."""
+    """How frames get their floor: ``floor`` for the whole run, ``floor_height_m`` from z (floor 0 at
+    ``floor_zero_m``, default the first pose's height), or ``ranges`` of (start s, end s, floor), first
+    match; at most one of them (none: floor 0)."""
 
     floor: int | None = None
     floor_height_m: float | None = None
     ranges: tuple[tuple[float, float, int], ...] = ()
+    floor_zero_m: float | None = None
 
     def __post_init__(self):
         given = [self.floor is not None, self.floor_height_m is not None, bool(self.ranges)]
@@ -174,7 +176,7 @@ def select_frames(
             summary.without_pose += 1
             continue
         position = frame.pose[:3, 3]
-        z0 = position[2] if z0 is None else z0
+        z0 = (position[2] if floors.floor_zero_m is None else floors.floor_zero_m) if z0 is None else z0
         floor = floors.floor_at(frame.timestamp, position[2], z0)
         if floor is None:
             summary.without_floor += 1
