@@ -104,7 +104,7 @@ def image_message(t: float, image: np.ndarray, encoding: str = "rgb8"):
         encoding=encoding,
         is_bigendian=0,
         step=image.nbytes // height,
-        data=image.reshape(-1),
+        data=np.ascontiguousarray(image).view(np.uint8).reshape(-1),
     )
 
 
@@ -167,6 +167,26 @@ def test_bad_bags_say_what_is_wrong(tmp_path):
             list(read_bag(broken, "/camera/image_raw", pose_topic="/odom"))
     with pytest.raises(RecordingError, match="already exists"):
         write_bag(bag, frames)
+
+
+def test_mono16_and_bayer_images(tmp_path):
+    rgb = np.zeros((64, 64, 3), np.uint8)
+    rgb[..., 0] = 200  # red
+    rgb[..., 2] = 30
+    grey = np.linspace(0, 255, 64 * 64).reshape(64, 64).astype(np.uint8)
+    mono16 = grey.astype(np.uint16) * 257
+    mosaic = np.zeros((64, 64), np.uint8)  # RGGB: red at even rows and columns, blue at odd ones, green between
+    mosaic[0::2, 0::2], mosaic[1::2, 1::2] = rgb[0::2, 0::2, 0], rgb[1::2, 1::2, 2]
+    messages = [
+        ("/mono16", "sensor_msgs/msg/Image", 1.0, image_message(1.0, mono16, "mono16")),
+        ("/bayer", "sensor_msgs/msg/Image", 1.0, image_message(1.0, mosaic, "bayer_rggb8")),
+    ]
+    bag = ros2_bag(tmp_path / "raw", messages)
+    (wide,) = read_bag(bag, "/mono16")
+    assert np.abs(wide.load()[..., 1].astype(int) - grey).max() <= 1
+    (bayer,) = read_bag(bag, "/bayer")
+    colour = bayer.load()[8:-8, 8:-8].reshape(-1, 3).mean(axis=0)
+    assert colour == pytest.approx([200, 0, 30], abs=3)  # red stays red: the pattern is read the right way round
 
 
 def test_unsupported_encoding_is_named(tmp_path):

@@ -68,9 +68,10 @@ def localize_recording(
     stream = Stream(localizer)
     answers: list[dict] = []
     writer = AnswerWriter(out) if out is not None else None
-    last_t = None
+    last_t, pushed = None, 0
     with writer or nullcontext():
         for frame, truth, image in items:
+            pushed += 1
             if reset_gap_s is not None and last_t is not None and frame.timestamp - last_t > reset_gap_s:
                 stream.reset()
             last_t = frame.timestamp
@@ -96,7 +97,7 @@ def localize_recording(
                 entry |= _score(truth, best, entry, threshold_m)
             answers.append(entry)
     result = {
-        "frames": summary.frames if ground_truth is not None else len(answers),
+        "frames": summary.frames if ground_truth is not None else pushed,
         "answered": len(answers),
         "answers": answers,
         "bag": None if out is None else str(out),
