@@ -113,7 +113,6 @@ def read_frames(source: str | Path, step_s: float = 1.0):
     Raises:
         ImageLoadError: a source that is neither a folder of images nor a readable video.
     """
-    import cv2
 
     from textinplace.datasets.layout import IMAGE_SUFFIXES
 
@@ -129,19 +128,31 @@ def read_frames(source: str | Path, step_s: float = 1.0):
         return
     if source.suffix.lower() not in VIDEO_SUFFIXES or not source.is_file():
         raise ImageLoadError(f"{source}: expected a folder of images or a video file ({', '.join(VIDEO_SUFFIXES)})")
-    capture = cv2.VideoCapture(str(source))
+    next_s = 0.0
+    for seconds, index, frame in video_frames(source):
+        if seconds + 1e-6 >= next_s:
+            yield f"{source.name}#{index}", seconds, frame
+            next_s = seconds + step_s
+
+
+def video_frames(video: str | Path, start_s: float = 0.0):
+    """(seconds since ``start_s``, index, RGB uint8 (H, W, 3)) of every frame of a video, in order (OpenCV).
+
+    Raises:
+        ImageLoadError: a file OpenCV cannot open.
+    """
+    import cv2
+
+    capture = cv2.VideoCapture(str(video))
     if not capture.isOpened():
-        raise ImageLoadError(f"{source}: OpenCV cannot open this video")
-    next_s, index = 0.0, 0
+        raise ImageLoadError(f"{video}: OpenCV cannot open this video")
+    index = 0
     try:
         while True:
             ok, frame = capture.read()
             if not ok:
                 break
-            seconds = capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
-            if seconds + 1e-6 >= next_s:
-                yield f"{source.name}#{index}", seconds, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-                next_s = seconds + step_s
+            yield start_s + capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, index, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
             index += 1
     finally:
         capture.release()

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from textinplace.datasets.layout import IMAGE_SUFFIXES
-from textinplace.images import VIDEO_SUFFIXES, load_image
+from textinplace.images import VIDEO_SUFFIXES, load_image, video_frames
 from textinplace.recordings.conventions import (
     invert_pose,
     opengl_to_opencv,
@@ -73,29 +73,6 @@ def read_tum_trajectory(path: str | Path) -> PoseTrack:
         raise RecordingError(f"{path}: no poses (lines 'timestamp tx ty tz qx qy qz qw')")
     table = np.stack(rows)
     return PoseTrack(table[:, 0], table[:, 1:4], table[:, 4:8], str(path))
-
-
-def video_frames(video: Path, start_s: float = 0.0) -> Iterator[tuple[float, int, np.ndarray]]:
-    """(seconds since ``start_s``, index, RGB (H, W, 3)) of every frame of a video, in order.
-
-    Raises:
-        RecordingError: a file OpenCV cannot open.
-    """
-    import cv2
-
-    capture = cv2.VideoCapture(str(video))
-    if not capture.isOpened():
-        raise RecordingError(f"{video}: OpenCV cannot open this video")
-    index = 0
-    try:
-        while True:
-            ok, frame = capture.read()
-            if not ok:
-                break
-            yield start_s + capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0, index, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-            index += 1
-    finally:
-        capture.release()
 
 
 def _decoded(image: np.ndarray):
