@@ -226,7 +226,7 @@ def recorded(tmp_path_factory):
     from textinplace.recordings.selection import FloorRule, SelectionConfig
 
     root = tmp_path_factory.mktemp("recorded")
-    mapping = write_bag(root / "mapping.mcap", walk(0))
+    mapping = write_bag(root / "mapping.db3", walk(0))  # the query bag is an MCAP folder
     every = SelectionConfig(every_m=0.0, every_deg=0.0, blur_threshold=0.0)
     rule = FloorRule(floor_height_m=FLOOR_M)
     write_run(read_bag(mapping, "/camera/image_raw", "/odom"), root / "mapped", "mapping", floors=rule)
@@ -291,6 +291,24 @@ def test_round_trip_bag_to_map_to_answers_bag(recorded, tmp_path):
         ],
     )
     assert again.exit_code == 2 and "already exists" in again.output
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes((recorded / "query" / "bag.mcap").read_bytes()[:50_000])
+    half = tmp_path / "half.mcap"
+    failed = CliRunner().invoke(
+        app,
+        [
+            "localize",
+            str(recorded / "map"),
+            str(broken),
+            "--stream",
+            "--image-topic",
+            "/camera/image_raw",
+            "--out",
+            str(half),
+        ],
+    )
+    assert failed.exit_code == 2 and "broken.mcap: cannot read this bag" in failed.output
+    assert not half.exists() and not list(tmp_path.glob(".half*"))  # no answers bag half-written
 
 
 def test_benchmark_smoke_runs_and_writes_its_figures(tmp_path):
