@@ -318,22 +318,22 @@ def test_benchmark_smoke_runs_and_writes_its_figures(tmp_path):
     import sys
 
     repo = Path(__file__).resolve().parents[1]
-    env = os.environ | {"TEXTINPLACE_WORK": str(tmp_path), "PYTHONPATH": str(repo), "TEXTINPLACE_THREADS": "1"}
-    name = "recordings_smoke_test"
-    try:
-        done = subprocess.run(
-            [sys.executable, "benchmarks/recordings.py", "--smoke", "--name", name],
-            cwd=repo,
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert done.returncode == 0, done.stderr[-2000:]
-        result = json.loads((repo / "benchmarks" / "results" / f"{name}.json").read_text())
-    finally:
-        for suffix in (".json", ".md"):
-            (repo / "benchmarks" / "results" / f"{name}{suffix}").unlink(missing_ok=True)
+    env = os.environ | {
+        "TEXTINPLACE_SMOKE": str(tmp_path),  # under --smoke, benchmarks/common.py works and writes here
+        "TEXTINPLACE_RESULTS": str(tmp_path),
+        "PYTHONPATH": str(repo),
+        "TEXTINPLACE_THREADS": "1",
+    }
+    done = subprocess.run(
+        [sys.executable, "benchmarks/recordings.py", "--smoke"],
+        cwd=repo,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads((tmp_path / "recordings_smoke.json").read_text())
     assert result["queries"] == result["answers_written"] == 6
     assert 0 < result["import_s"] < result["build_map_s"]
     assert result["r1_difference_queries"] <= 1

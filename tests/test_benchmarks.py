@@ -39,7 +39,8 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "train_synth.py --quiet --work RESULTS": ("synth_results.json", {"synth/s0", "synth+ie/s0"}),
     "vpr_runtime.py": ("vpr_runtime.json", {"machine", "export_s", "torch_ms", "onnxruntime_ms", "max_abs_diff"}),
 }
-ELSEWHERE = {"common.py", "scale.py"}  # not a script / its smoke mode comes with the map lifecycle work
+# not a script / its smoke mode comes with the map lifecycle work / its smoke run is tests/test_bags.py's
+ELSEWHERE = {"common.py", "scale.py", "recordings.py"}
 
 
 @pytest.fixture(scope="session")
