@@ -20,7 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import DATA, SMOKE_BUILDING, WORK, arguments, command, markdown_table, require, write
+from common import DATA, WORK, arguments, command, markdown_table, require, write
 
 from textinplace.config import ModelConfig, num_threads
 from textinplace.evaluation.spot_eval import evaluate_spotter
@@ -87,8 +87,8 @@ def main() -> None:
     if args.train_dir is None:
         parser.error("--train-dir is required (the train-text output folder)")
     if args.smoke and not (args.train_dir / "report.json").is_file():  # the docstring's train-text, tiny
-        words, scenes = str(require(DATA / "icdar2015-word-train")), str(SMOKE_BUILDING)
-        train_text = ["train-text", words, "--out", str(args.train_dir), "--scenes", scenes, "--epochs", "1"]
+        words = str(require(DATA / "icdar2015-word-train"))
+        train_text = ["train-text", words, "--out", str(args.train_dir), "--epochs", "1"]
         textinplace = Path(sys.executable).with_name("textinplace")
         subprocess.run([str(textinplace), *train_text, "--pairs", "4", "--det-side", str(args.det_side)], check=True)
     report = json.loads((args.train_dir / "report.json").read_text())

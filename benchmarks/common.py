@@ -157,7 +157,7 @@ def arguments(parser: argparse.ArgumentParser, **smoke) -> argparse.Namespace:
 
 def pose_class_options(parser: argparse.ArgumentParser) -> None:
     """``--cell-m`` and ``--heading-deg``: the classes of a rendered building (M = 3 m, alpha = 90 degrees:
-    four keyframes 0.75 m apart share one); the smoke building's keyframes are 8 m apart, so under
+    four keyframes 0.75 m apart share one); the smoke building's keyframes are 10 m apart, so under
     ``--smoke`` a class is a 30 m cell of one floor, every heading."""
     parser.add_argument("--cell-m", type=float, default=3.0, help="class cell side M (m)")
     parser.add_argument("--heading-deg", type=float, default=90.0, help="class heading range alpha (degrees)")
@@ -167,20 +167,20 @@ def pose_class_options(parser: argparse.ArgumentParser) -> None:
 
 def synth_preset(name: str):
     """A ``textinplace.synth`` preset by name; ``smoke`` is the smoke mode's building (``tiny``, keyframes
-    8 m apart: 2 floors, 24 database views, ~15 queries)."""
+    10 m apart: 2 floors, 16 database views, ~15 queries)."""
     from textinplace.synth import resolve_config
 
     return (
-        resolve_config("tiny", name="smoke", database_spacing_m=8.0, query_spacing_m=9.0) if name == "smoke" else name
+        resolve_config("tiny", name="smoke", database_spacing_m=10.0, query_spacing_m=10.0) if name == "smoke" else name
     )
 
 
 def make_smoke_data(root: Path = SMOKE) -> Path:
     """The smoke mode's data under ``root`` (made once): the building ``work/building-smoke-0`` and, made
     from its views, ``data/`` in shared/data's layout: ``icdar2015-dev`` (its 4 queries with the most legible
-    words and their ground truth), ``icdar2015-word-train`` (the legible words of every query, cropped),
-    ``ie-tower-dev`` (dataset.csv: IE Tower's 11 floor labels, one video each: gallery frames 1-4 (a
-    training class) and 12 (outside the query's +-5 window), query frame 5) and ``vpr-bench-corridor``
+    words and their ground truth), ``icdar2015-word-train`` (the first 32 legible words of the queries, cropped),
+    ``ie-tower-dev`` (dataset.csv: IE Tower's 11 floor labels, one video each: gallery frames 1-3 (with
+    the query a training class of 4) and 12 (outside the query's +-5 window), query frame 5) and ``vpr-bench-corridor``
     (8 query and reference frames, positives within 2 frames)."""
     import numpy as np
     from PIL import Image
@@ -212,7 +212,7 @@ def make_smoke_data(root: Path = SMOKE) -> Path:
     lines = []
     for query in queries:
         image = Image.open(query)
-        for box in words[query]:
+        for box in words[query][: 32 - len(lines)]:
             (x0, y0), (x1, y1) = box.quad.min(0), box.quad.max(0)
             name = f"word_{len(lines) + 1}.png"
             image.crop((int(x0), int(y0), int(np.ceil(x1)), int(np.ceil(y1)))).save(crops / name)
@@ -221,7 +221,7 @@ def make_smoke_data(root: Path = SMOKE) -> Path:
 
     tower, rows = partial / "ie-tower-dev", []
     for label in IE_TOWER_LABELS:
-        for frame in (1, 2, 3, 4, 5, 12):
+        for frame in (1, 2, 3, 5, 12):
             path = f"processed_frames/{label}/{label}_hall_frame_{frame:06d}.jpg"
             (tower / path).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(database[len(rows) % len(database)], tower / path)

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Rerun every accuracy and speed table of RESULTS.md after a change of the default configuration (a new
 # fingerprint: every cached map is rebuilt), in one go, each table's own command, logs under $WORK/logs.
-#   TEXTINPLACE_WORK=runs/benchmarks [BEFORE_TREE=DIR] benchmarks/rerun_tables.sh [--quick] [--from NAME]
+#   TEXTINPLACE_WORK=runs/benchmarks [BEFORE_TREE=DIR] benchmarks/rerun_tables.sh [--quick] [--from NAME] [--dry-run]
 # --from NAME starts at the table NAME (the names below; their logs are $WORK/logs/NAME.log), e.g. after
 # a stopped run: the maps it built are kept and reused.
+# --dry-run prints each table's command line and runs none (tests/test_benchmarks.py checks its scripts exist).
 # --quick leaves out the two 5-floor `full` buildings (about 10,000 images each: ~40 min apiece with
 # one extraction process per core on 2 cores). The whole run: ~2.5 h on the 2-core development machine.
 # The training section's heads are not retrained (their M1 features do not depend on the detector
@@ -16,12 +17,13 @@ textinplace="$(dirname "$python")/textinplace"
 synth="${SYNTH:-runs/synth}"  # the buildings rendered with walks (rendered here when absent)
 logs="$TEXTINPLACE_WORK/logs"
 mkdir -p "$logs"
-quick="" start=""
+quick="" start="" dry=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --quick) quick=1 ;;
+    --dry-run) dry=1 ;;
     --from) start="$2"; shift ;;
-    *) echo "unknown argument $1 (expected --quick, --from NAME)" >&2; exit 2 ;;
+    *) echo "unknown argument $1 (expected --quick, --from NAME, --dry-run)" >&2; exit 2 ;;
   esac
   shift
 done
@@ -34,7 +36,7 @@ run() {  # name, then the command's arguments
   shift
   reached "$name" || return 0
   echo "$(date -u +%FT%TZ) $name: $*"
-  "$python" "$@" >"$logs/$name.log" 2>&1
+  [ -n "$dry" ] || "$python" "$@" >"$logs/$name.log" 2>&1
 }
 run icdar2015 benchmarks/icdar2015.py --det-sides 960,1280
 run text_settings benchmarks/text_settings.py
@@ -45,11 +47,11 @@ run train_ie_tower_eval benchmarks/train_ie_tower.py --evaluate ppocr-boq-small-
 run corridor benchmarks/corridor.py
 if reached demo; then
   echo "$(date -u +%FT%TZ) demo: textinplace demo"
-  "$textinplace" demo >"$logs/demo.log" 2>&1
+  [ -n "$dry" ] || "$textinplace" demo >"$logs/demo.log" 2>&1
 fi
 run demo_variants benchmarks/rerank_variants.py runs/demo/building-demo-0 --cache runs/demo/maps --name demo_variants
 run synthetic_demo benchmarks/synthetic.py --preset demo --backbones effnet --det-side 640
-[ -d "$synth/demo-traj" ] || "$textinplace" synth "$synth/demo-traj" --preset demo --seed 0 --trajectories
+[ -d "$synth/demo-traj" ] || [ -n "$dry" ] || "$textinplace" synth "$synth/demo-traj" --preset demo --seed 0 --trajectories
 run streams benchmarks/streams.py --sets ie_tower,corridor,synthetic --synthetic "$synth/demo-traj"
 # the timing tables last, once the accuracy runs (and anything else started beside them) are over
 run latency benchmarks/latency.py --images 40 --det-sides 640,960
@@ -60,7 +62,7 @@ run text_speed benchmarks/text_speed.py "${before[@]}" --tree now=. --queries 20
 run indexing benchmarks/indexing.py --images 96 --rounds 2
 if [ -z "$quick" ]; then
   run synthetic_full benchmarks/synthetic.py --preset full --backbones effnet --det-side 640
-  [ -d "$synth/full-traj" ] || "$textinplace" synth "$synth/full-traj" --preset full --seed 0 --trajectories
+  [ -d "$synth/full-traj" ] || [ -n "$dry" ] || "$textinplace" synth "$synth/full-traj" --preset full --seed 0 --trajectories
   run streams_full benchmarks/streams.py --sets synthetic --synthetic "$synth/full-traj" --det-side 640 \
     --name streams_full
 fi

@@ -2,7 +2,7 @@
 of the same images (e.g. a cached map of the default and one of a reading setting).
 
     python benchmarks/text_diff.py MAP_A MAP_B [--name text_diff]
-    python benchmarks/text_diff.py --smoke     # two maps of the smoke building, detector sides 320 and 480
+    python benchmarks/text_diff.py --smoke     # two maps of the smoke building, detector sides 160 and 320
 
 A text counts when re-ranking would keep it from a query (confidence at least ``RerankConfig.min_text_score``,
 normalised, through the digits filter). Per image of A that B also holds: the texts B adds and drops;
@@ -31,14 +31,14 @@ def main() -> None:
     parser.add_argument("map_a", nargs="?")
     parser.add_argument("map_b", nargs="?")
     parser.add_argument("--name", default="text_diff")
-    args = arguments(parser, map_a=str(WORK / "text-diff" / "det320"), map_b=str(WORK / "text-diff" / "det480"))
+    args = arguments(parser, map_a=str(WORK / "text-diff" / "det160"), map_b=str(WORK / "text-diff" / "det320"))
     if args.map_b is None:
         parser.error("two maps are required")
     if args.smoke:
         from textinplace.api import build_map
         from textinplace.config import ModelConfig
 
-        for side, folder in ((320, args.map_a), (480, args.map_b)):
+        for side, folder in ((160, args.map_a), (320, args.map_b)):
             if not Path(folder).is_dir():
                 build_map(SMOKE_BUILDING / "database", folder, ModelConfig(det_side=side), progress=False)
     a, b = kept_texts(MapStore.open(args.map_a)), kept_texts(MapStore.open(args.map_b))

@@ -1,5 +1,7 @@
 """Every benchmark script runs end to end in its smoke mode (``--smoke``: tiny data made from one small
-rendered building, benchmarks/common.py), so a script that no longer runs fails here."""
+rendered building, benchmarks/common.py), so a script that no longer runs fails here. Each run takes 6 to 50 s
+(serving.py, bridge.py the longest), the module about 7 min on the shared 2-core development machine
+(load average ~8)."""
 
 from __future__ import annotations
 
@@ -71,3 +73,18 @@ def test_smoke(run: str, smoke_env: dict[str, str], tmp_path: Path) -> None:
     name, keys = RUNS[run]
     results = json.loads((tmp_path / name).read_text())
     assert keys <= set(results), sorted(results)
+
+
+def test_rerun_tables_names_scripts_and_options_that_exist(tmp_path: Path) -> None:
+    """``rerun_tables.sh --dry-run`` prints the tables' commands: each script is there and takes each option."""
+    env = dict(os.environ, TEXTINPLACE_WORK=str(tmp_path))
+    done = subprocess.run(
+        ["bash", "benchmarks/rerun_tables.sh", "--dry-run"], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    commands = [line.split(": ", 1)[1].split() for line in done.stdout.splitlines()]
+    commands = [words for words in commands if words[0].endswith(".py")]
+    assert len(commands) >= 10
+    for script, *words in commands:
+        source = (REPO / script).read_text()
+        assert all(f'"{w}"' in source for w in words if w.startswith("--")), (script, words)
