@@ -111,7 +111,7 @@ def main() -> None:
     parser.add_argument("--database", type=int, default=20)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--name", default="text_speed")
-    args = arguments(parser, tree=["now=."], queries=1, database=1, rounds=1)
+    args = arguments(parser, tree=["now=.", "now 2 threads=.:2"], queries=1, database=1, rounds=1)
     if not args.tree:
         parser.error("give at least one --tree NAME=PATH[:THREADS]")
     root = ie_tower_dataset()
