@@ -4,8 +4,9 @@ smoke mode (``--smoke``): every script's own code path on tiny made-up data, in 
 Under ``--smoke`` (read from the command line when this module is imported, since the scripts bind DATA,
 WORK and RESULTS when they import them) DATA is a stand-in for ``shared/data`` in the same layout (IE Tower
 dev, ICDAR 2015 dev and word-train, the VPR-Bench corridor), made once from one small rendered building
-under SMOKE (env ``TEXTINPLACE_SMOKE``, default ``runs/smoke``; delete it to make it again); WORK is ``SMOKE/work`` and the results go
-to ``SMOKE/results`` (or ``TEXTINPLACE_RESULTS``), never to ``benchmarks/results``.
+under SMOKE (env ``TEXTINPLACE_SMOKE``, default ``runs/smoke``; delete it to make it again); WORK is
+``SMOKE/work`` and the results go to ``SMOKE/results`` (or ``TEXTINPLACE_RESULTS``), never to
+``benchmarks/results``.
 """
 
 from __future__ import annotations
