@@ -49,7 +49,10 @@ def smoke_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     env = dict(os.environ, TEXTINPLACE_SMOKE=str(tmp_path_factory.mktemp("smoke")), TEXTINPLACE_THREADS="1")
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
     command = [sys.executable, "-c", "import common; common.make_smoke_data()"]
-    subprocess.run(command, cwd=REPO / "benchmarks", env=env, check=True, capture_output=True)
+    made = subprocess.run(command, cwd=REPO / "benchmarks", env=env, capture_output=True, text=True)
+    if "RenderUnavailable" in made.stderr:
+        pytest.skip(f"the smoke building needs a headless OpenGL (EGL) context: {made.stderr[-300:]}")
+    assert made.returncode == 0, made.stderr[-3000:]
     return env
 
 
