@@ -1,7 +1,7 @@
 """Every benchmark script runs end to end in its smoke mode (``--smoke``: tiny data made from one small
-rendered building, benchmarks/common.py), so a script that no longer runs fails here. Each run takes 6 to 50 s
-(serving.py, bridge.py the longest), the module about 7 min on the shared 2-core development machine
-(load average ~8)."""
+rendered building, benchmarks/common.py), so a script that no longer runs fails here. Each run takes 4 to 36 s
+(serving.py the longest), the module about 6 min on the shared 2-core development machine (load average
+6-7; 7 min at 8)."""
 
 from __future__ import annotations
 
