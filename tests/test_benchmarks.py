@@ -1,5 +1,7 @@
 """Every benchmark script runs end to end in its smoke mode (``--smoke``: tiny data made from one small
-rendered building, benchmarks/common.py), so a script that no longer runs fails here."""
+rendered building, benchmarks/common.py), so a script that no longer runs fails here. Each run takes 4 to 36 s
+(serving.py the longest), the module about 6 min on the shared 2-core development machine (load average
+6-7; 7 min at 8)."""
 
 from __future__ import annotations
 
@@ -49,7 +51,10 @@ def smoke_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     env = dict(os.environ, TEXTINPLACE_SMOKE=str(tmp_path_factory.mktemp("smoke")), TEXTINPLACE_THREADS="1")
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
     command = [sys.executable, "-c", "import common; common.make_smoke_data()"]
-    subprocess.run(command, cwd=REPO / "benchmarks", env=env, check=True, capture_output=True)
+    made = subprocess.run(command, cwd=REPO / "benchmarks", env=env, capture_output=True, text=True)
+    if "RenderUnavailable" in made.stderr:
+        pytest.skip(f"the smoke building needs a headless OpenGL (EGL) context: {made.stderr[-300:]}")
+    assert made.returncode == 0, made.stderr[-3000:]
     return env
 
 
@@ -73,3 +78,18 @@ def test_smoke(run: str, smoke_env: dict[str, str], tmp_path: Path) -> None:
     name, keys = RUNS[run]
     results = json.loads((tmp_path / name).read_text())
     assert keys <= set(results), sorted(results)
+
+
+def test_rerun_tables_names_scripts_and_options_that_exist(tmp_path: Path) -> None:
+    """``rerun_tables.sh --dry-run`` prints the tables' commands: each script is there and takes each option."""
+    env = dict(os.environ, TEXTINPLACE_WORK=str(tmp_path))
+    done = subprocess.run(
+        ["bash", "benchmarks/rerun_tables.sh", "--dry-run"], cwd=REPO, env=env, capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    commands = [line.split(": ", 1)[1].split() for line in done.stdout.splitlines()]
+    commands = [words for words in commands if words[0].endswith(".py")]
+    assert len(commands) >= 10
+    for script, *words in commands:
+        source = (REPO / script).read_text()
+        assert all(f'"{w}"' in source for w in words if w.startswith("--")), (script, words)
