@@ -32,6 +32,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "serving.py": ("serving.json", {"machine", "map_images", "levels", "cli_seconds", "memory_peak_mb"}),
     "streams.py": ("streams.json", {"machine", "stream_config", "tune_grid", "sweep", "runs"}),
     "synthetic.py": ("synthetic_smoke.json", {"machine", "preset", "render_s", "runs"}),
+    "text_gate.py": ("text_gate.json", {"machine", "frames", "full_read_cpu_ms", "runs"}),
     "text_diff.py": ("text_diff.json", {"machine", "images_compared", "images_changed", "added", "dropped"}),
     "text_settings.py": ("text_settings.json", {"machine", "runs"}),
     "text_speed.py": ("text_speed.json", {"machine", "load_before", "phases", "runs"}),
