@@ -13,18 +13,19 @@ import argparse
 
 from common import arguments, ie_tower_dataset, markdown_table, write
 
-from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.evaluation.run import evaluate
 
-VARIANTS = [
-    ("digits", "chars", 0.0),  # the paper (authors' code)
-    ("digits", "paper", 0.0),
-    ("digits", "fuzzy", 0.0),
-    ("digits,idf", "chars", 0.0),
-    ("digits,idf", "fuzzy", 0.0),
-    ("digits", "chars", 0.5),
-    ("digits,idf", "fuzzy", 0.5),
-    ("digits,idf", "fuzzy", 1.0),
+VARIANTS = [  # filters, score, floor evidence weight, one frame's floor vote (StreamConfig.first_frame_belief)
+    ("digits", "chars", 0.0, False),  # the paper (authors' code)
+    ("digits", "paper", 0.0, False),
+    ("digits", "fuzzy", 0.0, False),
+    ("digits,idf", "chars", 0.0, False),
+    ("digits,idf", "fuzzy", 0.0, False),
+    ("digits", "chars", 0.5, False),
+    ("digits,idf", "fuzzy", 0.5, False),
+    ("digits,idf", "fuzzy", 1.0, False),
+    ("digits", "chars", 0.5, True),  # the default since round 8
 ]
 
 
@@ -72,7 +73,7 @@ def main() -> None:
                 det_coarse_side=args.det_coarse_side,
                 det_dilation=args.det_dilation == "on",
             )
-            for filters, score, floor_weight in VARIANTS:
+            for filters, score, floor_weight, vote in VARIANTS:
                 rerank = RerankConfig(
                     filters=tuple(filters.split(",")),
                     score=score,
@@ -81,15 +82,14 @@ def main() -> None:
                 )
                 label = backbone + (" (trained)" if model.checkpoint else "")
                 label += f" + text {args.text_branch}" if args.text_branch != "off" else ""
-                row = [label, det_side, filters, score, floor_weight]
+                row = [label, det_side, filters, score, floor_weight, "on" if vote else "off"]
                 run = {
                     "model": model.__dict__,
-                    "rerank": {"filters": filters, "score": score, "floor_weight": floor_weight},
+                    "rerank": {"filters": filters, "score": score, "floor_weight": floor_weight, "floor_vote": vote},
                 }
+                config = Config(model, rerank, StreamConfig(first_frame_belief=vote))
                 for protocol, exclude in (("split", None), ("window5", dataset / "exclude_window5.csv")):
-                    result = evaluate(
-                        dataset, Config(model, rerank), recall_values=(1, 5), exclude=exclude, progress=False
-                    )
+                    result = evaluate(dataset, config, recall_values=(1, 5), exclude=exclude, progress=False)
                     overall = result["results"]["all"]
                     row += [overall["vpr"]["R@1"], overall["rerank"]["R@1"], overall["rerank"]["R@5"]]
                     run[protocol] = {
@@ -107,6 +107,7 @@ def main() -> None:
         "filters",
         "score",
         "floor w",
+        "floor vote",
         "split VPR R@1",
         "split re-ranked R@1",
         "split re-ranked R@5",

@@ -16,16 +16,18 @@ from pathlib import Path
 
 from common import WORK, arguments, digit_texts_in_view, markdown_table, synth_preset, write
 
-from textinplace.config import Config, ModelConfig, RerankConfig
+from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.demo import ensure_building
 from textinplace.evaluation.run import evaluate
 
+NO_VOTE = StreamConfig(first_frame_belief=False)
 ABLATION = [  # the last one is the default configuration
-    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0)),
-    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy", floor_weight=0.0)),
-    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.0)),
-    ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5)),
-    ("defaults: digits + chars + floor evidence", RerankConfig()),
+    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0), NO_VOTE),
+    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy", floor_weight=0.0), NO_VOTE),
+    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.0), NO_VOTE),
+    ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5), NO_VOTE),
+    ("digits + chars + floor evidence (round 7's default)", RerankConfig(), NO_VOTE),
+    ("defaults: + one frame's floor vote", RerankConfig(), StreamConfig()),
 ]
 
 
@@ -65,8 +67,8 @@ def main() -> None:
         )
     for model in models:
         label = model.backbone + (f" + {head_label(model.checkpoint)}" if model.checkpoint else "")
-        for name, rerank in ABLATION:
-            result = evaluate(building, Config(model, rerank), recall_values=(1, 5, 10), progress=False)
+        for name, rerank, stream in ABLATION:
+            result = evaluate(building, Config(model, rerank, stream), recall_values=(1, 5, 10), progress=False)
             runs.append(
                 {
                     "model": label,

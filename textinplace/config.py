@@ -168,7 +168,8 @@ class RerankConfig:
         min_text_score: texts read with a lower recogniser confidence take no part in re-ranking
             (both sides; OCR noise on texture reads as "0", "00", "1" at low confidence).
         floor_weight: weight of the map-learned floor evidence (:mod:`textinplace.text.floors`) added
-            to each candidate's text score; 0 gives the paper's re-ranking.
+            to each candidate's text score; 0 (with ``StreamConfig.first_frame_belief`` off) gives the
+            paper's re-ranking.
         floor_numbering: the floor evidence also learns how the map numbers its rooms (floor minus a
             room number's leading digits), so a room number whose hundreds the map never showed still
             points to its floor (:class:`~textinplace.text.floors.FloorEvidence`).
