@@ -25,7 +25,7 @@ VARIANTS = [  # filters, score, floor evidence weight, one frame's floor vote (S
     ("digits", "chars", 0.5, False),
     ("digits,idf", "fuzzy", 0.5, False),
     ("digits,idf", "fuzzy", 1.0, False),
-    ("digits", "chars", 0.5, True),  # the default since round 8
+    ("digits", "chars", 0.5, True),  # the floor vote: won on the tune floors, lost on every held-out set
 ]
 
 

@@ -20,14 +20,14 @@ from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.demo import ensure_building
 from textinplace.evaluation.run import evaluate
 
-NO_VOTE = StreamConfig(first_frame_belief=False)
+VOTE = StreamConfig(first_frame_belief=True)
 ABLATION = [  # the last one is the default configuration
-    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0), NO_VOTE),
-    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy", floor_weight=0.0), NO_VOTE),
-    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.0), NO_VOTE),
-    ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5), NO_VOTE),
-    ("digits + chars + floor evidence (round 7's default)", RerankConfig(), NO_VOTE),
-    ("defaults: + one frame's floor vote", RerankConfig(), StreamConfig()),
+    ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0), StreamConfig()),
+    ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy", floor_weight=0.0), StreamConfig()),
+    ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.0), StreamConfig()),
+    ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5), StreamConfig()),
+    ("+ one frame's floor vote (first_frame_belief)", RerankConfig(), VOTE),
+    ("defaults: digits + chars + floor evidence", RerankConfig(), StreamConfig()),
 ]
 
 

@@ -290,7 +290,7 @@ class StreamConfig:
     place_radius_m: float = 10.0
     sequence_weight: float = 0.0
     sequence_radius_m: float = 15.0
-    first_frame_belief: bool = True
+    first_frame_belief: bool = False
     read_policy: ReadPolicyName = "always"
     read_confidence: float = 0.9
     read_every: int = 4
