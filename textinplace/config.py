@@ -280,9 +280,9 @@ class StreamConfig:
     """
 
     floor_change_per_s: float = 0.01
-    vpr_temperature: float = 0.015
-    vpr_floor_floor: float = 0.2
-    text_strength: float = 8.0
+    vpr_temperature: float = 0.01
+    vpr_floor_floor: float = 0.5
+    text_strength: float = 4.0
     belief_weight: float = 0.5
     alternatives: AlternativesName = "frame"
     text_memory_s: float = 10.0
