@@ -142,9 +142,8 @@ def main() -> None:
     real = database.descriptors()[[db_position[k] for k in db_keys]]
     queries = np.ascontiguousarray(query_map.descriptors()[[query_position[k] for k in query_keys]], np.float32)
     query_texts = [r.texts for r in query_map.records([query_position[k] for k in query_keys])]
-    excluded = read_exclusions(
-        DATASET / "exclude_window5.csv", [Path(k).name for k in query_keys], [Path(k).name for k in db_keys]
-    )
+    db_names = [Path(k).name for k in db_keys]  # the importer's stream frames (rows too) are database images
+    excluded = read_exclusions(DATASET / "exclude_window5.csv", [Path(k).name for k in query_keys], db_names, db_names)
     positive_sets = positives(dataset.database_poses, dataset.query_poses, 10.0)
     widest = max(len(e) for e in excluded)
 

@@ -17,7 +17,7 @@ from textinplace.datasets.importers import (
     video_and_frame,
 )
 from textinplace.datasets.layout import LayoutError, load_eval_dataset, parse_pose, read_streams
-from textinplace.evaluation.recall import read_exclusion_pairs
+from textinplace.evaluation.recall import read_exclusion_pairs, read_exclusions
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 IE_TOWER = DATA / "ie-tower-dev"
@@ -112,6 +112,13 @@ def test_fake_ie_tower(tmp_path: Path) -> None:
         "000009",
     ]
     assert counts["stream_frames"] == sum(len(s.frames) for s in streams.values()) == 4 + 4 + 4
+
+    # read per query (benchmarks/scale.py): the stream frames' rows are accepted as the database images they are
+    query_list, database_list = sorted(query_names), sorted(database_names)
+    with pytest.raises(LayoutError, match="does not name an image"):
+        read_exclusions(out / "exclude_window2.csv", query_list, database_list)
+    per_query = read_exclusions(out / "exclude_window2.csv", query_list, database_list, database_list)
+    assert sum(map(len, per_query)) == counts["excluded_pairs"]
 
 
 def test_whole_walk_streams_list_every_earlier_frame_of_the_video(tmp_path: Path) -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -86,13 +86,17 @@ def read_exclusion_table(path: str | Path, names: set[str], database_names: Sequ
     return table
 
 
-def read_exclusions(path: str | Path, query_names: Sequence[str], database_names: Sequence[str]) -> list[set[int]]:
-    """Per query, the database indices an exclusion CSV tells to ignore (every row must name a query).
+def read_exclusions(
+    path: str | Path, query_names: Sequence[str], database_names: Sequence[str], others: Collection[str] = ()
+) -> list[set[int]]:
+    """Per query, the database indices an exclusion CSV tells to ignore. Every row must name a query or
+    one of ``others`` (the dataset's other images an importer lists, e.g. stream frames; their rows are
+    not returned).
 
     Raises:
         LayoutError: as :func:`read_exclusion_table`.
     """
-    table = read_exclusion_table(path, set(query_names), database_names)
+    table = read_exclusion_table(path, set(query_names) | set(others), database_names)
     return [table.get(name, set()) for name in query_names]
 
 
