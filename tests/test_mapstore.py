@@ -3,9 +3,15 @@ configuration."""
 
 from __future__ import annotations
 
+import datetime
+import os
+import subprocess
 import sys
 import threading
+import time
 import warnings
+import zlib
+from pathlib import Path
 
 import faiss
 import numpy as np
@@ -14,7 +20,7 @@ import pytest
 from textinplace.config import IndexConfig, ModelConfig
 from textinplace.datasets.layout import Pose
 from textinplace.mapindex import FLAT_FILE, RAW_FILE
-from textinplace.mapstore import LOCK_FILE, MapError, MapRecord, MapStore
+from textinplace.mapstore import LOCK_FILE, MapError, MapRecord, MapStore, merge_maps
 from textinplace.text.spotter import TextBox
 
 SMALL = {"code_bytes": 8, "min_train": 256, "nlist": 8, "opq_iterations": 2}
@@ -78,7 +84,7 @@ def test_a_second_writer_is_refused_instead_of_interleaving_its_batches(tmp_path
     first = MapStore.create(tmp_path / "map", ModelConfig(), 8)
     second = MapStore.open(tmp_path / "map")  # another process's view of the same map
     first.add(records(3), unit(3))
-    with pytest.raises(MapError, match="another process added to this map since it was opened"):
+    with pytest.raises(MapError, match="another process changed this map since it was opened"):
         second.add(records(2, start=3), unit(2, seed=1))
     second.close()
     again = MapStore.open(tmp_path / "map")  # the first one still open: it holds no lock between batches
@@ -183,3 +189,190 @@ def test_a_duplicate_key_is_refused_before_anything_is_written(tmp_path):
     again = MapStore.open(tmp_path / "map")
     assert len(again.index) == len(again.records()) == 5
     np.testing.assert_allclose(again.descriptors()[3:], unit(2, seed=3), atol=1e-6)
+
+
+# ---- removing, replacing, compacting, merging (issue 24)
+
+EXHAUSTIVE = {**SMALL, "shortlist": 64}  # the short list holds every image of these small maps: exact answers
+REMOVABLE = [
+    IndexConfig(),
+    IndexConfig(kind="ivfpq", **EXHAUSTIVE),
+    IndexConfig(kind="hnsw", ef_search=64, **EXHAUSTIVE),
+]
+
+
+def keyed(keys: list[str], dim: int = 16) -> np.ndarray:
+    """(len(keys), dim) unit descriptors, each a function of its key alone."""
+    rows = [np.random.default_rng(zlib.crc32(k.encode())).normal(size=dim) for k in keys]
+    x = np.array(rows, dtype=np.float32).reshape(-1, dim)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def keyed_records(keys: list[str]) -> list[MapRecord]:
+    return [MapRecord(k, f"/data/{k}", Pose(float(i), 0.0, i % 3, None), [], {}) for i, k in enumerate(keys)]
+
+
+def top_keys(store: MapStore, queries: np.ndarray, k: int) -> list[list[str]]:
+    found, _ = store.search(queries, k)
+    keys = [r.key for r in store.records()]
+    return [[keys[i] for i in row] for row in found]
+
+
+@pytest.mark.parametrize("index", REMOVABLE, ids=lambda c: c.kind)
+def test_removing_b_from_a_plus_b_answers_as_a_map_of_a_alone(tmp_path, index):
+    a = [f"a{i}" for i in range(300)]
+    b = [f"b{i}" for i in range(100)]
+    both = [k for pair in zip(a[:100], b) for k in pair] + a[100:]  # A and B interleaved, as two runs merged
+    queries = keyed([f"q{i}" for i in range(40)]) + 0.3 * keyed(a[:40])
+    queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+    alone = MapStore.create(tmp_path / "a", ModelConfig(), 16, index)
+    alone.add(keyed_records(a), keyed(a))
+    store = MapStore.create(tmp_path / "ab", ModelConfig(), 16, index)
+    store.add(keyed_records(both), keyed(both))
+    store.remove(b[:40])  # 10 % of the positions: skipped, not yet compacted
+    assert len(store.index.removed) == 40 and len(store) == 360 and store.generation == 0
+    store.remove(b[40:])  # 25 %: compacted into the next generation
+    assert len(store.index.removed) == 0 and len(store.index) == len(store) == 300 and store.generation == 1
+    reopened = MapStore.open(tmp_path / "ab")
+    for candidate in (store, reopened):
+        assert sorted(r.key for r in candidate.records()) == sorted(a)
+        assert top_keys(candidate, queries, 10) == top_keys(alone, queries, 10)
+    np.testing.assert_allclose(reopened.descriptors(), keyed([r.key for r in reopened.records()]), atol=1e-6)
+    assert not any(".g0." in p.name or p.name in ("descriptors.faiss", "descriptors.f32") for p in store.root.iterdir())
+
+
+@pytest.mark.parametrize("index", REMOVABLE, ids=lambda c: c.kind)
+def test_removed_images_are_skipped_before_compaction_and_rows_follow(tmp_path, index):
+    keys = [f"k{i}" for i in range(300)]
+    store = MapStore.create(tmp_path / "map", ModelConfig(), 16, index)
+    store.add(keyed_records(keys), keyed(keys))
+    gone = keys[::10]
+    store.remove(gone)
+    kept = [k for k in keys if k not in gone]
+    assert [r.key for r in store.records()] == kept and len(store) == 270
+    np.testing.assert_allclose(store.descriptors(), keyed(kept), atol=1e-6)
+    np.testing.assert_allclose(store.descriptors([0, 9]), keyed([kept[0], kept[9]]), atol=1e-6)
+    assert top_keys(store, keyed(gone), 1) != [[k] for k in gone]  # a removed image is never found
+    assert all(row[0] == k for row, k in zip(top_keys(store, keyed(kept), 1), kept))  # each kept one finds itself
+    store.add(keyed_records(["new"]), keyed(["new"]))  # an add after a removal gets the next position
+    assert top_keys(store, keyed(["new"]), 1) == [["new"]] and store.records([270])[0].key == "new"
+    store.compact()
+    assert len(store.index) == len(store) == 271 and top_keys(store, keyed(["new"]), 1) == [["new"]]
+
+
+def test_bad_removals_change_nothing_and_the_log_tells_what_happened(tmp_path):
+    store = MapStore.create(tmp_path / "map", ModelConfig(), 16)
+    keys = [f"k{i}" for i in range(6)]
+    store.add(keyed_records(keys), keyed(keys), command="test add")
+    with pytest.raises(MapError, match=r"nope not in the map; nothing was changed"):
+        store.remove(["k1", "nope"])
+    with pytest.raises(MapError, match=r"k2 already in the map"):
+        store.change(["k1"], keyed_records(["k1", "k2"]), keyed(["k1", "k2"]))
+    assert len(store) == 6 and [c.action for c in store.log()] == ["added"]
+    store.change(["k1", "k3"], keyed_records(["k1"]), keyed(["k1"]), command="test replace")
+    assert [r.key for r in store.records()] == ["k0", "k2", "k4", "k5", "k1"]
+    log = MapStore.open(tmp_path / "map").log()
+    assert [(c.action, c.command, c.keys) for c in log] == [
+        ("added", "test add", keys),
+        ("removed", "test replace", ["k1", "k3"]),
+        ("added", "test replace", ["k1"]),
+        ("compacted", "test replace", []),  # 2 of 7 positions removed: past COMPACT_SHARE
+    ]
+    with pytest.raises(MapError, match="building 'north wing'.*A-Z"):
+        store.set_building("north wing")
+    assert store.building is None
+    store.set_building("north")
+    assert MapStore.open(tmp_path / "map").building == "north" and store.log()[-1].action == "building"
+
+
+def test_select_by_floor_key_and_age(tmp_path):
+    store = MapStore.create(tmp_path / "map", ModelConfig(), 16)
+    keys = [f"run1/k{i}" for i in range(6)]
+    store.add(keyed_records(keys), keyed(keys))  # floors 0, 1, 2, 0, 1, 2
+    assert store.select("floor=1") == ["run1/k1", "run1/k4"]
+    assert store.select("floor=1,2 and key=run1/k[0-2]") == ["run1/k1", "run1/k2"]
+    added = datetime.datetime.fromisoformat(store.log()[0].time)
+    assert store.select(older_than=added) == [] and store.select(older_than=added + datetime.timedelta(seconds=1))
+    for bad in ("floor", "height=3", "floor=three"):
+        with pytest.raises(MapError, match="--where"):
+            store.select(bad)
+
+
+def test_merge_keeps_keys_unique_and_refuses_other_models_and_buildings(tmp_path):
+    first, second = (
+        MapStore.create(tmp_path / "a", ModelConfig(), 16),
+        MapStore.create(tmp_path / "b", ModelConfig(), 16),
+    )
+    first.add(keyed_records(["x0", "x1"]), keyed(["x0", "x1"]))
+    second.add(keyed_records(["y0", "x1"]), keyed(["y0", "x1"]))
+    with pytest.raises(MapError, match=r"x1 in both .*a and .*b; nothing was merged"):
+        merge_maps([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
+    second.remove(["x1"])
+    merged = merge_maps([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
+    assert [r.key for r in merged.records()] == ["x0", "x1", "y0"]
+    np.testing.assert_allclose(merged.descriptors(), keyed(["x0", "x1", "y0"]), atol=1e-6)
+    with pytest.raises(MapError, match="already exists"):
+        merge_maps([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
+    MapStore.create(tmp_path / "c", ModelConfig(backbone="resnet50"), 16).close()
+    with pytest.raises(MapError, match="another configuration.*only maps of one configuration merge"):
+        merge_maps([tmp_path / "a", tmp_path / "c"], tmp_path / "out2")
+    second.set_building("south")
+    with pytest.raises(MapError, match="building south.*serve the maps side by side"):
+        merge_maps([tmp_path / "a", tmp_path / "b"], tmp_path / "out2")
+    assert not (tmp_path / "out2").exists() and not list(tmp_path.glob(".out2*"))
+
+
+def churn_step(step: int) -> tuple[list[str], list[str], bool]:
+    """Step ``step`` of the churn below: (keys removed, keys added, compact after)."""
+    removed = [f"s{step - 1}-{j}" for j in range(0, 40, 2)] if step else []
+    return removed, [f"s{step}-{j}" for j in range(40)], step % 4 == 3
+
+
+def churn_keys(steps: int) -> set[str]:
+    """The map's keys after the first ``steps`` steps."""
+    keys: set[str] = set()
+    for step in range(steps):
+        removed, added, _ = churn_step(step)
+        keys = (keys - set(removed)) | set(added)
+    return keys
+
+
+def churn(root: str, kind: str) -> None:
+    """Replace, remove, add and compact on the map ``root`` forever, printing each finished step (run in a
+    subprocess that the test kills)."""
+    index = next(c for c in REMOVABLE if c.kind == kind)
+    store = MapStore.create(root, ModelConfig(), 16, index)
+    print("ready", flush=True)
+    for step in range(10_000):
+        removed, added, compact = churn_step(step)
+        store.change(removed, keyed_records(added), keyed(added))
+        if compact:
+            store.compact()
+        print(step, flush=True)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL")
+@pytest.mark.parametrize("kind", ["flat", "ivfpq"])
+def test_kill_9_at_any_point_of_removing_and_compacting_leaves_the_old_map_or_the_new(tmp_path, kind):
+    rng = np.random.default_rng(0)
+    here = str(Path(__file__).parent)
+    code = f"import sys; sys.path.insert(0, {here!r}); import test_mapstore as t; t.churn(*sys.argv[1:])"
+    for attempt in range(4):
+        root = tmp_path / f"map{attempt}"
+        child = subprocess.Popen(
+            [sys.executable, "-c", code, str(root), kind], stdout=subprocess.PIPE, text=True, env=os.environ
+        )
+        assert child.stdout.readline().strip() == "ready"
+        time.sleep(rng.uniform(0.2, 3.0))  # 4-60 steps: the quantisers are trained at step 9
+        child.kill()
+        lines = child.stdout.read().split()
+        child.wait()
+        done = int(lines[-1]) + 1 if lines else 0  # steps acknowledged; the next one may have committed too
+        store = MapStore.open(root)
+        keys = [r.key for r in store.records()]
+        assert set(keys) in (churn_keys(done), churn_keys(done + 1)) and len(keys) == len(store)
+        assert len(store.index) - len(store.index.removed) == len(store)
+        np.testing.assert_allclose(store.descriptors(), keyed(keys), atol=1e-6)
+        assert [row[0] for row in top_keys(store, keyed(keys[::7]), 1)] == keys[::7]
+        store.change(keys[:3], keyed_records(["after"]), keyed(["after"]))  # and it is a map to go on with
+        assert len(MapStore.open(root)) == len(keys) - 2

@@ -14,6 +14,11 @@
 Crash safety: :meth:`MapIndex.add` writes the descriptors, then the index file (atomically, by
 rename); the caller commits its rows last and, on opening, :meth:`MapIndex.truncate` drops whatever
 an interrupted write left beyond the committed rows.
+
+Removal: a removed row keeps its position and is skipped by every search (:meth:`MapIndex.set_removed`,
+a faiss ID selector, so a compressed index's short list holds live rows only); :meth:`MapIndex.compacted`
+writes the live rows as the files of the next *generation* (``descriptors.g2.faiss``, ...), beside
+the current ones, so the caller switches over by committing the generation and then deletes the old files.
 """
 
 from __future__ import annotations
@@ -37,11 +42,29 @@ ADD_CHUNK = 65_536  # descriptors added to a faiss index per call while (re)buil
 
 
 class MapIndex:
-    """The nearest-neighbour structure of one map folder."""
+    """The nearest-neighbour structure of one map folder: ``len`` positions, of which those given to
+    :meth:`set_removed` are never returned."""
 
     config: IndexConfig
+    removed: np.ndarray = np.zeros(0, np.int64)
+    _selector: faiss.IDSelector | None = None
 
     def __len__(self) -> int:
+        raise NotImplementedError
+
+    def set_removed(self, positions: np.ndarray) -> None:
+        """Skip the (R,) positions ``positions`` in every later search."""
+        self.removed = np.unique(np.asarray(positions, dtype=np.int64))
+        self._selector = faiss.IDSelectorNot(faiss.IDSelectorBatch(self.removed)) if len(self.removed) else None
+
+    @property
+    def live(self) -> int:
+        """Positions a search may return."""
+        return len(self) - len(self.removed)
+
+    def compacted(self, keep: np.ndarray, generation: int) -> MapIndex:
+        """A new index of the (N,) positions ``keep`` (ascending) as rows 0..N-1, its files those of
+        ``generation`` (written atomically; this index's files are left as they are)."""
         raise NotImplementedError
 
     def add(self, descriptors: np.ndarray) -> None:
@@ -49,7 +72,8 @@ class MapIndex:
         raise NotImplementedError
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(Q, D) -> (Q, k) row indices and exact squared L2 distances, nearest first (k <= len)."""
+        """(Q, D) -> (Q, k) positions and exact squared L2 distances, nearest first, removed positions
+        skipped (k <= :attr:`live`)."""
         raise NotImplementedError
 
     def descriptors(self, rows: np.ndarray | None = None) -> np.ndarray:
@@ -65,25 +89,41 @@ class MapIndex:
         raise NotImplementedError
 
 
-def open_index(root: Path, config: IndexConfig, dim: int) -> MapIndex:
-    """The index of kind ``config.kind`` stored in ``root`` (empty when its files are absent)."""
-    return FlatIndex(root, dim) if config.kind == "flat" else CompressedIndex(root, config, dim)
+def open_index(root: Path, config: IndexConfig, dim: int, generation: int = 0) -> MapIndex:
+    """The index of kind ``config.kind`` stored in ``root`` as ``generation`` (empty when its files are absent)."""
+    if config.kind == "flat":
+        return FlatIndex(root, dim, generation)
+    return CompressedIndex(root, config, dim, generation)
 
 
-def build_index(root: Path, config: IndexConfig, descriptors: np.ndarray) -> MapIndex:
-    """A new index of ``config`` over ``descriptors`` (N, D), its files written atomically beside any
-    other index of ``root`` (which stays valid until the caller switches over)."""
+def generation_file(root: Path, name: str, generation: int) -> Path:
+    """``root/name`` for generation 0 (the first maps' names), ``root/STEM.gN.SUFFIX`` after."""
+    if generation == 0:
+        return root / name
+    stem, _, suffix = name.rpartition(".")
+    return root / f"{stem}.g{generation}.{suffix}"
+
+
+def is_index_file(path: Path) -> bool:
+    """Whether ``path`` is a file some index (of any kind or generation), or its unfinished temporary, writes."""
+    name = path.name.lstrip(".")
+    return name.startswith(("descriptors.", "index-")) and path.is_file()
+
+
+def build_index(root: Path, config: IndexConfig, descriptors: np.ndarray, generation: int = 0) -> MapIndex:
+    """A new index of ``config`` over ``descriptors`` (N, D), its files (of ``generation``) written
+    atomically beside any other index of ``root`` (which stays valid until the caller switches over)."""
     dim = descriptors.shape[1]
     if config.kind == "flat":
         flat = faiss.IndexFlatL2(dim)
         for start in range(0, len(descriptors), ADD_CHUNK):
             flat.add(np.ascontiguousarray(descriptors[start : start + ADD_CHUNK], dtype=np.float32))
-        _write_index(flat, root / FLAT_FILE)
-        return FlatIndex(root, dim)
-    raw = root / RAW_FILE
+        _write_index(flat, generation_file(root, FLAT_FILE, generation))
+        return FlatIndex(root, dim, generation)
+    raw = generation_file(root, RAW_FILE, generation)
     if not _same_file_rows(raw, descriptors):
         write_atomically(raw, lambda tmp: _write_rows(tmp, descriptors))
-    index = CompressedIndex(root, config, dim)
+    index = CompressedIndex(root, config, dim, generation)
     index.train_if_ready()
     return index
 
@@ -100,9 +140,10 @@ def _same_file_rows(path: Path, descriptors: np.ndarray) -> bool:
 class FlatIndex(MapIndex):
     """Exact search over every descriptor in memory (``IndexFlatL2``)."""
 
-    def __init__(self, root: Path, dim: int):
+    def __init__(self, root: Path, dim: int, generation: int = 0):
         self.config = IndexConfig(kind="flat")
-        self.path = root / FLAT_FILE
+        self.root = root
+        self.path = generation_file(root, FLAT_FILE, generation)
         self.index = faiss.read_index(str(self.path)) if self.path.is_file() else faiss.IndexFlatL2(dim)
 
     def __len__(self) -> int:
@@ -113,13 +154,18 @@ class FlatIndex(MapIndex):
         _write_index(self.index, self.path)
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        distances, indices = self.index.search(np.ascontiguousarray(queries, dtype=np.float32), k)
+        params = None if self._selector is None else faiss.SearchParameters(sel=self._selector)
+        distances, indices = self.index.search(np.ascontiguousarray(queries, dtype=np.float32), k, params=params)
         return indices, distances
+
+    def compacted(self, keep: np.ndarray, generation: int) -> FlatIndex:
+        return build_index(self.root, self.config, _RowsOf(self.descriptors, keep, self.index.d), generation)
 
     def descriptors(self, rows: np.ndarray | None = None) -> np.ndarray:
         if rows is None:
             return self.index.reconstruct_n(0, self.index.ntotal) if self.index.ntotal else np.zeros((0, self.index.d))
-        return np.stack([self.index.reconstruct(int(r)) for r in rows]) if len(rows) else np.zeros((0, self.index.d))
+        rows = np.asarray(rows, dtype=np.int64)
+        return self.index.reconstruct_batch(rows) if len(rows) else np.zeros((0, self.index.d), np.float32)
 
     def truncate(self, n: int) -> None:
         if self.index.ntotal > n:
@@ -133,12 +179,12 @@ class FlatIndex(MapIndex):
 class CompressedIndex(MapIndex):
     """Codes in memory (``ivfpq`` or ``hnsw``), full descriptors memory-mapped, short list re-ranked exactly."""
 
-    def __init__(self, root: Path, config: IndexConfig, dim: int):
+    def __init__(self, root: Path, config: IndexConfig, dim: int, generation: int = 0):
         self.config = config
         self.root = root
         self.dim = dim
-        self.raw_path = root / RAW_FILE
-        self.path = root / f"index-{index_label(config)}.faiss"
+        self.raw_path = generation_file(root, RAW_FILE, generation)
+        self.path = generation_file(root, f"index-{index_label(config)}.faiss", generation)
         self.index: faiss.Index | None = faiss.read_index(str(self.path)) if self.path.is_file() else None
         self._warned = False
         self._map_rows()
@@ -191,25 +237,54 @@ class CompressedIndex(MapIndex):
                     stacklevel=3,
                 )
                 self._warned = True
-            distances, indices = faiss.knn(queries, np.ascontiguousarray(self.rows), k)
-            return indices, distances
-        _, shortlist = self.index.search(queries, min(len(self), self.config.shortlist * k))
+            return self._exact(queries, k)
+        _, shortlist = self.index.search(queries, min(self.live, self.config.shortlist * k), params=self._params())
         indices = np.empty((len(queries), k), dtype=np.int64)
         distances = np.empty((len(queries), k), dtype=np.float32)
         for q, rows in enumerate(shortlist):
             rows = np.sort(rows[rows >= 0])  # sorted rows read the memory map in file order
             exact = ((self.rows[rows] - queries[q]) ** 2).sum(axis=1)
             if len(rows) < k:  # the visited lists held too few: this query is searched exactly
-                exact_distances, exact_rows = faiss.knn(queries[q : q + 1], np.ascontiguousarray(self.rows), k)
-                indices[q], distances[q] = exact_rows[0], exact_distances[0]
+                indices[q : q + 1], distances[q : q + 1] = self._exact(queries[q : q + 1], k)
                 continue
             order = np.argsort(exact, kind="stable")[:k]
             indices[q], distances[q] = rows[order], exact[order]
         return indices, distances
 
+    def _params(self) -> faiss.SearchParameters | None:
+        """The removed rows' selector, with this index's own breadth (search parameters replace it)."""
+        if self._selector is None:
+            return None
+        if self.config.kind == "ivfpq":
+            return faiss.SearchParametersIVF(sel=self._selector, nprobe=self.config.nprobe)
+        return faiss.SearchParametersHNSW(sel=self._selector, efSearch=self.config.ef_search)
+
+    def _exact(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, k) positions and distances of the exact k-NN over the live rows."""
+        if not len(self.removed):
+            distances, indices = faiss.knn(queries, np.ascontiguousarray(self.rows), k)
+            return indices, distances
+        keep = np.setdiff1d(np.arange(len(self)), self.removed)
+        distances, indices = faiss.knn(queries, np.ascontiguousarray(self.rows[keep]), k)
+        return keep[indices], distances
+
     def descriptors(self, rows: np.ndarray | None = None) -> np.ndarray:
         """All rows as the read-only memory map itself (nothing loaded), or a copy of ``rows``."""
         return self.rows if rows is None else np.array(self.rows[np.asarray(rows, dtype=np.int64)])
+
+    def compacted(self, keep: np.ndarray, generation: int) -> CompressedIndex:
+        """The kept rows copied in chunks; a trained index keeps its quantisers (no training again) and
+        gets the kept rows added to an emptied copy of itself."""
+        raw = generation_file(self.root, RAW_FILE, generation)
+        write_atomically(raw, lambda tmp: _write_rows(tmp, _RowsOf(self.descriptors, keep, self.dim)))
+        if self.index is not None:
+            index = faiss.clone_index(self.index)
+            index.reset()
+            rows = np.memmap(raw, dtype=np.float32, mode="r", shape=(len(keep), self.dim))
+            for start in range(0, len(keep), ADD_CHUNK):
+                index.add(np.ascontiguousarray(rows[start : start + ADD_CHUNK]))
+            _write_index(index, generation_file(self.root, f"index-{index_label(self.config)}.faiss", generation))
+        return CompressedIndex(self.root, self.config, self.dim, generation)
 
     def truncate(self, n: int) -> None:
         if len(self.rows) > n:
@@ -281,6 +356,21 @@ def index_label(config: IndexConfig) -> str:
     shape = replace(config, nprobe=1, ef_search=1, shortlist=1)
     digest = hashlib.sha256(repr(shape).encode()).hexdigest()[:8]
     return f"{config.kind}{config.code_bytes}-{digest}"
+
+
+class _RowsOf:
+    """Rows ``keep`` of an index, read ``ADD_CHUNK`` at a time by slicing (what :func:`_write_rows` and
+    :func:`build_index` read), so a compaction never holds every descriptor at once."""
+
+    def __init__(self, read, keep: np.ndarray, dim: int):
+        self.read, self.keep, self.shape = read, np.asarray(keep, dtype=np.int64), (len(keep), dim)
+
+    def __len__(self) -> int:
+        return len(self.keep)
+
+    def __getitem__(self, rows: slice) -> np.ndarray:
+        positions = self.keep[rows]
+        return self.read(positions) if len(positions) else np.zeros((0, self.shape[1]), np.float32)
 
 
 def _write_rows(path: str, descriptors: np.ndarray) -> None:

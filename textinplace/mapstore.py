@@ -12,13 +12,26 @@ interruption, so a map on disk is never half written and an interrupted indexing
 stopped. Each batch is written under an exclusive lock on ``MAP_DIR/.writer.lock`` and only when the
 map on disk is still the one this store opened, so a second process adding to the same map gets a
 MapError instead of interleaving its batches with the first one's (where ``fcntl`` exists: Linux, macOS).
+
+Removing is one committed transaction: the rows go, their descriptors stay in the index as skipped
+positions (``meta.positions`` counts the positions ever committed) until a compaction writes the live
+descriptors as the index's next generation and commits it with the renumbered rows (the old files are
+deleted after, or by the next writer). Callers see the live images only, as rows 0..N-1 in the order
+they were added (:meth:`MapStore.search` and :meth:`MapStore.records` speak in those rows). Every
+change is a row of the ``log`` table in the same transaction (:meth:`MapStore.log`).
 """
 
 from __future__ import annotations
 
+import datetime
+import fnmatch
 import json
+import re
+import shlex
+import shutil
 import sqlite3
-from collections.abc import Iterator, Sequence
+import sys
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,7 +40,7 @@ import numpy as np
 
 from textinplace.config import IndexConfig, ModelConfig
 from textinplace.datasets.layout import Pose
-from textinplace.mapindex import MapIndex, build_index, open_index
+from textinplace.mapindex import MapIndex, build_index, is_index_file, open_index
 from textinplace.text.spotter import TextBox
 
 try:
@@ -38,6 +51,9 @@ except ImportError:  # Windows: no advisory locks here, one writer per map is up
 FORMAT_VERSION = 1
 DB_FILE = "map.sqlite"
 LOCK_FILE = ".writer.lock"
+COMPACT_SHARE = 0.2  # removed positions beyond this share of the index: compacted after the change
+BUILDING_NAME = r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}"
+WHERE_FIELDS = ("floor", "key")
 
 
 class MapError(ValueError):
@@ -62,7 +78,22 @@ CREATE TABLE IF NOT EXISTS images (
     x REAL NOT NULL, y REAL NOT NULL, floor INTEGER NOT NULL, heading REAL,
     texts TEXT NOT NULL, seconds TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS log (
+    id INTEGER PRIMARY KEY, time TEXT NOT NULL, command TEXT NOT NULL, action TEXT NOT NULL, keys TEXT NOT NULL
+);
 """
+
+
+@dataclass(frozen=True)
+class Change:
+    """One row of a map's change log: ``action`` (added, removed, compacted, converted, building) of
+    ``keys`` at ``time`` (UTC, ISO 8601) by ``command``."""
+
+    id: int
+    time: str
+    command: str
+    action: str
+    keys: list[str]
 
 
 class MapStore:
@@ -76,8 +107,27 @@ class MapStore:
         self._db = connection
         self.index = index
         self.model = model
-        self._keys = {row[0] for row in self._db.execute("SELECT key FROM images")}
-        self.descriptor_dim = int(self._db.execute("SELECT value FROM meta WHERE key = 'descriptor_dim'").fetchone()[0])
+        self.descriptor_dim = int(self._meta("descriptor_dim"))
+        self._load_state()
+
+    def _meta(self, key: str, default: str | None = None) -> str | None:
+        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if row is None else row[0]
+
+    def _load_state(self) -> None:
+        """The committed state: keys, live positions (N,) ascending, positions ever committed, log version."""
+        rows = self._db.execute("SELECT idx, key FROM images ORDER BY idx").fetchall()
+        self._keys = {key for _, key in rows}
+        self._live = np.array([idx for idx, _ in rows], dtype=np.int64)
+        self._positions = _positions(self._db)
+        self._version = _version(self._db)
+        self.generation = int(self._meta("generation", "0"))
+        self.index.set_removed(np.setdiff1d(np.arange(self._positions), self._live))
+
+    @property
+    def building(self) -> str | None:
+        """The building this map is of (its map frame is ``BUILDING/map``), None when not named."""
+        return self._meta("building")
 
     @classmethod
     def create(
@@ -136,119 +186,241 @@ class MapStore:
         except (ValueError, TypeError) as error:
             connection.close()
             raise MapError(f"{root}: unreadable index settings ({error}); rebuild the map") from error
-        index = open_index(root, settings, int(meta["descriptor_dim"]))
-        rows = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-        if len(index) != rows:  # an interrupted write, or a writer between its two steps: wait for it
-            with _writer_lock(root):
-                index = open_index(root, settings, int(meta["descriptor_dim"]))
-                rows = connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-                if len(index) > rows:  # the descriptors were written, the rows never committed
-                    index.truncate(rows)
-                elif len(index) < rows:
-                    connection.execute("DELETE FROM images WHERE idx >= ?", (len(index),))
-                    connection.commit()
+        dim = int(meta["descriptor_dim"])
+        with connection:  # maps made before the change log get an empty one
+            connection.executescript(_SCHEMA)
+        index = open_index(root, settings, dim, int(meta.get("generation", "0")))
+        if len(index) != _positions(connection):  # an interrupted write, or a writer between its steps
+            with _writer_lock(root):  # wait for it, then read what it committed
+                generation = connection.execute("SELECT value FROM meta WHERE key = 'generation'").fetchone()
+                index = open_index(root, settings, dim, int(generation[0]) if generation else 0)
+                positions = _positions(connection)
+                if len(index) > positions:  # the descriptors were written, the rows never committed
+                    index.truncate(positions)
+                elif len(index) < positions:
+                    with connection:
+                        connection.execute("DELETE FROM images WHERE idx >= ?", (len(index),))
+                        _set_meta(connection, "positions", len(index))
         return cls(root, connection, index, model, meta["fingerprint"])
 
     def __len__(self) -> int:
-        return len(self.index)
+        """Images in the map (removed ones not counted)."""
+        return len(self._live)
 
     def __contains__(self, key: str) -> bool:
         return key in self._keys
 
-    def add(self, records: Sequence[MapRecord], descriptors: np.ndarray) -> None:
-        """Append records with their (N, D) descriptors, durably, as one step.
+    def add(self, records: Sequence[MapRecord], descriptors: np.ndarray, command: str | None = None) -> None:
+        """Append records with their (N, D) descriptors, durably, as one step (``command``: what the
+        log records; default this process's command line).
 
         Raises:
             MapError: a key already in the map or twice in ``records`` (checked before anything is written).
         """
+        self.change((), records, descriptors, command)
+
+    def remove(self, keys: Iterable[str], command: str | None = None) -> None:
+        """Remove the images ``keys`` durably, as one step; compacts the index when removed positions
+        pass ``COMPACT_SHARE`` of it.
+
+        Raises:
+            MapError: a key that is not in the map (nothing is removed).
+        """
+        self.change(keys, (), np.zeros((0, self.descriptor_dim), np.float32), command)
+
+    def change(
+        self, remove: Iterable[str], records: Sequence[MapRecord], descriptors: np.ndarray, command: str | None = None
+    ) -> None:
+        """Remove the images ``remove`` and add ``records`` with their (N, D) ``descriptors`` in one
+        transaction: a reader, or a map opened after a crash, has all of it or none of it.
+
+        Raises:
+            MapError: a key to remove that is not in the map, a key to add that stays in the map or is
+                twice in ``records``; nothing is changed.
+        """
+        gone = sorted(set(remove))
         if len(records) != len(descriptors):
             raise ValueError(f"{len(records)} records but {len(descriptors)} descriptors")
-        if not records:
+        if not gone and not records:
             return
-        self._check_new_keys([r.key for r in records])
+        self._check_keys(gone, [r.key for r in records])
+        command = command or this_command()
         with self._writing():
-            start = len(self.index)
-            self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
-            self._db.executemany(
-                "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                [
-                    (
-                        start + i,
-                        r.key,
-                        r.path,
-                        r.pose.x,
-                        r.pose.y,
-                        r.pose.floor,
-                        r.pose.heading,
-                        json.dumps([t.to_dict() for t in r.texts]),
-                        json.dumps(r.seconds),
+            start = self._positions
+            gone_positions = [
+                self._db.execute("SELECT idx FROM images WHERE key = ?", (k,)).fetchone()[0] for k in gone
+            ]
+            if records:
+                self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
+            try:
+                with self._db:
+                    self._db.executemany("DELETE FROM images WHERE key = ?", [(k,) for k in gone])
+                    self._db.executemany(
+                        "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        [_row(start + i, r) for i, r in enumerate(records)],
                     )
-                    for i, r in enumerate(records)
-                ],
-            )
-            self._db.commit()
+                    _set_meta(self._db, "positions", start + len(records))
+                    self._log("removed", gone, command)
+                    self._log("added", [r.key for r in records], command)
+            except BaseException:  # rolled back: so are the descriptors
+                self.index.truncate(start)
+                raise
+            self._keys.difference_update(gone)
             self._keys.update(r.key for r in records)
+            live = np.setdiff1d(self._live, gone_positions, assume_unique=True)
+            self._live = np.concatenate([live, np.arange(start, start + len(records), dtype=np.int64)])
+            self._positions, self._version = start + len(records), _version(self._db)
+            self.index.set_removed(np.concatenate([self.index.removed, gone_positions]).astype(np.int64))
+            if len(self.index.removed) > COMPACT_SHARE * len(self.index):
+                self._compact(command)
 
-    def _check_new_keys(self, keys: Sequence[str]) -> None:
-        """Refuse keys already in the map or repeated among ``keys``, naming them."""
-        present = sorted(set(keys) & self._keys)
+    def _check_keys(self, gone: Sequence[str], added: Sequence[str]) -> None:
+        """Refuse keys to remove that are not in the map, and added keys that stay in it or repeat, naming them."""
+        missing = sorted(set(gone) - self._keys)
+        if missing:
+            raise MapError(
+                f"{self.root}: {_some(missing)} not in the map; nothing was changed. "
+                f"See the keys with `textinplace map log {self.root}`"
+            )
+        present = sorted(set(added) & (self._keys - set(gone)))
         if present:
             raise MapError(
                 f"{self.root}: {_some(present)} already in the map; nothing was added. Give new images other "
                 "keys, or remove the old ones first (`textinplace map remove`)"
             )
         seen: set[str] = set()
-        repeated = sorted({k for k in keys if k in seen or seen.add(k)})
+        repeated = sorted({k for k in added if k in seen or seen.add(k)})
         if repeated:
             raise MapError(f"{self.root}: {_some(repeated)} twice in this batch; nothing was added. Keep one of each")
 
+    def compact(self, command: str | None = None) -> None:
+        """Drop the removed images' descriptors from the index (rows, searches and answers are unchanged)."""
+        with self._writing():
+            self._compact(command or this_command())
+
+    def _compact(self, command: str) -> None:
+        """Under the writer lock: the live descriptors as the next generation, then one transaction that
+        renumbers the rows 0..N-1 and switches to it, then the old files go."""
+        if not len(self.index.removed):
+            return
+        generation = self.generation + 1
+        new = self.index.compacted(self._live, generation)
+        with self._db:  # ascending: each row moves down onto a position no other row holds any more
+            self._db.executemany(
+                "UPDATE images SET idx = ? WHERE idx = ?", [(i, int(p)) for i, p in enumerate(self._live)]
+            )
+            _set_meta(self._db, "positions", len(self._live))
+            _set_meta(self._db, "generation", generation)
+            self._log("compacted", [], command)
+        self.index = new
+        _remove_other_index_files(self.root, new)
+        self._load_state()
+
+    def _log(self, action: str, keys: Sequence[str], command: str) -> None:
+        """A change-log row (inside the caller's transaction); none for an empty add or removal."""
+        if keys or action not in ("added", "removed"):
+            now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+            self._db.execute(
+                "INSERT INTO log (time, command, action, keys) VALUES (?, ?, ?, ?)",
+                (now, command, action, json.dumps(list(keys))),
+            )
+
+    def log(self) -> list[Change]:
+        """Every change to this map, oldest first."""
+        rows = self._db.execute("SELECT id, time, command, action, keys FROM log ORDER BY id").fetchall()
+        return [Change(i, t, c, a, json.loads(k)) for i, t, c, a, k in rows]
+
+    def set_building(self, name: str, command: str | None = None) -> None:
+        """Name the building this map is of.
+
+        Raises:
+            MapError: a name other than 1-64 of A-Z a-z 0-9 _ - (starting with a letter or digit).
+        """
+        check_building_name(name, f"{self.root}: building")
+        with self._writing(), self._db:
+            _set_meta(self._db, "building", name)
+            self._log("building", [name], command or this_command())
+        self._version = _version(self._db)
+
+    def select(self, where: str | None = None, older_than: datetime.datetime | None = None) -> list[str]:
+        """The keys matching every condition: ``where`` ``FIELD=VALUE[,VALUE...]`` joined by ``and``
+        (fields: ``floor``, an integer; ``key``, a glob), and added before ``older_than`` (by the log;
+        images added before the map had one count as older than any date).
+
+        Raises:
+            MapError: a condition that cannot be read.
+        """
+        records = self.records()
+        keep = [True] * len(records)
+        for field_name, values in _conditions(where, self.root):
+            for i, r in enumerate(records):
+                if field_name == "floor":
+                    keep[i] &= r.pose.floor in {int(v) for v in values}
+                else:
+                    keep[i] &= any(fnmatch.fnmatchcase(r.key, v) for v in values)
+        if older_than is not None:
+            added: dict[str, str] = {}
+            for change in self.log():
+                if change.action == "added":
+                    added.update(dict.fromkeys(change.keys, change.time))
+            limit = older_than if older_than.tzinfo else older_than.replace(tzinfo=datetime.UTC)
+            for i, r in enumerate(records):
+                keep[i] &= r.key not in added or datetime.datetime.fromisoformat(added[r.key]) < limit
+        return [r.key for r, kept in zip(records, keep) if kept]
+
     def search(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """L2 k-NN: (Q, D) descriptors -> (Q, k') indices and exact squared distances, k' = min(k, size);
+        """L2 k-NN: (Q, D) descriptors -> (Q, k') rows and exact squared distances, k' = min(k, size);
         a compressed index finds a short list that is re-ranked exactly."""
-        k = min(k, len(self.index))
+        k = min(k, len(self))
         if k == 0:
             raise MapError(f"{self.root}: the map is empty; index some images first")
-        return self.index.search(np.ascontiguousarray(descriptors, dtype=np.float32), k)
+        positions, distances = self.index.search(np.ascontiguousarray(descriptors, dtype=np.float32), k)
+        if self._positions == len(self._live):  # nothing removed: positions are rows
+            return positions, distances
+        rows = np.searchsorted(self._live, positions)
+        return np.where(positions >= 0, rows, -1), distances
 
     def records(self, indices: Sequence[int] | None = None) -> list[MapRecord]:
-        """Records by index position (all of them, in order, when ``indices`` is None)."""
+        """Records by row (all of them, in order, when ``indices`` is None)."""
         if indices is None:
             rows = self._db.execute("SELECT * FROM images ORDER BY idx").fetchall()
             return [_record(row) for row in rows]
-        wanted = [int(i) for i in indices]
+        wanted = [int(self._live[int(i)]) for i in indices]
         marks = ",".join("?" * len(wanted))
         rows = {row[0]: row for row in self._db.execute(f"SELECT * FROM images WHERE idx IN ({marks})", wanted)}
         return [_record(rows[i]) for i in wanted]
 
     def descriptors(self, rows: Sequence[int] | None = None) -> np.ndarray:
-        """The (N, D) stored descriptors of ``rows`` (all of them, in index order, when None)."""
-        return self.index.descriptors(None if rows is None else np.asarray(rows, dtype=np.int64))
+        """The (N, D) stored descriptors of ``rows`` (all of them, in row order, when None)."""
+        if rows is None:
+            return self.index.descriptors(None if self._positions == len(self._live) else self._live)
+        return self.index.descriptors(self._live[np.asarray(rows, dtype=np.int64)])
 
     def convert(self, index: IndexConfig) -> None:
         """Rebuild the search structure as ``index`` from the stored descriptors (no extraction); the
         new files are written beside the old ones, the switch is one committed row, then the old files go."""
+        command = this_command()
         with self._writing():
-            old = self.index
-            new = build_index(self.root, index, old.descriptors())
-            settings = json.dumps(asdict(index), sort_keys=True)
-            self._db.execute("INSERT OR REPLACE INTO meta VALUES ('index', ?)", (settings,))
-            self._db.commit()
-            kept = {p.resolve() for p in new.files()}
-            for path in old.files():
-                if path.resolve() not in kept:
-                    path.unlink(missing_ok=True)
+            self._compact(command)
+            new = build_index(self.root, index, self.index.descriptors(), self.generation)
+            with self._db:
+                _set_meta(self._db, "index", json.dumps(asdict(index), sort_keys=True))
+                self._log("converted", [], command)
             self.index = new
+            _remove_other_index_files(self.root, new)
+            self._load_state()
 
     @contextmanager
     def _writing(self) -> Iterator[None]:
-        """Hold the writer lock, provided the map on disk is still the one this store opened."""
+        """Hold the writer lock, provided the map on disk is still the one this store opened (files an
+        interrupted write left, of no committed index, are deleted first)."""
         with _writer_lock(self.root):
-            rows = self._db.execute("SELECT COUNT(*) FROM images").fetchone()[0]
-            if rows != len(self.index):
+            if _version(self._db) != self._version or _positions(self._db) != self._positions:
                 raise MapError(
-                    f"{self.root}: another process added to this map since it was opened; one process at a time "
-                    "adds to a map: open it again when that one has finished, or index into another folder"
+                    f"{self.root}: another process changed this map since it was opened; one process at a time "
+                    "changes a map: open it again when that one has finished, or index into another folder"
                 )
+            _remove_other_index_files(self.root, self.index)
             yield
 
     def close(self) -> None:
@@ -291,11 +463,141 @@ def indexed_copy(source: MapStore, root: str | Path, index: IndexConfig, chunk: 
     target = MapStore.create(root, source.model, source.descriptor_dim, None if existing else index)
     if target.index.config != index:
         target.convert(index)
-    missing = [i for i, record in enumerate(source.records()) if record.key not in target]
-    for start in range(0, len(missing), chunk):
-        rows = missing[start : start + chunk]
-        target.add(source.records(rows), source.descriptors(rows))
+    _copy_rows(source, target, [i for i, record in enumerate(source.records()) if record.key not in target], chunk)
     return target
+
+
+def _copy_rows(source: MapStore, target: MapStore, rows: Sequence[int], chunk: int, command: str | None = None):
+    """Add ``source``'s ``rows`` to ``target`` with their stored descriptors, ``chunk`` at a time."""
+    for start in range(0, len(rows), chunk):
+        part = rows[start : start + chunk]
+        target.add(source.records(part), source.descriptors(part), command)
+
+
+def merge_maps(sources: Sequence[str | Path], out: str | Path, chunk: int = 50_000) -> MapStore:
+    """A new map at ``out`` holding every image of ``sources`` (maps of one building, one model), with
+    their stored descriptors and the first source's index type; written in ``.OUT.merging`` beside it and
+    renamed into place when whole.
+
+    Raises:
+        MapError: ``out`` exists; a source of another configuration (as :meth:`MapStore.create`) or
+            building; a key in two sources. Nothing is written then.
+    """
+    out = Path(out)
+    if out.exists():
+        raise MapError(f"{out}: already exists; merge into a new folder")
+    stores = [MapStore.open(s) for s in sources]
+    try:
+        first = stores[0]
+        for store in stores[1:]:
+            if store.fingerprint != first.fingerprint:
+                raise MapError(
+                    f"{store.root}: this map was built with another configuration "
+                    f"({_describe(store.model, store.fingerprint)}) than {first.root} "
+                    f"({_describe(first.model, first.fingerprint)}); only maps of one configuration merge"
+                )
+            if store.building != first.building:
+                raise MapError(
+                    f"{store.root} is of building {store.building}, {first.root} of {first.building}: a map holds "
+                    "one building's floors; serve the maps side by side (`textinplace serve MAP_A MAP_B`)"
+                )
+        seen: dict[str, Path] = {}
+        for store in stores:
+            twice = sorted(k for k in store._keys if k in seen)
+            if twice:
+                raise MapError(
+                    f"{_some(twice)} in both {seen[twice[0]]} and {store.root}; nothing was merged. "
+                    f"Remove one of each first (`textinplace map remove {store.root} KEY...`)"
+                )
+            seen.update(dict.fromkeys(store._keys, store.root))
+        building = out.parent / f".{out.name}.merging"
+        shutil.rmtree(building, ignore_errors=True)  # what an interrupted merge left
+        target = MapStore.create(building, first.model, first.descriptor_dim, first.index.config)
+        if first.building:
+            target.set_building(first.building)
+        for store in stores:
+            _copy_rows(store, target, range(len(store)), chunk, f"textinplace map merge: from {store.root}")
+        target.close()
+        building.rename(out)
+    finally:
+        for store in stores:
+            store.close()
+    return MapStore.open(out)
+
+
+def this_command() -> str:
+    """This process's command line, as the change log records it by default."""
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
+
+def check_building_name(name: str, what: str = "building") -> str:
+    """``name`` when it is a usable building name (1-64 of A-Z a-z 0-9 _ -, starting with a letter or digit).
+
+    Raises:
+        MapError: another name.
+    """
+    if not re.fullmatch(BUILDING_NAME, name):
+        raise MapError(f"{what} {name!r}: use 1-64 of A-Z a-z 0-9 _ - (starting with a letter or a digit)")
+    return name
+
+
+def _conditions(where: str | None, root: Path) -> list[tuple[str, list[str]]]:
+    """``FIELD=VALUE[,VALUE]`` conditions joined by ``and`` -> [(field, values)].
+
+    Raises:
+        MapError: an unknown field, no ``=``, or a floor that is not an integer.
+    """
+    conditions = []
+    for part in re.split(r"\s+and\s+", where.strip()) if where and where.strip() else []:
+        field_name, equals, value = part.partition("=")
+        field_name, values = field_name.strip(), [v.strip() for v in value.split(",") if v.strip()]
+        if not equals or field_name not in WHERE_FIELDS or not values:
+            raise MapError(
+                f"{root}: --where {part!r}: expected FIELD=VALUE[,VALUE...] with FIELD one of "
+                f'{", ".join(WHERE_FIELDS)} (e.g. "floor=3" or "key=corridor/*"), joined by \'and\''
+            )
+        if field_name == "floor" and not all(re.fullmatch(r"-?\d+", v) for v in values):
+            raise MapError(f"{root}: --where {part!r}: a floor is an integer")
+        conditions.append((field_name, values))
+    return conditions
+
+
+def _positions(connection: sqlite3.Connection) -> int:
+    """Index positions ever committed (maps from before removal have none recorded: their row count)."""
+    row = connection.execute("SELECT value FROM meta WHERE key = 'positions'").fetchone()
+    return int(row[0]) if row else connection.execute("SELECT COUNT(*) FROM images").fetchone()[0]
+
+
+def _version(connection: sqlite3.Connection) -> int:
+    """The last change-log row: what a writer compares to see whether another process changed the map."""
+    return connection.execute("SELECT COALESCE(MAX(id), 0) FROM log").fetchone()[0]
+
+
+def _set_meta(connection: sqlite3.Connection, key: str, value: object) -> None:
+    connection.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, str(value)))
+
+
+def _remove_other_index_files(root: Path, index: MapIndex) -> None:
+    """Delete the index files in ``root`` that ``index`` does not use (an older generation or kind, or
+    an interrupted write's temporary); called under the writer lock."""
+    kept = {p.resolve() for p in index.files()}
+    for path in root.iterdir():
+        if is_index_file(path) and path.resolve() not in kept:
+            path.unlink(missing_ok=True)
+
+
+def _row(idx: int, r: MapRecord) -> tuple:
+    return (
+        idx,
+        r.key,
+        r.path,
+        r.pose.x,
+        r.pose.y,
+        r.pose.floor,
+        r.pose.heading,
+        json.dumps([t.to_dict() for t in r.texts]),
+        json.dumps(r.seconds),
+    )
 
 
 def _some(keys: Sequence[str], shown: int = 5) -> str:
