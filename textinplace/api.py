@@ -183,10 +183,13 @@ def index_images(
     desc: str = "indexing",
     known: Mapping[str, Extraction] | None = None,
     workers: int | None = None,
+    replacing: Collection[str] = (),
 ) -> list[str]:
     """Add the entries not yet in ``store``; returns the files skipped as unreadable.
 
-    Records are written in batches, so an interrupted run keeps what it finished and resumes there.
+    Records are written in batches, so an interrupted run keeps what it finished and resumes there;
+    with ``replacing`` (keys of the map), those images are removed and every entry added in one
+    transaction once all are extracted (nothing changes before; an interrupted run leaves the old map).
     ``known`` (key -> extraction with the same text settings, e.g. :func:`known_extractions`) spares the
     text pass of those images. ``workers``: extraction processes (None: :func:`~textinplace.config.num_workers`,
     fewer when there would be under ``MIN_IMAGES_PER_WORKER`` images per process); the map is the same either way.
@@ -194,7 +197,7 @@ def index_images(
     Raises:
         ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
     """
-    todo = [e for e in entries if e.key not in store]
+    todo = [e for e in entries if e.key not in store or e.key in replacing]
     if workers is None:
         workers = max(1, min(num_workers(), len(todo) // MIN_IMAGES_PER_WORKER))
     skipped: list[str] = []
@@ -214,13 +217,15 @@ def index_images(
                 MapRecord(entry.key, str(entry.path.resolve()), entry.pose, extraction.texts, extraction.seconds)
             )
             descriptors.append(extraction.descriptor)
-            if len(records) >= FLUSH_EVERY:
+            if len(records) >= FLUSH_EVERY and not replacing:
                 store.add(records, np.stack(descriptors))
                 records, descriptors = [], []
     finally:
         bar.close()
-        if records:
+        if records and not replacing:
             store.add(records, np.stack(descriptors))
+    if replacing:
+        store.change(replacing, records, np.array(descriptors, np.float32).reshape(len(records), -1))
     return skipped
 
 
@@ -525,13 +530,22 @@ class Localizer:
         rerank: filters, score and K (the map does not depend on them).
         stream: how the floor belief and the confidence weigh the evidence (also for one frame).
 
-    The map may grow while it answers (:meth:`add_extraction`): readers see it through one
-    :class:`MapView` at a time, and ``lock`` keeps a search, its re-ranking and its answer on one view.
+    The map may change while it answers (:meth:`add_extraction`, :meth:`change`): readers see it through
+    one :class:`MapView` at a time, and ``lock`` keeps a search, its re-ranking and its answer on one view.
+    ``extractor``: networks of the map's model to share (several maps served by one process).
     """
 
-    def __init__(self, map_dir: str | Path, rerank: RerankConfig | None = None, stream: StreamConfig | None = None):
+    def __init__(
+        self,
+        map_dir: str | Path,
+        rerank: RerankConfig | None = None,
+        stream: StreamConfig | None = None,
+        extractor: Extractor | None = None,
+    ):
         self.store = MapStore.open(map_dir)
-        self.extractor = Extractor(self.store.model)
+        if extractor is not None and extractor.model != self.store.model:
+            raise MapError(f"{map_dir}: built with {self.store.model}, the networks given are of {extractor.model}")
+        self.extractor = extractor or Extractor(self.store.model)
         self.config = rerank or RerankConfig()
         self.stream_config = stream or StreamConfig()
         self.lock = threading.RLock()  # from a search to its answer; an add's index write waits for it
@@ -635,7 +649,9 @@ class Localizer:
         array = image if isinstance(image, np.ndarray) else load_image(image)
         return self.localize_extraction(name, self.extractor(array), top)
 
-    def add_extraction(self, key: str, path: str, pose: Pose, extraction: Extraction) -> MapRecord:
+    def add_extraction(
+        self, key: str, path: str, pose: Pose, extraction: Extraction, command: str | None = None
+    ) -> MapRecord:
         """Add one extracted image to the map durably, then show it to readers: a search sees the map
         before the add or after it, never half of it. One writer: call from the thread that made the
         Localizer (the map's SQLite connection belongs to it).
@@ -646,11 +662,39 @@ class Localizer:
         if key in self.store:
             raise MapError(f"{key}: already in the map; add it under another name")
         record = MapRecord(key, path, pose, extraction.texts, extraction.seconds)
-        view = MapView.of([*self._view.records, record], self.config, self._view.cache_dir)  # readers keep the old
-        with self.lock:
-            self.store.add([record], extraction.descriptor[None])
-            self._view = view
+        self.change((), [record], extraction.descriptor[None], command)
         return record
+
+    def change(
+        self,
+        remove: Collection[str],
+        records: Sequence[MapRecord],
+        descriptors: np.ndarray,
+        command: str | None = None,
+    ) -> None:
+        """Remove the images ``remove`` and add ``records`` with their (N, D) ``descriptors`` durably, as
+        one step (:meth:`MapStore.change`), then show readers the new map: its view, and the map-learned
+        statistics (idf, floor evidence), are made again from the records it holds. One writer, as
+        :meth:`add_extraction`.
+
+        Raises:
+            MapError: a key to remove that is not in the map, or a key to add that is; nothing changes.
+        """
+        gone = set(remove)
+        self.store.check_change(gone, [r.key for r in records])
+        kept = [r for r in self._view.records if r.key not in gone]
+        view = MapView.of([*kept, *records], self.config, self._view.cache_dir)  # readers keep the old one
+        with self.lock:
+            self.store.change(gone, records, descriptors, command)
+            self._view = view
+
+    def renumbering(self, records: Sequence[MapRecord]) -> np.ndarray | None:
+        """(N,) for each row of an earlier view's ``records``, its row in the map now (-1: removed since);
+        None when the map only grew (every row kept its number)."""
+        now = self._view.records
+        if len(records) <= len(now) and all(a is b for a, b in zip(records, now)):
+            return None
+        return np.array([self._view.positions.get(r.key, -1) for r in records], dtype=np.int64)
 
     def add_image(self, image: np.ndarray, key: str, pose: Pose, path: str) -> MapRecord:
         """Extract an RGB uint8 (H, W, 3) image stored at ``path`` and add it as ``key`` (:meth:`add_extraction`)."""
@@ -659,8 +703,8 @@ class Localizer:
 
 @dataclass(frozen=True)
 class MapView:
-    """What the readers of a growing map see at once: its records, their positions by key, its floors,
-    and the re-rankers over them (one per re-ranking configuration asked for). Replaced whole by each add."""
+    """What the readers of a changing map see at once: its records, their positions by key, its floors,
+    and the re-rankers over them (one per re-ranking configuration asked for). Replaced whole by each change."""
 
     records: list[MapRecord]
     positions: dict[str, int]

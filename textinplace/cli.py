@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import sys
+from dataclasses import asdict
+from datetime import datetime
 from pathlib import Path
 from typing import Annotated
 
@@ -17,7 +19,7 @@ from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig, S
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
 app.add_typer(import_app, name="import")
-map_app = typer.Typer(no_args_is_help=True, help="Work on a built map without extracting again.")
+map_app = typer.Typer(no_args_is_help=True, help="Work on a built map: convert, remove, replace, merge, its log.")
 app.add_typer(map_app, name="map")
 console = Console(width=None if sys.stdout.isatty() else 160)  # tables stay readable in logs
 errors = Console(stderr=True)
@@ -144,6 +146,108 @@ def map_convert(map_dir: Path, index_kind: IndexKind = INDEX.kind, code_bytes: C
 
     store = _run(convert_map, map_dir, _index(index_kind, code_bytes))
     console.print(f"{map_dir}: {len(store)} images, index {store.index.config}")
+
+
+@map_app.command("remove")
+def map_remove(
+    map_dir: Path,
+    keys: Annotated[list[str] | None, typer.Argument(help="map keys to remove")] = None,
+    where: Annotated[
+        str | None, typer.Option(help='and the images matching e.g. "floor=3", "key=run1/*", "floor=2,3 and key=a*"')
+    ] = None,
+    older_than: Annotated[
+        datetime | None, typer.Option(help="and the images added before this date (UTC), by the map's log")
+    ] = None,
+) -> None:
+    """Remove images from MAP_DIR: by key, --where, --older-than (each given selects; all at once, logged)."""
+    from textinplace.mapstore import MapStore
+
+    store = _run(MapStore.open, map_dir)
+    chosen = set(keys or ())
+    if where is not None or older_than is not None:
+        chosen |= set(_run(store.select, where, older_than))
+    if not chosen:
+        _fail(ValueError(f"{map_dir}: nothing to remove; name keys, or --where / --older-than that match images"))
+    _run(store.remove, chosen)
+    console.print(f"{map_dir}: removed {len(chosen)} images, {len(store)} left")
+
+
+@map_app.command("replace")
+def map_replace(
+    map_dir: Path,
+    new_run: Path,
+    floor: Annotated[int, typer.Option(help="the floor the new run re-maps")],
+    area: Annotated[str | None, typer.Option(help="x0,y0,x1,y1 (m): only this part of the floor")] = None,
+    skip_bad: Annotated[bool, typer.Option(help="skip unreadable images with a warning")] = False,
+) -> None:
+    """Re-map a place: MAP_DIR's images on --floor (in --area) go, NEW_RUN's images come, in one transaction."""
+    from textinplace.maplife import replace_run
+
+    bounds = _run(_area, area) if area else None
+    removed, added = _run(replace_run, map_dir, new_run, floor, bounds, skip_bad)
+    console.print(
+        f"{map_dir}: floor {floor}{f' {bounds}' if bounds else ''}: {len(removed)} removed, {len(added)} added"
+    )
+
+
+def _area(text: str) -> tuple[float, float, float, float]:
+    values = [float(v) for v in text.split(",")]
+    if len(values) != 4 or values[0] > values[2] or values[1] > values[3]:
+        raise ValueError(f"--area {text!r}: expected x0,y0,x1,y1 with x0 <= x1 and y0 <= y1 (metres)")
+    return values[0], values[1], values[2], values[3]
+
+
+@map_app.command("merge")
+def map_merge(maps: Annotated[list[Path], typer.Argument(help="MAP_A MAP_B ... OUT")]) -> None:
+    """Merge mapping runs of one building and one model into a new map OUT (keys must be unique)."""
+    from textinplace.mapstore import merge_maps
+
+    if len(maps) < 3:
+        _fail(ValueError("give the maps to merge and the new map's folder: MAP_A MAP_B OUT"))
+    store = _run(merge_maps, maps[:-1], maps[-1])
+    console.print(f"{maps[-1]}: {len(store)} images from {len(maps) - 1} maps, index {store.index.config.kind}")
+
+
+@map_app.command("compact")
+def map_compact(map_dir: Path) -> None:
+    """Drop removed images' descriptors from MAP_DIR's index now (a removal does it past a fifth)."""
+    from textinplace.mapstore import MapStore
+
+    store = _run(MapStore.open, map_dir)
+    removed = len(store.index.removed)
+    _run(store.compact)
+    console.print(f"{map_dir}: {removed} removed positions dropped, {len(store)} images")
+
+
+@map_app.command("building")
+def map_building(map_dir: Path, name: Annotated[str | None, typer.Argument(help="the name to give")] = None) -> None:
+    """Show or set the building MAP_DIR is of (its poses' frame is BUILDING/map when served)."""
+    from textinplace.mapstore import MapStore
+
+    store = _run(MapStore.open, map_dir)
+    if name is not None:
+        _run(store.set_building, name)
+    console.print(f"{map_dir}: building {store.building or '(not named)'}")
+
+
+@map_app.command("log")
+def map_log(
+    map_dir: Path, as_json: Annotated[bool, typer.Option("--json", help="print JSON (every key)")] = False
+) -> None:
+    """Every change to MAP_DIR: what was added or removed, when, by which command."""
+    from textinplace.mapstore import MapStore
+
+    changes = _run(MapStore.open, map_dir).log()
+    if as_json:
+        print(json.dumps([asdict(c) for c in changes], indent=1))
+        return
+    table = Table(title=f"{map_dir}: {len(changes)} changes")
+    for column in ("#", "time (UTC)", "action", "images", "keys", "command"):
+        table.add_column(column)
+    for c in changes:
+        shown = ", ".join(c.keys[:3]) + (f" (+{len(c.keys) - 3})" if len(c.keys) > 3 else "")
+        table.add_row(str(c.id), c.time, c.action, str(len(c.keys)), shown, c.command)
+    console.print(table)
 
 
 @app.command()
@@ -750,7 +854,7 @@ SERVICE = ServiceConfig()
 
 @app.command()
 def serve(
-    map_dir: Path,
+    maps: Annotated[list[Path], typer.Argument(help="maps (or one folder of maps) to serve, one per building")],
     host: Annotated[str, typer.Option(help="address to listen on; any but loopback needs a token")] = SERVICE.host,
     port: int = SERVICE.port,
     token_file: Annotated[
@@ -761,7 +865,8 @@ def serve(
     max_upload_mb: Annotated[float, typer.Option(min=0.001, help="largest upload (413)")] = SERVICE.max_upload_mb,
     floor_height: Annotated[float, typer.Option(help="metres per floor (the pose's z)")] = SERVICE.floor_height_m,
 ) -> None:
-    """Serve MAP_DIR over HTTP: POST /v1/localize, POST /v1/images, GET /v1/map, /metrics, a page at /."""
+    """Serve MAPS over HTTP: POST /v1/localize, POST and DELETE /v1/images, GET /v1/map, /metrics, a page at /;
+    with several maps, GET /v1/maps and /v1/maps/{name}/... (the plain routes use the first)."""
     from textinplace.service.auth import check_binding, read_token
 
     token = _run(read_token, token_file)
@@ -772,4 +877,4 @@ def serve(
 
     from textinplace.service.app import serve as serve_map
 
-    _run(serve_map, map_dir, config, token)
+    _run(serve_map, maps, config, token)

@@ -31,7 +31,7 @@ import shlex
 import shutil
 import sqlite3
 import sys
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Collection, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -115,19 +115,16 @@ class MapStore:
         return default if row is None else row[0]
 
     def _load_state(self) -> None:
-        """The committed state: keys, live positions (N,) ascending, positions ever committed, log version."""
+        """The committed state: keys, live positions (N,) ascending, positions ever committed, log version,
+        and the building this map is of (its map frame is ``BUILDING/map``; None when not named)."""
         rows = self._db.execute("SELECT idx, key FROM images ORDER BY idx").fetchall()
         self._keys = {key for _, key in rows}
         self._live = np.array([idx for idx, _ in rows], dtype=np.int64)
         self._positions = _positions(self._db)
         self._version = _version(self._db)
         self.generation = int(self._meta("generation", "0"))
+        self.building = self._meta("building")
         self.index.set_removed(np.setdiff1d(np.arange(self._positions), self._live))
-
-    @property
-    def building(self) -> str | None:
-        """The building this map is of (its map frame is ``BUILDING/map``), None when not named."""
-        return self._meta("building")
 
     @classmethod
     def create(
@@ -243,7 +240,7 @@ class MapStore:
             raise ValueError(f"{len(records)} records but {len(descriptors)} descriptors")
         if not gone and not records:
             return
-        self._check_keys(gone, [r.key for r in records])
+        self.check_change(gone, [r.key for r in records])
         command = command or this_command()
         with self._writing():
             start = self._positions
@@ -274,24 +271,30 @@ class MapStore:
             if len(self.index.removed) > COMPACT_SHARE * len(self.index):
                 self._compact(command)
 
-    def _check_keys(self, gone: Sequence[str], added: Sequence[str]) -> None:
-        """Refuse keys to remove that are not in the map, and added keys that stay in it or repeat, naming them."""
+    def check_change(self, gone: Collection[str], added: Sequence[str]) -> None:
+        """Refuse keys to remove that are not in the map, and added keys that stay in it or repeat, naming them.
+
+        Raises:
+            MapError: as :meth:`change`.
+        """
         missing = sorted(set(gone) - self._keys)
         if missing:
             raise MapError(
-                f"{self.root}: {_some(missing)} not in the map; nothing was changed. "
+                f"{self.root}: {some_keys(missing)} not in the map; nothing was changed. "
                 f"See the keys with `textinplace map log {self.root}`"
             )
         present = sorted(set(added) & (self._keys - set(gone)))
         if present:
             raise MapError(
-                f"{self.root}: {_some(present)} already in the map; nothing was added. Give new images other "
+                f"{self.root}: {some_keys(present)} already in the map; nothing was added. Give new images other "
                 "keys, or remove the old ones first (`textinplace map remove`)"
             )
         seen: set[str] = set()
         repeated = sorted({k for k in added if k in seen or seen.add(k)})
         if repeated:
-            raise MapError(f"{self.root}: {_some(repeated)} twice in this batch; nothing was added. Keep one of each")
+            raise MapError(
+                f"{self.root}: {some_keys(repeated)} twice in this batch; nothing was added. Keep one of each"
+            )
 
     def compact(self, command: str | None = None) -> None:
         """Drop the removed images' descriptors from the index (rows, searches and answers are unchanged)."""
@@ -340,18 +343,20 @@ class MapStore:
         with self._writing(), self._db:
             _set_meta(self._db, "building", name)
             self._log("building", [name], command or this_command())
-        self._version = _version(self._db)
+        self._version, self.building = _version(self._db), name
 
-    def select(self, where: str | None = None, older_than: datetime.datetime | None = None) -> list[str]:
+    def select(
+        self, where: str | None = None, older_than: datetime.datetime | None = None, area: Area | None = None
+    ) -> list[str]:
         """The keys matching every condition: ``where`` ``FIELD=VALUE[,VALUE...]`` joined by ``and``
-        (fields: ``floor``, an integer; ``key``, a glob), and added before ``older_than`` (by the log;
-        images added before the map had one count as older than any date).
+        (fields: ``floor``, an integer; ``key``, a glob), added before ``older_than`` (by the log;
+        images added before the map had one count as older than any date), taken inside ``area``.
 
         Raises:
             MapError: a condition that cannot be read.
         """
         records = self.records()
-        keep = [True] * len(records)
+        keep = [inside(r.pose, area) for r in records]
         for field_name, values in _conditions(where, self.root):
             for i, r in enumerate(records):
                 if field_name == "floor":
@@ -506,7 +511,7 @@ def merge_maps(sources: Sequence[str | Path], out: str | Path, chunk: int = 50_0
             twice = sorted(k for k in store._keys if k in seen)
             if twice:
                 raise MapError(
-                    f"{_some(twice)} in both {seen[twice[0]]} and {store.root}; nothing was merged. "
+                    f"{some_keys(twice)} in both {seen[twice[0]]} and {store.root}; nothing was merged. "
                     f"Remove one of each first (`textinplace map remove {store.root} KEY...`)"
                 )
             seen.update(dict.fromkeys(store._keys, store.root))
@@ -523,6 +528,14 @@ def merge_maps(sources: Sequence[str | Path], out: str | Path, chunk: int = 50_0
         for store in stores:
             store.close()
     return MapStore.open(out)
+
+
+Area = tuple[float, float, float, float]  # (x0, y0, x1, y1) metres, bounds included
+
+
+def inside(pose: Pose, area: Area | None) -> bool:
+    """Whether ``pose`` lies in ``area`` (always, for None)."""
+    return area is None or (area[0] <= pose.x <= area[2] and area[1] <= pose.y <= area[3])
 
 
 def this_command() -> str:
@@ -600,7 +613,7 @@ def _row(idx: int, r: MapRecord) -> tuple:
     )
 
 
-def _some(keys: Sequence[str], shown: int = 5) -> str:
+def some_keys(keys: Sequence[str], shown: int = 5) -> str:
     """The first ``shown`` of ``keys`` for a message, and how many more."""
     more = f" and {len(keys) - shown} more" if len(keys) > shown else ""
     return ", ".join(keys[:shown]) + more

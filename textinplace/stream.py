@@ -28,7 +28,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +55,11 @@ class FrameMemory:
     @property
     def nbytes(self) -> int:
         return self.indices.nbytes + self.weights.nbytes + sum(len(t) for t in self.texts) + len(self.name) + 64
+
+    def renumbered(self, renumbering: np.ndarray) -> FrameMemory:
+        """This frame with its top-K given in rows ``renumbering[row]``, the removed ones (-1) left out."""
+        rows = renumbering[self.indices]
+        return replace(self, indices=rows[rows >= 0], weights=self.weights[rows >= 0])
 
 
 @dataclass(frozen=True)
@@ -90,9 +95,12 @@ class StreamFusion:
         self.last_timestamp: float | None = None
         self.unread = 0  # frames since the last one read
 
-    def follow(self, reranker: Reranker, view: FloorView) -> None:
-        """Go on over a map that grew (images appended, so remembered indices stay valid): the belief
-        keeps its mass on the floors it knew, a new floor starts at an even share."""
+    def follow(self, reranker: Reranker, view: FloorView, renumbering: np.ndarray | None = None) -> None:
+        """Go on over a map that changed: the belief keeps its mass on the floors it knew, a new floor
+        starts at an even share. ``renumbering``: (N,) each earlier row's row now, -1 for a removed image
+        (the remembered top-Ks are renumbered, removed images dropped); None when the map only grew."""
+        if renumbering is not None:
+            self.memory = deque((m.renumbered(renumbering) for m in self.memory), maxlen=self.memory.maxlen)
         if view.floors != self.view.floors:
             known = dict(zip(self.view.floors, self.belief))
             belief = np.array([known.get(f, 1.0 / len(view.floors)) for f in view.floors])
@@ -208,7 +216,9 @@ class Stream:
 
     def __init__(self, localizer: Localizer, config: StreamConfig | None = None):
         self.localizer = localizer
-        self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config or localizer.stream_config)
+        with localizer.lock:  # the records the fusion's rows are of, for renumbering after a removal
+            self._records = localizer.records
+            self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config or localizer.stream_config)
 
     def reset(self) -> None:
         """Start over (a new stream, a lift ride the belief should not survive); cheap."""
@@ -256,7 +266,9 @@ class Stream:
                 extraction = self.localizer.extractor.read(image, extraction)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
             if self.fusion.reranker is not self.localizer.reranker:
-                self.fusion.follow(self.localizer.reranker, self.localizer.floor_view)
+                renumbering = self.localizer.renumbering(self._records)
+                self.fusion.follow(self.localizer.reranker, self.localizer.floor_view, renumbering)
+                self._records = self.localizer.records
             start = time.perf_counter()
             retrieval = self.localizer.retrieve(extraction.descriptor, exclude)
             retrieved = time.perf_counter()

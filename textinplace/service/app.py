@@ -1,7 +1,8 @@
-"""The app factory and the ``serve`` entry point: FastAPI on uvicorn, one Localizer loaded in the lifespan."""
+"""The app factory and the ``serve`` entry point: FastAPI on uvicorn, a Localizer per map loaded in the lifespan."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -11,11 +12,10 @@ from fastapi.staticfiles import StaticFiles
 from PIL import Image
 
 from textinplace.config import ServiceConfig
-from textinplace.mapstore import MapStore
 from textinplace.service.auth import check_binding
 from textinplace.service.metrics import Metrics, RequestMetrics
-from textinplace.service.routes import STATIC, api, protected, public
-from textinplace.service.runtime import Runtime
+from textinplace.service.routes import STATIC, api, per_map, protected, public
+from textinplace.service.runtime import served_maps, start, stop
 from textinplace.service.uploads import BodySizeLimit
 from textinplace.service.workers import Busy
 
@@ -25,25 +25,27 @@ Every endpoint but `/healthz` (and the page at `/`) needs `Authorization: Bearer
 has a token. Images go as the multipart field `image` or as a raw `image/jpeg` / `image/png` body."""
 
 
-def create_app(map_dir: str | Path, config: ServiceConfig | None = None, token: str | None = None) -> FastAPI:
-    """The service over the map at ``map_dir``; its networks and map load once, at start-up.
+def create_app(
+    maps: str | Path | Sequence[str | Path], config: ServiceConfig | None = None, token: str | None = None
+) -> FastAPI:
+    """The service over ``maps`` (a map folder, several, or one folder of maps: one per building; the
+    first is also served under the plain /v1 routes); networks and maps load once, at start-up.
 
     Raises:
-        MapError: no usable map at ``map_dir``.
+        MapError: as :func:`~textinplace.service.runtime.served_maps`.
     """
-    map_dir = Path(map_dir)
     config = config or ServiceConfig()
-    MapStore.open(map_dir).close()  # fail now, with the map's own message, not inside the server
+    served = served_maps([maps] if isinstance(maps, str | Path) else maps)
     Image.MAX_IMAGE_PIXELS = config.max_pixels  # PIL's decompression-bomb guard, set explicitly
 
     metrics = Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        runtime = await Runtime.start(map_dir, config, metrics)
-        app.state.runtime = runtime
+        runtimes = await start(served, config, metrics)
+        app.state.runtimes, app.state.runtime = runtimes, next(iter(runtimes.values()))
         yield
-        await runtime.stop()
+        await stop(runtimes)
 
     app = FastAPI(
         title="textinplace",
@@ -57,6 +59,7 @@ def create_app(map_dir: str | Path, config: ServiceConfig | None = None, token: 
     app.state.token = token
     app.state.config = config
     app.include_router(api)
+    app.include_router(per_map)
     app.include_router(protected)
     app.include_router(public)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
@@ -74,7 +77,9 @@ async def busy_handler(request: Request, error: Busy) -> JSONResponse:
     )
 
 
-def serve(map_dir: str | Path, config: ServiceConfig | None = None, token: str | None = None) -> None:
+def serve(
+    maps: str | Path | Sequence[str | Path], config: ServiceConfig | None = None, token: str | None = None
+) -> None:
     """Run the service until interrupted (uvicorn; the access log shows paths, never headers).
 
     Raises:
@@ -84,5 +89,5 @@ def serve(map_dir: str | Path, config: ServiceConfig | None = None, token: str |
 
     config = config or ServiceConfig()
     check_binding(config.host, token)
-    app = create_app(map_dir, config, token)
+    app = create_app(maps, config, token)
     uvicorn.run(app, host=config.host, port=config.port, log_level="info", server_header=False)

@@ -87,7 +87,7 @@ class Time(BaseModel):
 
 class Header(BaseModel):
     stamp: Time
-    frame_id: Literal["map"] = "map"
+    frame_id: str = Field("map", description="the building's map frame: BUILDING/map (map: one unnamed map)")
 
 
 class Point(BaseModel):
@@ -143,8 +143,15 @@ class AddedImage(BaseModel):
     images: int = Field(description="images in the map after this one")
 
 
+class RemovedImage(BaseModel):
+    key: str
+    images: int = Field(description="images in the map after the removal")
+
+
 class MapInfo(BaseModel):
-    name: str = Field(description="the map folder's name")
+    name: str = Field(description="the name the map is served under: its building, else its folder's name")
+    building: str | None = Field(description="the building the map is of (textinplace map building)")
+    frame_id: str = Field(description="the map frame of this map's poses")
     fingerprint: str
     model: dict = Field(description="the model configuration the map was built with")
     rerank: dict = Field(description="the default re-ranking configuration")

@@ -55,9 +55,10 @@ def spread_covariance(candidates: Sequence[Candidate], config: ServiceConfig) ->
 
 
 def pose_message(
-    candidates: Sequence[Candidate], floor: int | None, stamp_s: float, config: ServiceConfig
+    candidates: Sequence[Candidate], floor: int | None, stamp_s: float, config: ServiceConfig, frame_id: str = "map"
 ) -> PoseWithCovarianceStamped | None:
-    """The pose block of an answer; None without candidates. ``floor`` None: the best candidate's floor."""
+    """The pose block of an answer, in the map frame ``frame_id``; None without candidates. ``floor``
+    None: the best candidate's floor."""
     if not candidates:
         return None
     floor = candidates[0].pose.floor if floor is None else floor
@@ -65,7 +66,7 @@ def pose_message(
     best = agreeing[0].pose
     sec = math.floor(stamp_s)
     return PoseWithCovarianceStamped(
-        header=Header(stamp=Time(sec=sec, nanosec=min(999_999_999, round((stamp_s - sec) * 1e9)))),
+        header=Header(stamp=Time(sec=sec, nanosec=min(999_999_999, round((stamp_s - sec) * 1e9))), frame_id=frame_id),
         pose=PoseWithCovariance(
             pose=Pose(
                 position=Point(x=best.x, y=best.y, z=floor * config.floor_height_m),

@@ -1,4 +1,7 @@
-"""The HTTP endpoints: versioned JSON under /v1, health, metrics, and the page's static files."""
+"""The HTTP endpoints: versioned JSON under /v1, health, metrics, and the page's static files.
+
+Each map route is served twice: under ``/v1`` for the first map served, and under ``/v1/maps/{name}``
+for the map of that name (``GET /v1/maps`` lists them)."""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from textinplace.mapstore import BUILDING_NAME
 from textinplace.service.auth import require_token
 from textinplace.service.models import (
     ERRORS,
@@ -22,6 +26,7 @@ from textinplace.service.models import (
     LocalizeOptions,
     MapInfo,
     Problem,
+    RemovedImage,
 )
 from textinplace.service.runtime import Runtime
 from textinplace.service.uploads import IMAGE_BODY, read_upload
@@ -30,22 +35,46 @@ STATIC = Path(__file__).parent / "static"
 
 
 def get_runtime(request: Request) -> Runtime:
-    return request.app.state.runtime
+    """The runtime of the map the path names (``/v1/maps/{name}/...``), else of the first map.
+
+    Raises:
+        HTTPException: 404 for a name no served map has.
+    """
+    name = request.path_params.get("name")
+    if name is None:
+        return request.app.state.runtime
+    runtime = request.app.state.runtimes.get(name)
+    if runtime is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no map named {name!r} is served; GET /v1/maps lists them")
+    return runtime
+
+
+def map_name(name: Annotated[str, PathParam(pattern=f"^{BUILDING_NAME}$", description="a served map")]) -> str:
+    return name
 
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+NO_MAP = {404: {"model": Problem, "description": "no served map of this name"}}
 api = APIRouter(prefix="/v1", dependencies=[Depends(require_token)], responses={401: ERRORS[401]})
+per_map = APIRouter(
+    prefix="/v1/maps/{name}",
+    dependencies=[Depends(require_token), Depends(map_name)],
+    responses={401: ERRORS[401], **NO_MAP},
+)
 protected = APIRouter(dependencies=[Depends(require_token)])
 public = APIRouter()
 
 
-@api.post(
-    "/localize",
-    response_model=LocalizeAnswer,
-    openapi_extra={"requestBody": IMAGE_BODY},
-    responses={code: ERRORS[code] for code in (413, 415, 422, 503)},
-    summary="Where was this photo taken?",
-)
+LOCALIZE = {
+    "response_model": LocalizeAnswer,
+    "openapi_extra": {"requestBody": IMAGE_BODY},
+    "responses": {code: ERRORS[code] for code in (413, 415, 422, 503)},
+    "summary": "Where was this photo taken?",
+}
+
+
+@api.post("/localize", **LOCALIZE)
+@per_map.post("/localize", **LOCALIZE)
 async def localize(
     request: Request, options: Annotated[LocalizeOptions, Query()], runtime: RuntimeDep
 ) -> LocalizeAnswer:
@@ -54,45 +83,78 @@ async def localize(
     return await runtime.localize(await read_upload(request), options)
 
 
-@api.post(
-    "/images",
-    response_model=AddedImage,
-    status_code=status.HTTP_201_CREATED,
-    openapi_extra={"requestBody": IMAGE_BODY},
-    responses={
+ADD = {
+    "response_model": AddedImage,
+    "status_code": status.HTTP_201_CREATED,
+    "openapi_extra": {"requestBody": IMAGE_BODY},
+    "responses": {
         409: {"model": Problem, "description": "an image of this name and pose is already in the map"},
         **{code: ERRORS[code] for code in (413, 415, 422, 503)},
     },
-    summary="Add a mapping image with its pose",
-)
+    "summary": "Add a mapping image with its pose",
+}
+
+
+@api.post("/images", **ADD)
+@per_map.post("/images", **ADD)
 async def add_image(request: Request, options: Annotated[AddImageOptions, Query()], runtime: RuntimeDep) -> AddedImage:
     """Answers once the image is durably in the map and every later search can retrieve it."""
     return await runtime.add(await read_upload(request), options)
 
 
-@api.get("/map", response_model=MapInfo, summary="The map: configuration, fingerprint, images per floor")
+REMOVE = {
+    "response_model": RemovedImage,
+    "responses": {404: {"model": Problem, "description": "no image with this key in the map"}, 503: ERRORS[503]},
+    "summary": "Remove a map image by its key",
+}
+
+
+@api.delete("/images/{key:path}", **REMOVE)
+@per_map.delete("/images/{key:path}", **REMOVE)
+async def remove_image(key: str, runtime: RuntimeDep) -> RemovedImage:
+    """Answers once the image is durably out of the map and no later search can retrieve it; the
+    map-learned text statistics no longer count it."""
+    return await runtime.remove(key)
+
+
+MAP_INFO = {"response_model": MapInfo, "summary": "The map: configuration, fingerprint, images per floor"}
+
+
+@api.get("/map", **MAP_INFO)
+@per_map.get("", **MAP_INFO)
 def map_info(runtime: RuntimeDep) -> MapInfo:
     return runtime.map_info()
 
 
-@api.delete(
-    "/streams/{stream_id}",
-    status_code=status.HTTP_204_NO_CONTENT,
-    responses={404: {"model": Problem, "description": "no such stream"}},
-    summary="Forget a stream's state",
-)
+@api.get("/maps", response_model=list[MapInfo], summary="The maps served (one per building), first the default")
+def maps(request: Request) -> list[MapInfo]:
+    return [runtime.map_info() for runtime in request.app.state.runtimes.values()]
+
+
+STREAM = {
+    "status_code": status.HTTP_204_NO_CONTENT,
+    "responses": {404: {"model": Problem, "description": "no such stream"}},
+    "summary": "Forget a stream's state",
+}
+
+
+@api.delete("/streams/{stream_id}", **STREAM)
+@per_map.delete("/streams/{stream_id}", **STREAM)
 def drop_stream(stream_id: Annotated[str, PathParam(pattern=STREAM_ID)], runtime: RuntimeDep) -> Response:
     if not runtime.drop_stream(stream_id):
         raise HTTPException(status.HTTP_404_NOT_FOUND, "no such stream")
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@api.get(
-    "/thumbnails/{key:path}",
-    response_class=Response,
-    responses={200: {"content": {"image/jpeg": {}}}, 404: {"model": Problem, "description": "no such key"}},
-    summary="A small JPEG of a map image, by its map key",
-)
+THUMBNAIL = {
+    "response_class": Response,
+    "responses": {200: {"content": {"image/jpeg": {}}}, 404: {"model": Problem, "description": "no such key"}},
+    "summary": "A small JPEG of a map image, by its map key",
+}
+
+
+@api.get("/thumbnails/{key:path}", **THUMBNAIL)
+@per_map.get("/thumbnails/{key:path}", **THUMBNAIL)
 def thumbnail(key: str, runtime: RuntimeDep) -> Response:
     """``X-Scale`` is the thumbnail's width over the image's: multiply box corners by it."""
     data, scale = runtime.thumbnail(key)

@@ -1,5 +1,7 @@
-"""One map served: the Localizer (made once), the worker pool that extracts and localises, the single
-writer that adds images, and the translation of the API's answers into the service's models."""
+"""The maps served: per map its Localizer (made once) and streams; shared by all, the worker pool that
+extracts and localises, the single writer that adds and removes images (its thread owns every map's
+SQLite connection), one set of networks per model, and the translation of the API's answers into the
+service's models."""
 
 from __future__ import annotations
 
@@ -8,18 +10,20 @@ import os
 import re
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 from fastapi import HTTPException, status
 from PIL import Image
 
-from textinplace.api import Extraction, Localization, Localizer
+from textinplace.api import Extraction, Extractor, Localization, Localizer
 from textinplace.atomic import write_atomically
 from textinplace.config import ServiceConfig
 from textinplace.datasets.layout import LayoutError, Pose, format_name, parse_pose
 from textinplace.images import ImageLoadError, load_image, resize_long_side
-from textinplace.mapstore import MapRecord
+from textinplace.mapstore import DB_FILE, MapError, MapRecord, MapStore, check_building_name
 from textinplace.service.metrics import Metrics
 from textinplace.service.models import (
     IMAGE_NAME,
@@ -29,6 +33,7 @@ from textinplace.service.models import (
     LocalizeAnswer,
     LocalizeOptions,
     MapInfo,
+    RemovedImage,
     TextBoxOut,
 )
 from textinplace.service.pose import pose_message
@@ -41,33 +46,50 @@ from textinplace.text.spotter import TextBox
 ADDED = "added"  # MAP_DIR/added/ holds the images added through the service
 
 
+def served_maps(paths: Sequence[str | Path]) -> dict[str, Path]:
+    """Name -> folder of the maps to serve: the given map folders, or the maps inside one folder that is
+    none; a map is named by its building (``textinplace map building``), else by its folder.
+
+    Raises:
+        MapError: a folder that holds no map, no maps at all, two maps of one name, an unusable name.
+    """
+    paths = [Path(p) for p in paths]
+    if len(paths) == 1 and not (paths[0] / DB_FILE).is_file() and paths[0].is_dir():
+        paths = sorted(p for p in paths[0].iterdir() if (p / DB_FILE).is_file()) or paths
+    served: dict[str, Path] = {}
+    for path in paths:
+        store = MapStore.open(path)  # fails now, with the map's own message, not inside the server
+        name = store.building or check_building_name(path.name, f"{path}: a map served without a building name is")
+        store.close()
+        if name in served:
+            raise MapError(f"{served[name]} and {path} are both named {name!r}; name one (`textinplace map building`)")
+        served[name] = path
+    return served
+
+
 class Runtime:
-    """Made by :meth:`start` in the app's lifespan. The Localizer is built on the writer's thread, which
-    owns the map's SQLite connection; every add goes through that one thread."""
+    """One served map, made by :func:`start` in the app's lifespan. Its Localizer is built on the writer's
+    thread, which owns the map's SQLite connection; every add and removal goes through that one thread.
+    ``frame_id``: the map frame the poses are in (``BUILDING/map``; ``map`` for one map without a building)."""
 
     def __init__(
-        self, map_dir: Path, localizer: Localizer, config: ServiceConfig, writer: WorkerPool, metrics: Metrics
+        self,
+        name: str,
+        map_dir: Path,
+        localizer: Localizer,
+        config: ServiceConfig,
+        pools: tuple[WorkerPool, WorkerPool],
+        metrics: Metrics,
+        frame_id: str,
     ):
+        self.name = name
         self.map_dir = map_dir
         self.localizer = localizer
         self.config = config
-        self.writer = writer
-        self.pool = WorkerPool("workers", config.workers, config.queue)
+        self.pool, self.writer = pools
         self.metrics = metrics
+        self.frame_id = frame_id
         self.streams: Streams[Stream] = Streams(lambda: Stream(self.localizer), config.max_streams)
-        pending = {pool.name: (lambda pool=pool: pool.pending) for pool in (self.pool, self.writer)}
-        self.metrics.watch(lambda: len(self.localizer.records), pending)
-
-    @classmethod
-    async def start(cls, map_dir: Path, config: ServiceConfig, metrics: Metrics) -> Runtime:
-        writer = WorkerPool("writer", 1, config.queue)
-        localizer = await writer.run(Localizer, map_dir)
-        return cls(map_dir, localizer, config, writer, metrics)
-
-    async def stop(self) -> None:
-        self.pool.shutdown()
-        await self.writer.run(self.localizer.store.close)
-        self.writer.shutdown()
 
     async def localize(self, upload: Upload, options: LocalizeOptions) -> LocalizeAnswer:
         stamp = time.time() if options.timestamp is None else options.timestamp
@@ -87,12 +109,17 @@ class Runtime:
             images=len(self.localizer.records),
         )
 
+    async def remove(self, key: str) -> RemovedImage:
+        return await self.writer.run(self._remove, key)
+
     def map_info(self) -> MapInfo:
         records = self.localizer.records
         rerank = asdict(self.localizer.config)
         del rerank["llm"]  # an endpoint and perhaps a key: not for clients
         return MapInfo(
-            name=self.map_dir.name,
+            name=self.name,
+            building=self.localizer.store.building,
+            frame_id=self.frame_id,
             fingerprint=self.localizer.store.fingerprint,
             model=asdict(self.localizer.store.model),
             rerank=rerank,
@@ -174,7 +201,7 @@ class Runtime:
                 )
                 for c in candidates
             ],
-            pose=pose_message(candidates, localization.floor, stamp, self.config),
+            pose=pose_message(candidates, localization.floor, stamp, self.config, self.frame_id),
             seconds={k: round(v, 5) for k, v in localization.seconds.items()},
             stream=options.stream,
             support=localization.support,
@@ -202,6 +229,50 @@ class Runtime:
         except BaseException:
             path.unlink(missing_ok=True)
             raise
+
+    def _remove(self, key: str) -> RemovedImage:
+        """On the writer thread: the map's record (what a 2xx acknowledges), then the image file if the
+        service had stored it (under ``MAP_DIR/added/``)."""
+        record = self.localizer.record(key)
+        if record is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"{key} is not in the map; GET /v1/map lists what is")
+        self.localizer.change(
+            [key], [], np.zeros((0, self.localizer.store.descriptor_dim), np.float32), f"DELETE {key}"
+        )
+        if Path(record.path).resolve().is_relative_to((self.map_dir / ADDED).resolve()):
+            Path(record.path).unlink(missing_ok=True)
+        return RemovedImage(key=key, images=len(self.localizer.records))
+
+
+async def start(maps: dict[str, Path], config: ServiceConfig, metrics: Metrics) -> dict[str, Runtime]:
+    """The runtimes of ``maps`` (name -> folder), their pools and networks shared (one set per model)."""
+    pools = WorkerPool("workers", config.workers, config.queue), WorkerPool("writer", 1, config.queue)
+    extractors: dict[str, Extractor] = {}
+
+    def open_localizer(map_dir: Path) -> Localizer:
+        store = MapStore.open(map_dir)
+        fingerprint = store.fingerprint
+        store.close()
+        localizer = Localizer(map_dir, extractor=extractors.get(fingerprint))
+        extractors.setdefault(fingerprint, localizer.extractor)
+        return localizer
+
+    runtimes = {}
+    for name, map_dir in maps.items():
+        localizer = await pools[1].run(open_localizer, map_dir)
+        named = len(maps) > 1 or localizer.store.building is not None
+        runtimes[name] = Runtime(name, map_dir, localizer, config, pools, metrics, f"{name}/map" if named else "map")
+    pending = {pool.name: (lambda pool=pool: pool.pending) for pool in pools}
+    metrics.watch(lambda: sum(len(r.localizer.records) for r in runtimes.values()), pending)
+    return runtimes
+
+
+async def stop(runtimes: dict[str, Runtime]) -> None:
+    pool, writer = next(iter(runtimes.values())).pool, next(iter(runtimes.values())).writer
+    pool.shutdown()
+    for runtime in runtimes.values():
+        await writer.run(runtime.localizer.store.close)
+    writer.shutdown()
 
 
 def requested_pose(options: AddImageOptions, filename: str | None) -> tuple[str, Pose]:

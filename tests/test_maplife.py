@@ -1,0 +1,139 @@
+"""A map that lives with its buildings (issue 24): removing and replacing images through the API, the CLI
+and the service, merging runs, the change log, and one service over several buildings' maps."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from scenes import draw_place
+from serving import TEST_MODEL, build_test_map, copy_map, encode, running_service
+from typer.testing import CliRunner
+
+from textinplace.api import Localizer, Reranker, build_map
+from textinplace.cli import app
+from textinplace.datasets.layout import Pose, format_name
+from textinplace.mapstore import MapStore
+from textinplace.stream import Stream
+
+TOKEN = "maplife-token-for-tests"
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return build_test_map(tmp_path_factory.mktemp("maplife"))
+
+
+def query(place: int, floor: int) -> np.ndarray:
+    return draw_place(place, floor, jitter=6)
+
+
+def cli(*args: str) -> tuple[int, str]:
+    result = runner.invoke(app, [str(a) for a in args])
+    return result.exit_code, result.output
+
+
+def test_a_removal_is_answered_at_once_and_the_map_statistics_follow(built, tmp_path):
+    localizer = Localizer(copy_map(built[1], tmp_path / "map"))
+    stream = Stream(localizer)
+    first = stream.push(query(1, 2), 0.0, "t0")
+    removed = first.candidates[0].key
+    assert first.floor == 2 and first.candidates[0].matched_texts == ["202"]
+    before = localizer.reranker
+    localizer.change([removed], [], np.zeros((0, localizer.store.descriptor_dim), np.float32))
+    after = localizer.reranker
+    assert after is not before and len(after.database_texts) == len(localizer.records) == 5
+    remaining = Reranker(localizer.config, MapStore.open(localizer.store.root).records())
+    assert "202" in before.floor_evidence.floor_of and "202" not in after.floor_evidence.floor_of
+    assert after.floor_evidence.floor_of == remaining.floor_evidence.floor_of
+    assert after.database_texts == remaining.database_texts  # and the idf filter: learnt from what is left
+    single = localizer.localize(query(1, 2))
+    assert removed not in [c.key for c in single.candidates]
+    frame = stream.push(query(1, 2), 1.0, "t1")  # a stream goes on over the smaller map
+    assert removed not in [c.key for c in frame.candidates]
+    assert all(m.indices.max() < 5 for m in stream.fusion.memory)  # its memory renumbered
+    fresh = Localizer(localizer.store.root, extractor=localizer.extractor)  # as deployed: rebuilt from the records
+    assert fresh.reranker.database_texts == after.database_texts
+    assert [c.key for c in fresh.localize(query(0, 1)).candidates] == [
+        c.key for c in localizer.localize(query(0, 1)).candidates
+    ]
+
+
+def write_run(folder, floor: int, places: int = 3) -> list[str]:
+    """A new mapping run of ``floor`` (the same places, another visit): its keys."""
+    folder.mkdir(parents=True)
+    keys = []
+    for place in range(places):
+        name = format_name(Pose(30.0 * place, 0.0, floor, 0.0), f"remap{place}")
+        Image.fromarray(draw_place(place, floor, jitter=3)).save(folder / name, quality=95)
+        keys.append(name)
+    return keys
+
+
+def test_cli_remove_replace_merge_and_log(built, tmp_path):
+    map_dir = copy_map(built[1], tmp_path / "map")
+    keys = [r.key for r in MapStore.open(map_dir).records()]
+    code, output = cli("map", "remove", map_dir, "nope.jpg", keys[0])
+    assert code == 2 and "nope.jpg not in the map; nothing was changed" in " ".join(output.split())
+    code, output = cli("map", "building", map_dir, "west wing")
+    assert code == 2 and "A-Z a-z 0-9" in output
+    assert len(MapStore.open(map_dir)) == 6 and MapStore.open(map_dir).building is None
+
+    run = tmp_path / "run"
+    new_keys = write_run(run, floor=1)
+    code, output = cli("map", "replace", map_dir, run, "--floor", "2")
+    assert code == 2 and "not on floor 2" in output  # a run of floor 1 does not replace floor 2
+    code, output = cli("map", "replace", map_dir, run, "--floor", "1")
+    assert code == 0, output
+    replaced = MapStore.open(map_dir)
+    assert sorted(r.key for r in replaced.records()) == sorted([k for k in keys if "@2@" in k] + new_keys)
+
+    # the same by hand: remove floor 1, build the run as its own map, merge the two
+    by_hand = copy_map(built[1], tmp_path / "by-hand")
+    assert cli("map", "remove", by_hand, "--where", "floor=1")[0] == 0
+    build_map(run, tmp_path / "run-map", TEST_MODEL, progress=False).close()
+    code, output = cli("map", "merge", by_hand, tmp_path / "run-map", tmp_path / "merged")
+    assert code == 0, output
+    merged = Localizer(tmp_path / "merged")
+    again = Localizer(map_dir, extractor=merged.extractor)
+    for place, floor in ((0, 1), (2, 1), (1, 2)):
+        image = query(place, floor)
+        assert [c.key for c in merged.localize(image).candidates] == [c.key for c in again.localize(image).candidates]
+
+    code, output = cli("map", "log", map_dir, "--json")
+    actions = [(c["action"], len(c["keys"])) for c in json.loads(output)]
+    assert actions[-3:] == [("removed", 3), ("added", 3), ("compacted", 0)]  # 3 of 9 positions: compacted
+    assert cli("map", "log", map_dir)[0] == 0
+
+
+def test_one_service_serves_two_buildings_and_removes_by_key(built, tmp_path):
+    north, south = copy_map(built[1], tmp_path / "north"), copy_map(built[1], tmp_path / "south")
+    MapStore.open(south).set_building("south")
+    removed = next(r.key for r in MapStore.open(south).records() if "f2p1" in r.key)
+    with running_service(north, tmp_path / "log.txt", str(south), env={"TEXTINPLACE_TOKEN": TOKEN}) as service:
+        with service.client(TOKEN) as client, service.client() as anonymous:
+            listed = client.get("/v1/maps").json()
+            assert [(m["name"], m["building"], m["frame_id"]) for m in listed] == [
+                ("north", None, "north/map"),
+                ("south", "south", "south/map"),
+            ]
+            image = {"image": ("q.jpg", encode(query(1, 2)))}
+            assert anonymous.delete(f"/v1/maps/south/images/{removed}").status_code == 401
+            assert client.delete("/v1/maps/south/images/nope.jpg").status_code == 404
+            assert client.post("/v1/maps/east/localize", files=image).status_code == 404
+            gone = client.delete(f"/v1/maps/south/images/{removed}")
+            assert gone.status_code == 200 and gone.json() == {"key": removed, "images": 5}
+            south_answer = client.post("/v1/maps/south/localize", files=image).json()
+            north_answer = client.post("/v1/maps/north/localize", files=image).json()
+            plain = client.post("/v1/localize", files=image).json()  # the first map
+            assert south_answer["pose"]["header"]["frame_id"] == "south/map"
+            assert removed not in [c["key"] for c in south_answer["candidates"]]
+            assert north_answer["candidates"][0]["key"] == removed and plain["candidates"] == north_answer["candidates"]
+            assert client.get("/v1/maps/south").json()["images"] == 5 and client.get("/v1/map").json()["images"] == 6
+            assert client.delete(f"/v1/images/{removed}").status_code == 200  # the plain route: the first map
+            assert client.get("/v1/map").json()["images"] == 5
+    assert len(MapStore.open(south)) == len(MapStore.open(north)) == 5
+    assert [c.action for c in MapStore.open(south).log()][-1] == "removed"
