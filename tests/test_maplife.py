@@ -4,6 +4,7 @@ and the service, merging runs, the change log, and one service over several buil
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +15,11 @@ from typer.testing import CliRunner
 
 from textinplace.api import Localizer, Reranker, build_map
 from textinplace.cli import app
-from textinplace.datasets.layout import Pose, format_name
+from textinplace.datasets.layout import Pose, format_name, load_eval_dataset
+from textinplace.evaluation.recall import positives
 from textinplace.mapstore import MapStore
 from textinplace.stream import Stream
+from textinplace.synth import generate
 
 TOKEN = "maplife-token-for-tests"
 runner = CliRunner()
@@ -137,3 +140,58 @@ def test_one_service_serves_two_buildings_and_removes_by_key(built, tmp_path):
             assert client.get("/v1/map").json()["images"] == 5
     assert len(MapStore.open(south)) == len(MapStore.open(north)) == 5
     assert [c.action for c in MapStore.open(south).log()][-1] == "removed"
+
+
+CAMPUS_QUERIES = 10  # per building: enough to compare answers, cheap on two shared cores
+
+
+@pytest.fixture(scope="module")
+def campus(tmp_path_factory):
+    """Two rendered tiny buildings (seeds 1 and 2, both floors 0 and 1) and their maps in one folder."""
+    root = tmp_path_factory.mktemp("campus")
+    for name, seed in (("east", 1), ("west", 2)):
+        generate(root / name, "tiny", seed=seed, progress=False)
+        store = build_map(root / name / "database", root / "maps" / name, TEST_MODEL, progress=False)
+        store.set_building(name)
+        store.close()
+    return root
+
+
+def recall_at_1(top_keys: list[str], building) -> float:
+    """R@1 of the answered keys against the queries' positives (same floor, 10 m)."""
+    dataset = load_eval_dataset(building)
+    names = [p.name for p in dataset.database]
+    truth = positives(dataset.database_poses, dataset.query_poses[:CAMPUS_QUERIES])
+    return 100.0 * np.mean([names.index(Path(k).name) in t for k, t in zip(top_keys, truth)])
+
+
+def test_a_campus_service_answers_each_building_as_its_map_alone(campus, tmp_path):
+    with running_service(campus / "maps", tmp_path / "log.txt") as service, service.client() as client:
+        assert [(m["name"], m["frame_id"]) for m in client.get("/v1/maps").json()] == [
+            ("east", "east/map"),
+            ("west", "west/map"),
+        ]
+        extractor = None
+        for name in ("east", "west"):
+            queries = load_eval_dataset(campus / name).queries[:CAMPUS_QUERIES]
+            served = []
+            for path in queries:
+                answer = client.post(f"/v1/maps/{name}/localize", params={"top": 1}, files={"image": path.read_bytes()})
+                assert answer.status_code == 200 and answer.json()["pose"]["header"]["frame_id"] == f"{name}/map"
+                served.append(answer.json()["candidates"][0]["key"])
+            alone = Localizer(campus / "maps" / name, extractor=extractor)
+            extractor = alone.extractor
+            by_itself = [alone.localize(path, top=1).candidates[0].key for path in queries]
+            assert served == by_itself  # the same top-1 for every query: R@1 is the map's own
+            assert recall_at_1(served, campus / name) == recall_at_1(by_itself, campus / name)
+
+        # a robot walks from one building into the other: its client names the building it is in
+        walk = [("east", p) for p in load_eval_dataset(campus / "east").queries[:3]]
+        walk += [("west", p) for p in load_eval_dataset(campus / "west").queries[:3]]
+        for step, (name, path) in enumerate(walk):
+            params = {"stream": "robot", "timestamp": float(step), "top": 1}
+            answer = client.post(f"/v1/maps/{name}/localize", params=params, files={"image": path.read_bytes()})
+            assert answer.status_code == 200 and answer.json()["pose"]["header"]["frame_id"] == f"{name}/map"
+            assert answer.json()["candidates"][0]["key"] in {
+                r.key for r in MapStore.open(campus / "maps" / name).records()
+            }
