@@ -376,3 +376,40 @@ def test_kill_9_at_any_point_of_removing_and_compacting_leaves_the_old_map_or_th
         assert [row[0] for row in top_keys(store, keyed(keys[::7]), 1)] == keys[::7]
         store.change(keys[:3], keyed_records(["after"]), keyed(["after"]))  # and it is a map to go on with
         assert len(MapStore.open(root)) == len(keys) - 2
+
+
+def merge_forever(first: str, second: str, out: str) -> None:
+    """Merge two maps into OUT/m0, OUT/m1, ... forever, printing each finished merge (killed by the test)."""
+    print("ready", flush=True)
+    for number in range(10_000):
+        merge_maps([first, second], Path(out) / f"m{number}").close()
+        print(number, flush=True)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL")
+def test_kill_9_during_a_merge_leaves_no_merged_map_or_a_whole_one(tmp_path):
+    halves = {"a": [f"a{i}" for i in range(600)], "b": [f"b{i}" for i in range(400)]}
+    for name, keys in halves.items():
+        MapStore.create(tmp_path / name, ModelConfig(), 16, REMOVABLE[1]).add(keyed_records(keys), keyed(keys))
+    here = str(Path(__file__).parent)
+    code = f"import sys; sys.path.insert(0, {here!r}); import test_mapstore as t; t.merge_forever(*sys.argv[1:])"
+    out = tmp_path / "merged"
+    out.mkdir()
+    child = subprocess.Popen(
+        [sys.executable, "-c", code, str(tmp_path / "a"), str(tmp_path / "b"), str(out)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert child.stdout.readline().strip() == "ready"
+    time.sleep(2.5)
+    child.kill()
+    lines = child.stdout.read().split()
+    child.wait()
+    done = int(lines[-1]) + 1 if lines else 0
+    merged = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert merged in ([f"m{i}" for i in range(done)], [f"m{i}" for i in range(done + 1)])
+    for name in merged:
+        store = MapStore.open(out / name)
+        keys = [r.key for r in store.records()]
+        assert keys == halves["a"] + halves["b"] and store.index.trained
+        np.testing.assert_allclose(store.descriptors(), keyed(keys), atol=1e-6)

@@ -184,8 +184,9 @@ class MapStore:
             connection.close()
             raise MapError(f"{root}: unreadable index settings ({error}); rebuild the map") from error
         dim = int(meta["descriptor_dim"])
-        with connection:  # maps made before the change log get an empty one
-            connection.executescript(_SCHEMA)
+        if not connection.execute("SELECT 1 FROM sqlite_master WHERE name = 'log'").fetchone():
+            with connection:  # a map made before the change log gets an empty one
+                connection.executescript(_SCHEMA)
         index = open_index(root, settings, dim, int(meta.get("generation", "0")))
         if len(index) != _positions(connection):  # an interrupted write, or a writer between its steps
             with _writer_lock(root):  # wait for it, then read what it committed
@@ -515,15 +516,15 @@ def merge_maps(sources: Sequence[str | Path], out: str | Path, chunk: int = 50_0
                     f"Remove one of each first (`textinplace map remove {store.root} KEY...`)"
                 )
             seen.update(dict.fromkeys(store._keys, store.root))
-        building = out.parent / f".{out.name}.merging"
-        shutil.rmtree(building, ignore_errors=True)  # what an interrupted merge left
-        target = MapStore.create(building, first.model, first.descriptor_dim, first.index.config)
+        scratch = out.parent / f".{out.name}.merging"
+        shutil.rmtree(scratch, ignore_errors=True)  # what an interrupted merge left
+        target = MapStore.create(scratch, first.model, first.descriptor_dim, first.index.config)
         if first.building:
             target.set_building(first.building)
         for store in stores:
             _copy_rows(store, target, range(len(store)), chunk, f"textinplace map merge: from {store.root}")
         target.close()
-        building.rename(out)
+        scratch.rename(out)
     finally:
         for store in stores:
             store.close()
