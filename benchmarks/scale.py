@@ -1,6 +1,8 @@
-"""Maps past one building: search time, memory and recall of each index type at 10^4 - 10^6 images.
+"""Maps past one building: search time, memory and recall of each index type at 10^4 - 10^6 images,
+and what removing images costs.
 
     TEXTINPLACE_WORK=/work/runs/benchmarks python benchmarks/scale.py --size 100000 --index ivfpq --json out.json
+    python benchmarks/scale.py --smoke --index ivfpq --json out.json     # tiny generated data, seconds
 
 The map is the IE Tower dev database (its real descriptors and texts, from the cached evaluation maps
 under WORK/ie-tower/.textinplace, opened read-only) plus distractors up to ``--size``: descriptors drawn
@@ -10,6 +12,15 @@ of a random real database image at a pose 10 km away (never a positive). The que
 queries, with the positives and the +-5 own-video exclusions of ``textinplace.evaluation.run``. The flat
 reference is the exact k-NN over the same descriptors. The generated descriptors and each index type's
 map are kept under WORK/scale/N and reused.
+
+Removal (``--remove-share``, default 1 %, compressed indexes): a copy of the map loses that share of its
+images, chosen at random (seed 1), by :meth:`MapStore.remove` (timed): searched with the removed
+positions skipped, then compacted (timed) and searched again, then compared with a map rebuilt from
+scratch over the kept images (trained anew: ``indexed_copy``, timed). Recall is over the kept images
+(a removed positive no longer counts), against the exact k-NN of the kept images and the rebuilt map.
+
+``--smoke``: instead of IE Tower, 200 generated "real" images (50 places, 4 floors, door-plate texts) and
+40 queries, D = 32, small quantisers: the whole run in seconds (tests/test_scale_smoke.py).
 """
 
 from __future__ import annotations
@@ -18,7 +29,9 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
@@ -29,18 +42,75 @@ from textinplace.api import Reranker, image_entries
 from textinplace.config import IndexConfig, ModelConfig, RerankConfig
 from textinplace.datasets.layout import Pose, load_eval_dataset
 from textinplace.evaluation.recall import positives, read_exclusions, recall_at
-from textinplace.mapstore import MapRecord, MapStore
+from textinplace.mapstore import MapRecord, MapStore, indexed_copy
+from textinplace.text.spotter import TextBox
 
 DATASET = WORK / "ie-tower"
 CHUNK = 50_000
 COMPONENTS = 256
 K = 100
+SMOKE_INDEX = {"code_bytes": 8, "min_train": 256, "nlist": 16, "opq_iterations": 2, "max_train": 2000}
 
 
-def real_maps() -> tuple[MapStore, MapStore]:
+@dataclass
+class Real:
+    """The real part of the map and its queries: database records (R,) with descriptors (R, D), query
+    descriptors (Q, D) with their texts, per query the database rows excluded and the positive rows."""
+
+    records: list[MapRecord]
+    descriptors: np.ndarray
+    queries: np.ndarray
+    query_texts: list[list[TextBox]]
+    excluded: list[set[int]]
+    positives: list[np.ndarray]
+
+
+def ie_tower() -> Real:
+    """IE Tower dev from the cached evaluation maps, with the +-5 own-video exclusions."""
     fingerprint = ModelConfig().fingerprint()
     cache = require(DATASET / ".textinplace")
-    return tuple(MapStore.open(require(cache / f"{side}-{fingerprint}")) for side in ("database", "queries"))
+    database, query_map = (MapStore.open(require(cache / f"{side}-{fingerprint}")) for side in ("database", "queries"))
+    dataset = load_eval_dataset(DATASET)
+    db_keys = [e.key for e in image_entries(DATASET / "database")]
+    query_keys = [e.key for e in image_entries(DATASET / "queries")]
+    db_position = {r.key: i for i, r in enumerate(database.records())}
+    query_position = {r.key: i for i, r in enumerate(query_map.records())}
+    queries = np.ascontiguousarray(query_map.descriptors()[[query_position[k] for k in query_keys]], np.float32)
+    db_names = [Path(k).name for k in db_keys]  # the importer's stream frames (rows too) are database images
+    return Real(
+        database.records([db_position[k] for k in db_keys]),  # row i = database entry i
+        database.descriptors()[[db_position[k] for k in db_keys]],
+        queries,
+        [r.texts for r in query_map.records([query_position[k] for k in query_keys])],
+        read_exclusions(DATASET / "exclude_window5.csv", [Path(k).name for k in query_keys], db_names, db_names),
+        positives(dataset.database_poses, dataset.query_poses, 10.0),
+    )
+
+
+def smoke() -> Real:
+    """200 generated images of 50 places 10 m apart (4 views each, floor = place % 4, a door plate each)
+    and 40 queries near 40 places (D = 32): seconds for the whole benchmark."""
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(50, 32))
+
+    def unit(x: np.ndarray) -> np.ndarray:
+        return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+    def plate(place: int) -> list[TextBox]:
+        return [TextBox(f"{place % 4}{place:02d}", 0.9, ((0, 0), (10, 0), (10, 5), (0, 5)))]
+
+    places, asked = np.arange(200) // 4, rng.choice(50, 40)
+    poses = [Pose(10.0 * p, 0.0, int(p % 4), None) for p in places]
+    records = [MapRecord(f"db/{i}", "", pose, plate(p), {}) for i, (p, pose) in enumerate(zip(places, poses))]
+    query_poses = [Pose(10.0 * p, 0.0, int(p % 4), None) for p in asked]
+    return Real(
+        records,
+        unit(centres[places] + 0.3 * rng.normal(size=(200, 32))),
+        unit(centres[asked] + 0.3 * rng.normal(size=(40, 32))),
+        [plate(p) for p in asked],
+        [set() for _ in asked],
+        positives(poses, query_poses, 10.0),
+    )
 
 
 def distractors(real: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -121,6 +191,8 @@ def main() -> None:
     parser.add_argument("--shortlist", type=int, default=IndexConfig().shortlist)
     parser.add_argument("--search-threads", type=int, default=1, help="faiss threads while timing the search")
     parser.add_argument("--collect", type=Path, nargs="+", help="runs' JSON files -> results/scale.{json,md}")
+    parser.add_argument("--remove-share", type=float, default=0.01, help="share of the map removed (0: none)")
+    parser.add_argument("--smoke", action="store_true", help="tiny generated data instead of IE Tower (seconds)")
     args = parser.parse_args()
     if args.collect:
         runs = [json.loads(p.read_text()) for p in args.collect]
@@ -129,31 +201,24 @@ def main() -> None:
         (RESULTS / "scale.md").write_text(table(runs) + "\n")
         print(table(runs))
         return
+    if args.smoke:
+        args.size = args.size or 2000
     if not (args.size and args.index and args.json):
         parser.error("--size, --index and --json are needed (or --collect)")
 
-    database, query_map = real_maps()
-    dataset = load_eval_dataset(DATASET)
-    db_keys = [e.key for e in image_entries(DATASET / "database")]
-    query_keys = [e.key for e in image_entries(DATASET / "queries")]
-    db_position = {r.key: i for i, r in enumerate(database.records())}
-    query_position = {r.key: i for i, r in enumerate(query_map.records())}
-    real_records = database.records([db_position[k] for k in db_keys])  # row i = database entry i
-    real = database.descriptors()[[db_position[k] for k in db_keys]]
-    queries = np.ascontiguousarray(query_map.descriptors()[[query_position[k] for k in query_keys]], np.float32)
-    query_texts = [r.texts for r in query_map.records([query_position[k] for k in query_keys])]
-    db_names = [Path(k).name for k in db_keys]  # the importer's stream frames (rows too) are database images
-    excluded = read_exclusions(DATASET / "exclude_window5.csv", [Path(k).name for k in query_keys], db_names, db_names)
-    positive_sets = positives(dataset.database_poses, dataset.query_poses, 10.0)
+    data = smoke() if args.smoke else ie_tower()
+    real_records, real, queries, query_texts = data.records, data.descriptors, data.queries, data.query_texts
+    excluded, positive_sets = data.excluded, data.positives
     widest = max(len(e) for e in excluded)
 
     size = max(args.size, len(real))
-    root = WORK / "scale" / str(size)
+    root = WORK / ("scale-smoke" if args.smoke else "scale") / str(size)
     rows = generate(root, real, size)
     source = np.concatenate([np.arange(len(real)), np.random.default_rng(0).integers(0, len(real), size - len(real))])
     exact = exact_knn(root, rows, queries, K + widest)
 
-    index = IndexConfig(kind=args.index, code_bytes=args.code_bytes, nprobe=args.nprobe, shortlist=args.shortlist)
+    settings = SMOKE_INDEX if args.smoke else {"code_bytes": args.code_bytes}
+    index = IndexConfig(kind=args.index, nprobe=args.nprobe, shortlist=args.shortlist, **settings)
     if args.index == "flat":  # every descriptor in memory: IndexFlatL2 up to 10^5, streamed from the memory map above
         build_s = None
         if size <= 200_000:
@@ -192,6 +257,9 @@ def main() -> None:
         return {"vpr": recall_at(vpr, positive_sets, (1, 5)), "rerank": recall_at(rerank, positive_sets, (1, 5))}
 
     overlap = np.mean([len(set(f[:K]) & set(e[:K])) / K for f, e in zip(found, exact)])
+    removal = None
+    if args.index != "flat" and args.remove_share > 0:
+        removal = measure_removal(root, index, exact, queries, K + widest, args.remove_share, recalls)
     result = {
         "size": size,
         "index": args.index,
@@ -206,6 +274,7 @@ def main() -> None:
         "recall": recalls(found),
         "recall_flat": recalls(exact),
         "top100_overlap_with_flat": round(float(overlap), 4),
+        "removal": removal,
         "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "search_threads": args.search_threads,
         "load": os.getloadavg(),
@@ -214,6 +283,73 @@ def main() -> None:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=1))
     print(json.dumps(result, indent=1))
+
+
+def measure_removal(
+    root: Path, index: IndexConfig, exact: np.ndarray, queries: np.ndarray, k: int, share: float, recalls
+) -> dict:
+    """Remove ``share`` of a copy of the map at ``root / index.kind``; time the removal, the search with
+    removed positions skipped, the compaction, and a rebuild of the kept images from scratch; recall of
+    each over the kept images (rankings in the full map's rows; ``exact`` (Q, >= k) is its exact k-NN).
+
+    Raises:
+        RuntimeError: a removed image found by a search (the removal failed).
+    """
+    copy, rebuilt_dir = root / f"{index.kind}-removal", root / f"{index.kind}-rebuilt"
+    for folder in (copy, rebuilt_dir):
+        shutil.rmtree(folder, ignore_errors=True)
+    shutil.copytree(root / index.kind, copy)
+    store = MapStore.open(copy)
+    size = len(store)
+    removed = np.sort(np.random.default_rng(1).choice(size, int(round(share * size)), replace=False))
+    kept = np.setdiff1d(np.arange(size), removed)
+    keys = [r.key for r in store.records(removed)]
+
+    def searched(map_store: MapStore) -> tuple[np.ndarray, float]:
+        """(Q, k) the full map's rows of the answers, and ms per query (K = 100, one at a time)."""
+        tick = time.perf_counter()
+        for q in queries:
+            map_store.search(q[None], K)
+        ms = 1000 * (time.perf_counter() - tick) / len(queries)
+        found = kept[map_store.search(queries, k)[0]]
+        if np.isin(found, removed).any():
+            raise RuntimeError(f"{map_store.root}: a search found a removed image")
+        return found, ms
+
+    tick = time.perf_counter()
+    store.remove(keys, command="benchmarks/scale.py")  # under COMPACT_SHARE: positions skipped, not compacted
+    remove_s = time.perf_counter() - tick
+    skipped, skipped_ms = searched(store)
+    tick = time.perf_counter()
+    store.compact(command="benchmarks/scale.py")
+    compact_s = time.perf_counter() - tick
+    compacted, compacted_ms = searched(store)
+    tick = time.perf_counter()
+    rebuilt = indexed_copy(store, rebuilt_dir, index)
+    rebuilt_s = time.perf_counter() - tick
+    from_scratch, rebuilt_ms = searched(rebuilt)
+    exact_kept = [e[~np.isin(e, removed)] for e in exact]
+
+    def overlap(found: np.ndarray) -> float:
+        return round(float(np.mean([len(set(f[:K]) & set(r[:K])) / K for f, r in zip(found, from_scratch)])), 4)
+
+    result = {
+        "removed": len(removed),
+        "remove_s": round(remove_s, 3),
+        "search_ms_skipping": round(skipped_ms, 3),
+        "compact_s": round(compact_s, 2),
+        "search_ms_compacted": round(compacted_ms, 3),
+        "rebuild_s": round(rebuilt_s, 1),
+        "search_ms_rebuilt": round(rebuilt_ms, 3),
+        "recall_skipping": recalls(skipped),
+        "recall_compacted": recalls(compacted),
+        "recall_rebuilt": recalls(from_scratch),
+        "recall_flat_kept": recalls(exact_kept),
+        "top100_overlap_with_rebuilt": {"skipping": overlap(skipped), "compacted": overlap(compacted)},
+    }
+    for folder in (copy, rebuilt_dir):  # tens of GB at 10^6: not kept
+        shutil.rmtree(folder)
+    return result
 
 
 def table(results: list[dict]) -> str:
