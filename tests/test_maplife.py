@@ -116,6 +116,7 @@ def test_one_service_serves_two_buildings_and_removes_by_key(built, tmp_path):
     north, south = copy_map(built[1], tmp_path / "north"), copy_map(built[1], tmp_path / "south")
     MapStore.open(south).set_building("south")
     removed = next(r.key for r in MapStore.open(south).records() if "f2p1" in r.key)
+    keys = [r.key for r in MapStore.open(north).records() if r.key != removed]
     with running_service(north, tmp_path / "log.txt", str(south), env={"TEXTINPLACE_TOKEN": TOKEN}) as service:
         with service.client(TOKEN) as client, service.client() as anonymous:
             listed = client.get("/v1/maps").json()
@@ -138,7 +139,10 @@ def test_one_service_serves_two_buildings_and_removes_by_key(built, tmp_path):
             assert client.get("/v1/maps/south").json()["images"] == 5 and client.get("/v1/map").json()["images"] == 6
             assert client.delete(f"/v1/images/{removed}").status_code == 200  # the plain route: the first map
             assert client.get("/v1/map").json()["images"] == 5
-    assert len(MapStore.open(south)) == len(MapStore.open(north)) == 5
+            MapStore.open(north).remove([keys[0]])  # another process changes a served map
+            refused = client.delete(f"/v1/images/{keys[1]}")
+            assert refused.status_code == 409 and "Restart the service" in refused.json()["detail"]
+    assert len(MapStore.open(south)) == 5 and len(MapStore.open(north)) == 4 and keys[1] in MapStore.open(north)
     assert [c.action for c in MapStore.open(south).log()][-1] == "removed"
 
 

@@ -98,7 +98,7 @@ class Runtime:
     async def add(self, upload: Upload, options: AddImageOptions) -> AddedImage:
         name, pose = requested_pose(options, upload.filename)
         image, extraction = await self.pool.run(self._extract, upload)
-        record = await self.writer.run(self._write, name, pose, upload, image, extraction)
+        record = await self._written(self._write, name, pose, upload, image, extraction)
         return AddedImage(
             key=record.key,
             x=pose.x,
@@ -110,7 +110,23 @@ class Runtime:
         )
 
     async def remove(self, key: str) -> RemovedImage:
-        return await self.writer.run(self._remove, key)
+        return await self._written(self._remove, key)
+
+    async def _written(self, call, *args):
+        """``call(*args)`` on the writer thread.
+
+        Raises:
+            HTTPException: 409 when another process changed the map since the service opened it (the
+                service's map is then refused every write, and the change is not seen until a restart).
+        """
+        try:
+            return await self.writer.run(call, *args)
+        except MapError as error:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                "another process changed this map since the service opened it; nothing was written. Restart "
+                "the service to serve the map as it is now, and change a served map through the service",
+            ) from error
 
     def map_info(self) -> MapInfo:
         records = self.localizer.records
