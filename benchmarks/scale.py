@@ -2,7 +2,7 @@
 and what removing images costs.
 
     TEXTINPLACE_WORK=/work/runs/benchmarks python benchmarks/scale.py --size 100000 --index ivfpq --json out.json
-    python benchmarks/scale.py --smoke --index ivfpq --json out.json     # tiny generated data, seconds
+    python benchmarks/scale.py --smoke      # tiny generated data, 2,000 images, ivfpq, in seconds
 
 The map is the IE Tower dev database (its real descriptors and texts, from the cached evaluation maps
 under WORK/ie-tower/.textinplace, opened read-only) plus distractors up to ``--size``: descriptors drawn
@@ -19,8 +19,9 @@ positions skipped, then compacted (timed) and searched again, then compared with
 scratch over the kept images (trained anew: ``indexed_copy``, timed). Recall is over the kept images
 (a removed positive no longer counts), against the exact k-NN of the kept images and the rebuilt map.
 
-``--smoke``: instead of IE Tower, 200 generated "real" images (50 places, 4 floors, door-plate texts) and
-40 queries, D = 32, small quantisers: the whole run in seconds (tests/test_scale_smoke.py).
+``--smoke`` (benchmarks/common.py): instead of IE Tower, 200 generated "real" images (50 places, 4 floors,
+door-plate texts) and 40 queries, D = 32, small quantisers, 2,000 images, ivfpq, results to
+RESULTS/scale_smoke.json: the whole run in seconds (tests/test_benchmarks.py).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from pathlib import Path
 
 import faiss
 import numpy as np
-from common import RESULTS, WORK, machine, markdown_table, require
+from common import RESULTS, WORK, arguments, machine, markdown_table, require
 
 from textinplace.api import Reranker, image_entries
 from textinplace.config import IndexConfig, ModelConfig, RerankConfig
@@ -192,8 +193,7 @@ def main() -> None:
     parser.add_argument("--search-threads", type=int, default=1, help="faiss threads while timing the search")
     parser.add_argument("--collect", type=Path, nargs="+", help="runs' JSON files -> results/scale.{json,md}")
     parser.add_argument("--remove-share", type=float, default=0.01, help="share of the map removed (0: none)")
-    parser.add_argument("--smoke", action="store_true", help="tiny generated data instead of IE Tower (seconds)")
-    args = parser.parse_args()
+    args = arguments(parser, size=2000, index="ivfpq", json=RESULTS / "scale_smoke.json")
     if args.collect:
         runs = [json.loads(p.read_text()) for p in args.collect]
         RESULTS.mkdir(parents=True, exist_ok=True)
@@ -201,8 +201,6 @@ def main() -> None:
         (RESULTS / "scale.md").write_text(table(runs) + "\n")
         print(table(runs))
         return
-    if args.smoke:
-        args.size = args.size or 2000
     if not (args.size and args.index and args.json):
         parser.error("--size, --index and --json are needed (or --collect)")
 
@@ -212,7 +210,7 @@ def main() -> None:
     widest = max(len(e) for e in excluded)
 
     size = max(args.size, len(real))
-    root = WORK / ("scale-smoke" if args.smoke else "scale") / str(size)
+    root = WORK / "scale" / str(size)
     rows = generate(root, real, size)
     source = np.concatenate([np.arange(len(real)), np.random.default_rng(0).integers(0, len(real), size - len(real))])
     exact = exact_knn(root, rows, queries, K + widest)

@@ -29,6 +29,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "ray_throughput.py": ("ray_throughput.json", {"machine", "runs"}),
     "recognizer_finetune.py": ("recognizer_finetune.json", {"machine", "shipped_accuracy", "runs"}),
     "rerank_variants.py": ("rerank_variants.json", {"machine", "dataset", "runs"}),
+    "scale.py": ("scale_smoke.json", {"machine", "size", "recall", "recall_flat", "removal"}),
     "serving.py": ("serving.json", {"machine", "map_images", "levels", "cli_seconds", "memory_peak_mb"}),
     "streams.py": ("streams.json", {"machine", "stream_config", "tune_grid", "sweep", "runs"}),
     "synthetic.py": ("synthetic_smoke.json", {"machine", "preset", "render_s", "runs"}),
@@ -42,8 +43,8 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "train_synth.py --quiet --work RESULTS": ("synth_results.json", {"synth/s0", "synth+ie/s0"}),
     "vpr_runtime.py": ("vpr_runtime.json", {"machine", "export_s", "torch_ms", "onnxruntime_ms", "max_abs_diff"}),
 }
-# not a script / its smoke mode comes with the map lifecycle work / its smoke run is tests/test_bags.py's
-ELSEWHERE = {"common.py", "scale.py", "recordings.py"}
+# not a script / its smoke run is tests/test_bags.py's
+ELSEWHERE = {"common.py", "recordings.py"}
 
 
 @pytest.fixture(scope="session")

@@ -284,7 +284,8 @@ class MapStore:
                 f"{self.root}: {some_keys(missing)} not in the map; nothing was changed. "
                 f"See the keys with `textinplace map log {self.root}`"
             )
-        present = sorted(set(added) & (self._keys - set(gone)))
+        leaving = set(gone)
+        present = sorted(k for k in set(added) if k in self._keys and k not in leaving)
         if present:
             raise MapError(
                 f"{self.root}: {some_keys(present)} already in the map; nothing was added. Give new images other "
