@@ -406,8 +406,8 @@ def test_kill_9_during_a_merge_leaves_no_merged_map_or_a_whole_one(tmp_path):
     lines = child.stdout.read().split()
     child.wait()
     done = int(lines[-1]) + 1 if lines else 0
-    merged = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    assert merged in ([f"m{i}" for i in range(done)], [f"m{i}" for i in range(done + 1)])
+    merged = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    assert merged in ({f"m{i}" for i in range(done)}, {f"m{i}" for i in range(done + 1)})
     for name in merged:
         store = MapStore.open(out / name)
         keys = [r.key for r in store.records()]
