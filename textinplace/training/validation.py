@@ -61,7 +61,12 @@ class RetrievalSet:
         cache.ensure(self.database + self.queries, 1, progress, desc=f"caching M1 ({Path(folder).name})")
         self.positives = positives(dataset.database_poses, dataset.query_poses, threshold_m)
         self.excluded = (
-            read_exclusions(exclude, [p.name for p in self.queries], [p.name for p in self.database])
+            read_exclusions(
+                exclude,
+                [p.name for p in self.queries],
+                [p.name for p in self.database],
+                others=[p.name for p in self.database],  # an importer's stream-frame rows name gallery images
+            )
             if exclude
             else [set() for _ in self.queries]
         )
