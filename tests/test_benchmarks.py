@@ -30,6 +30,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "recognizer_finetune.py": ("recognizer_finetune.json", {"machine", "shipped_accuracy", "runs"}),
     "rerank_variants.py": ("rerank_variants.json", {"machine", "dataset", "runs"}),
     "scale.py": ("scale_smoke.json", {"machine", "size", "recall", "recall_flat", "removal"}),
+    "runtimes.py": ("runtimes.json", {"machine", "input", "runs", "cpu_flags"}),
     "serving.py": ("serving.json", {"machine", "map_images", "levels", "cli_seconds", "memory_peak_mb"}),
     "streams.py": ("streams.json", {"machine", "stream_config", "tune_grid", "sweep", "runs"}),
     "synthetic.py": ("synthetic_smoke.json", {"machine", "preset", "render_s", "runs"}),
