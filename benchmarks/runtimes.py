@@ -157,6 +157,7 @@ def main() -> None:
         "runs_each": args.runs,
         "load_average": os.getloadavg(),
         "runs": runs,
+        "cpu_flags": cpu_flags(),
         "command": command(),
     }
     header = ["runtime", "model", "threads", "median ms", "max |map - onnxruntime float32|", "boxes (float32's)"]
