@@ -510,13 +510,12 @@ def rank_one_frame(
     highest (its top-K's similarity mass per floor: a floor-level vote), and the list goes on in the text
     order, as a stream's first frame is answered (:class:`~textinplace.stream.StreamFusion`).
     """
-    query = reranker.query_texts(texts)
+    query, ranked = reranker(texts, retrieval.indices)
     posterior = view.posterior(retrieval, reranker.floor_evidence.votes(query), config)
-    votes = reranker.floor_bonus(query, retrieval.indices)
-    database_texts = [reranker.database_texts[i] for i in retrieval.indices]
-    ranked = rerank(query, database_texts, reranker.score, votes)
     if config.first_frame_belief and len(retrieval.indices):
         belief = config.belief_weight * posterior[view.floor_positions(retrieval.indices)]
+        votes = reranker.floor_bonus(query, retrieval.indices)
+        database_texts = [reranker.database_texts[i] for i in retrieval.indices]
         fused = rerank(query, database_texts, reranker.score, belief if votes is None else belief + votes)
         ranked = answer_first(fused, ranked)
     return query, ranked, posterior

@@ -126,6 +126,16 @@ def _numbering(rows: Iterable[tuple[int, frozenset[str]]]) -> Counter:
     return offsets
 
 
+def _rule(offsets: Counter, min_purity: float) -> tuple[int, float] | None:
+    """(offset, share of the map's room numbers that follow it) from ``offsets`` (:func:`_numbering`),
+    when the map shows enough room numbers and at least ``min_purity`` of them follow one offset."""
+    total = sum(offsets.values())
+    if total < MIN_NUMBERING_IMAGES:
+        return None
+    offset, count = offsets.most_common(1)[0]
+    return (offset, count / total) if count / total >= min_purity else None
+
+
 class FloorEvidence:
     """Fragments that point to one floor: at least ``min_purity`` of their images lie on it.
 
@@ -143,6 +153,7 @@ class FloorEvidence:
         self.floor_of = {key: (s.floor, s.purity) for key, s in self.counts.stats.items() if s.purity >= min_purity}
         self.mixed = {key for key, s in self.counts.stats.items() if s.purity < min_purity}
         self.offsets = _numbering((floor, keys) for floor, _, keys in self.counts.rows) if numbering else Counter()
+        self.rule = _rule(self.offsets, min_purity)
 
     def without(self, rows: Collection[int], replaced: Mapping[int, Sequence[str]] | None = None) -> FloorEvidence:
         """This evidence as if map images ``rows`` were not in the map and images ``replaced`` (row ->
@@ -165,38 +176,28 @@ class FloorEvidence:
             old = [(self.counts.rows[r][0], self.counts.rows[r][2]) for r in {*rows, *replaced}]
             new = [(self.counts.rows[r][0], self.counts.keys(t)) for r, t in replaced.items() if r not in rows]
             evidence.offsets = self.offsets - _numbering(old) + _numbering(new)
+            evidence.rule = _rule(evidence.offsets, self.min_purity)
         return evidence
 
-    def _rule(self) -> tuple[int, float] | None:
-        """(offset, share of the map's room numbers that follow it), when the map shows enough of them
-        and at least ``min_purity`` follow one offset."""
-        total = sum(self.offsets.values())
-        if total < MIN_NUMBERING_IMAGES:
-            return None
-        offset, count = self.offsets.most_common(1)[0]
-        return (offset, count / total) if count / total >= self.min_purity else None
-
-    def _points_to(self, fragment: str, rule: tuple[int, float] | None) -> tuple[int, float] | None:
+    def _points_to(self, fragment: str) -> tuple[int, float] | None:
         """(floor, weight) that ``fragment`` points to, or None."""
         if fragment in self.floor_of:
             return self.floor_of[fragment]
-        if rule is None or fragment in self.mixed or not (match := _HUNDREDS.match(fragment)):
+        if self.rule is None or fragment in self.mixed or not (match := _HUNDREDS.match(fragment)):
             return None
-        floor = int(match[1]) + rule[0]
-        return (floor, rule[1]) if floor in self.floors else None
+        floor = int(match[1]) + self.rule[0]
+        return (floor, self.rule[1]) if floor in self.floors else None
 
     def tells_floor(self, text: str) -> bool:
         """Whether ``text`` (or a fragment of it) points to one floor of the map."""
-        rule = self._rule()
-        return any(self._points_to(fragment, rule) for fragment in fragments(text))
+        return any(self._points_to(fragment) for fragment in fragments(text))
 
     def votes(self, query_texts: Sequence[str]) -> dict[int, float]:
         """Per floor, the share of the query's floor-telling fragments that point to it (sums to 1 or 0)."""
         tally: Counter = Counter()
-        rule = self._rule()
         for text in query_texts:
             for fragment in fragments(text):
-                if pointed := self._points_to(fragment, rule):
+                if pointed := self._points_to(fragment):
                     tally[pointed[0]] += pointed[1]
         total = sum(tally.values())
         return {floor: weight / total for floor, weight in tally.items()} if total else {}
