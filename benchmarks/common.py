@@ -35,6 +35,14 @@ RESULTS = Path(os.environ.get("TEXTINPLACE_RESULTS", RESULTS))
 SMOKE_BUILDING = SMOKE / "work" / "building-smoke-0"  # `--preset smoke` (synth_preset) names it
 
 
+def floor_vote():
+    """The stream settings of the floor-vote rows: the winner of ``streams.py --tune``'s grid
+    (results/streams_tune.json), one frame's floor vote (``first_frame_belief``) on, not the default."""
+    from textinplace.config import StreamConfig
+
+    return StreamConfig(first_frame_belief=True, vpr_temperature=0.015, vpr_floor_floor=0.2, text_strength=8.0)
+
+
 def require(path: Path) -> Path:
     """Exit with a clear message when a dataset is absent."""
     if not path.exists():

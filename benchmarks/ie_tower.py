@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 
-from common import arguments, ie_tower_dataset, markdown_table, write
+from common import arguments, floor_vote, ie_tower_dataset, markdown_table, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.evaluation.run import evaluate
 
-VARIANTS = [  # filters, score, floor evidence weight, one frame's floor vote (StreamConfig.first_frame_belief)
+VARIANTS = [  # filters, score, floor evidence weight, one frame's floor vote (common.floor_vote)
     ("digits", "chars", 0.0, False),  # the paper (authors' code)
     ("digits", "paper", 0.0, False),
     ("digits", "fuzzy", 0.0, False),
@@ -87,7 +87,7 @@ def main() -> None:
                     "model": model.__dict__,
                     "rerank": {"filters": filters, "score": score, "floor_weight": floor_weight, "floor_vote": vote},
                 }
-                config = Config(model, rerank, StreamConfig(first_frame_belief=vote))
+                config = Config(model, rerank, floor_vote() if vote else StreamConfig())
                 for protocol, exclude in (("split", None), ("window5", dataset / "exclude_window5.csv")):
                     result = evaluate(dataset, config, recall_values=(1, 5), exclude=exclude, progress=False)
                     overall = result["results"]["all"]

@@ -35,9 +35,9 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
-from common import DATA, WORK, arguments, command, markdown_table, require, write
+from common import DATA, WORK, arguments, command, floor_vote, markdown_table, require, write
 
-from textinplace.config import Config, ModelConfig, StreamConfig
+from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.importers import import_ie_tower, import_vpr_bench
 from textinplace.datasets.layout import list_images, parse_pose, read_streams, write_streams
 from textinplace.evaluation.recall import read_exclusion_pairs
@@ -92,10 +92,17 @@ def floor_subset(full: Path, out: Path, floors: set[int], gallery: set[int] | No
     return out
 
 
-def run(dataset: Path, stream: StreamConfig, exclude: Path | None, cache: Path, model: ModelConfig) -> dict:
+def run(
+    dataset: Path,
+    stream: StreamConfig,
+    exclude: Path | None,
+    cache: Path,
+    model: ModelConfig,
+    rerank: RerankConfig | None = None,
+) -> dict:
     return evaluate(
         dataset,
-        Config(model=model, stream=stream),
+        Config(model=model, rerank=rerank or RerankConfig(), stream=stream),
         recall_values=(1, 5),
         exclude=exclude,
         cache_dir=cache,
@@ -120,6 +127,7 @@ def summary(result: dict) -> dict:
         "answered_at_95_precision": at95,
         "calibration": result["calibration"],
         "fusion_ms": result["latency_ms"].get("fusion"),
+        "stream_frames_read": result["stream_frames_read"],
     }
 
 
@@ -195,6 +203,9 @@ def main() -> None:
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
     parser.add_argument("--grid-points", type=int, default=0, help="--tune: the first N grid points (0: all)")
     parser.add_argument("--sweep-values", type=int, default=0, help="--sweep: the first N values each (0: all)")
+    parser.add_argument("--floor-vote", action="store_true", help="the floor-vote settings (common.floor_vote)")
+    parser.add_argument("--read-policy", default="always", help="StreamConfig.read_policy: always or belief")
+    parser.add_argument("--floor-numbering", action="store_true", help="RerankConfig.floor_numbering on")
     parser.add_argument("--name", default="streams")
     args = arguments(
         parser, sets="ie_tower,corridor", lengths="4,all", tune=True, sweep=True, grid_points=2, sweep_values=1
@@ -203,14 +214,15 @@ def main() -> None:
     lengths = [None if v.strip() == "all" else int(v) for v in args.lengths.split(",")]
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     rows, runs, payload = [], [], {}
-    base = StreamConfig()
+    base = replace(floor_vote() if args.floor_vote else StreamConfig(), read_policy=args.read_policy)
+    rerank = RerankConfig(floor_numbering=args.floor_numbering)
 
     def add(set_name: str, protocol: str, length: int | None, dataset: Path, exclude: Path | None, cache: Path) -> None:
         """The rows of one set and protocol (the ablation at the first length, else the default)."""
         fusions = ABLATION if length == lengths[0] else {"both (default)": {}}
         frames = "all" if length is None else length
         for label, overrides in fusions.items():
-            result = summary(run(dataset, replace(base, **overrides), exclude, cache, model))
+            result = summary(run(dataset, replace(base, **overrides), exclude, cache, model, rerank))
             runs.append({"set": set_name, "protocol": protocol, "length": frames, "fusion": label, **result})
             at95 = result["answered_at_95_precision"]
             rows.append(
@@ -276,7 +288,13 @@ def main() -> None:
         "answered at 95 % precision (stream)",
         "fusion ms/frame",
     ]
-    payload = {"stream_config": vars(base), "model": model.text_settings(), "command": command(), **payload}
+    payload = {
+        "stream_config": vars(base),
+        "rerank_config": {"floor_numbering": args.floor_numbering},
+        "model": model.text_settings(),
+        "command": command(),
+        **payload,
+    }
     write(args.name, {**payload, "runs": runs}, markdown_table(header, rows) + f"\n\n`{command()}`")
 
 

@@ -14,19 +14,18 @@ import json
 import time
 from pathlib import Path
 
-from common import WORK, arguments, digit_texts_in_view, markdown_table, synth_preset, write
+from common import WORK, arguments, digit_texts_in_view, floor_vote, markdown_table, synth_preset, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.demo import ensure_building
 from textinplace.evaluation.run import evaluate
 
-VOTE = StreamConfig(first_frame_belief=True)
 ABLATION = [  # the last one is the default configuration
     ("paper: digits + chars", RerankConfig(filters=("digits",), score="chars", floor_weight=0.0), StreamConfig()),
     ("+ fuzzy score", RerankConfig(filters=("digits",), score="fuzzy", floor_weight=0.0), StreamConfig()),
     ("+ idf filter", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.0), StreamConfig()),
     ("+ floor evidence", RerankConfig(filters=("digits", "idf"), score="fuzzy", floor_weight=0.5), StreamConfig()),
-    ("+ one frame's floor vote (first_frame_belief)", RerankConfig(), VOTE),
+    ("+ one frame's floor vote (first_frame_belief)", RerankConfig(), floor_vote()),
     ("defaults: digits + chars + floor evidence", RerankConfig(), StreamConfig()),
 ]
 
