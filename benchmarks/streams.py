@@ -206,6 +206,7 @@ def main() -> None:
     parser.add_argument("--floor-vote", action="store_true", help="the floor-vote settings (common.floor_vote)")
     parser.add_argument("--read-policy", default="always", help="StreamConfig.read_policy: always or belief")
     parser.add_argument("--floor-numbering", action="store_true", help="RerankConfig.floor_numbering on")
+    parser.add_argument("--floor-signs", type=float, default=0.0, help="RerankConfig.floor_signs (0: off)")
     parser.add_argument("--name", default="streams")
     args = arguments(
         parser, sets="ie_tower,corridor", lengths="4,all", tune=True, sweep=True, grid_points=2, sweep_values=1
@@ -215,7 +216,7 @@ def main() -> None:
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     rows, runs, payload = [], [], {}
     base = replace(floor_vote() if args.floor_vote else StreamConfig(), read_policy=args.read_policy)
-    rerank = RerankConfig(floor_numbering=args.floor_numbering)
+    rerank = RerankConfig(floor_numbering=args.floor_numbering, floor_signs=args.floor_signs)
 
     def add(set_name: str, protocol: str, length: int | None, dataset: Path, exclude: Path | None, cache: Path) -> None:
         """The rows of one set and protocol (the ablation at the first length, else the default)."""
@@ -290,7 +291,7 @@ def main() -> None:
     ]
     payload = {
         "stream_config": vars(base),
-        "rerank_config": {"floor_numbering": args.floor_numbering},
+        "rerank_config": {"floor_numbering": args.floor_numbering, "floor_signs": args.floor_signs},
         "model": model.text_settings(),
         "command": command(),
         **payload,

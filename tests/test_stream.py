@@ -104,12 +104,12 @@ def test_a_lift_ride_changes_the_belief():
     reranker, view = twin_map()
     fusion = StreamFusion(reranker, view)
     sizes = []  # the state's bytes after each frame (names of one length: each frame's memory the same size)
-    for t in range(5):
+    for t in range(8):
         fusion.observe(f"floor4-{t:02d}", float(t), retrieval(1, favour_floor=4, margin=0.1), [])
         sizes.append(fusion.nbytes)
     assert fusion.belief[view.floors.index(4)] > 0.9
     posterior = []
-    for t in range(5, 40):  # after the lift: floor 5 views, every frame a little more on floor 5
+    for t in range(8, 40):  # after the lift: floor 5 views, every frame a little more on floor 5
         fused = fusion.observe(f"floor5-{t:02d}", float(t), retrieval(1, favour_floor=5, margin=0.1), [])
         posterior.append(fused.posterior[view.floors.index(5)])
         sizes.append(fusion.nbytes)
@@ -141,7 +141,8 @@ def test_after_a_whole_walk_on_one_floor_a_lift_ride_moves_the_belief_within_a_f
 
 def test_the_belief_read_policy_skips_frames_while_sure_and_reads_after_a_floor_change():
     reranker, view = twin_map()
-    fusion = StreamFusion(reranker, view, StreamConfig(read_policy="belief", read_every=3))
+    config = StreamConfig(read_policy="belief", read_every=3, vpr_floor_floor=0.5)  # sure after 4 frames
+    fusion = StreamFusion(reranker, view, config)
     reads = []
     for t in range(9):  # floor 4, VPR agreeing: once the belief is sure, two of every three go unread
         frame = retrieval(1, favour_floor=4, margin=0.1)

@@ -158,3 +158,21 @@ def test_answer_first_keeps_the_answer_then_the_alternatives_order():
     assert answer_first(empty, empty) is empty
     with pytest.raises(ValueError, match="rankings of 4 and 0"):
         answer_first(answer, empty)
+
+
+def test_floor_signs_point_a_plaque_the_map_never_showed_to_its_floor():
+    from textinplace.text.floors import FloorEvidence, floor_sign
+
+    assert [floor_sign(t) for t in ("5", "L5", "5F", "LEVEL5", "PISO12", "B2", "S2", "P1", "3RD")] == [
+        5, 5, 5, 5, 12, -2, -2, -1, 3,
+    ]
+    assert [floor_sign(t) for t in ("412", "EXIT", "5A", "ROOM5")] == [None] * 4
+    images = [(f, (f, 0), [f"{f}{i:02d}" for i in range(3)]) for f in (-2, 3, 4, 5)]
+    images += [(3, (3, 1), ["0"]), (4, (4, 1), ["0"]), (5, (5, 1), ["7"])]  # "0" on two floors; "7" on 5
+    signs = FloorEvidence(images, signs=0.5)
+    assert signs.votes(["4"]) == {4: 1.0} and signs.votes(["B2"]) == {-2: 1.0}
+    assert FloorEvidence(images).votes(["4"]) == {}  # off by default
+    assert signs.votes(["0"]) == {}  # seen on several floors: noise, not a sign
+    assert signs.votes(["7"]) == {5: 1.0}  # what the map learned comes first
+    assert signs.votes(["9"]) == {}  # not a floor of this map
+    assert signs.tells_floor("4") and not FloorEvidence(images).tells_floor("4")

@@ -394,6 +394,7 @@ class Reranker:
         self.floor_evidence = FloorEvidence(
             ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts)),
             numbering=config.floor_numbering,
+            signs=config.floor_signs,
         )
 
     def without(self, rows: Collection[int]) -> Reranker:

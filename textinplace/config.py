@@ -16,7 +16,7 @@ ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
 NormalisationName = Literal["half", "imagenet"]
 AlternativesName = Literal["frame", "fused"]
-ReadPolicyName = Literal["always", "belief"]
+ReadPolicyName = Literal["always", "every", "belief"]
 
 
 @dataclass(frozen=True)
@@ -173,6 +173,9 @@ class RerankConfig:
         floor_numbering: the floor evidence also learns how the map numbers its rooms (floor minus a
             room number's leading digits), so a room number whose hundreds the map never showed still
             points to its floor (:class:`~textinplace.text.floors.FloorEvidence`).
+        floor_signs: weight (0-1; 0: off) of a text that reads as a floor sign ("5", "Level 5", "B2")
+            naming a floor of the map, where the map learned nothing else of it
+            (:func:`~textinplace.text.floors.floor_sign`).
     """
 
     top_k: int = 100
@@ -185,6 +188,7 @@ class RerankConfig:
     min_text_score: float = 0.7
     floor_weight: float = 0.5
     floor_numbering: bool = False
+    floor_signs: float = 1.0
     llm: LLMConfig = field(default_factory=LLMConfig)
 
 
@@ -270,18 +274,19 @@ class StreamConfig:
             (its top-K's similarity mass per floor and its texts' floor votes) as a stream ranks later
             frames; off: with the uniform belief before it, i.e. by its text scores alone.
         read_policy: when a stream's frame is read (the text branch, most of a frame's cost): ``always``,
+            ``every``: every ``read_every``-th frame (and a stream's first; carried texts fill the gaps),
             or ``belief``: not while the floor belief is at least ``read_confidence`` and the frame's own
             VPR top-1 lies on the believed floor, but at least every ``read_every``-th frame (a stream's
             first frame, and any frame after an uncertain or changing belief, are read).
         read_confidence: with ``belief``, the belief at or above which a frame may go unread.
-        read_every: with ``belief``, the longest run of frames between two read ones (1: read every frame).
+        read_every: with ``every`` and ``belief``, the longest run of frames between two read ones (1: read every frame).
         frame_interval_s: the time step assumed for a frame pushed without a timestamp.
         max_frames: frames kept per stream (bounds the state).
     """
 
     floor_change_per_s: float = 0.01
     vpr_temperature: float = 0.01
-    vpr_floor_floor: float = 0.5
+    vpr_floor_floor: float = 0.7
     text_strength: float = 4.0
     belief_weight: float = 0.5
     alternatives: AlternativesName = "frame"
@@ -300,8 +305,8 @@ class StreamConfig:
     def __post_init__(self):
         if self.alternatives not in ("frame", "fused"):
             raise ValueError(f"stream alternatives {self.alternatives!r}: choose frame or fused")
-        if self.read_policy not in ("always", "belief"):
-            raise ValueError(f"stream read_policy {self.read_policy!r}: choose always or belief")
+        if self.read_policy not in ("always", "every", "belief"):
+            raise ValueError(f"stream read_policy {self.read_policy!r}: choose always, every or belief")
         if self.read_every < 1:
             raise ValueError(f"stream read_every must be at least 1, got {self.read_every}")
 

@@ -15,7 +15,7 @@ consistency; that score picks the answer, and the list goes on with the frame's 
 (``StreamConfig.alternatives``). A stream's first frame is answered exactly as one frame is
 (:func:`~textinplace.api.rank_one_frame`: with ``first_frame_belief``, its own floor posterior). Only
 texts that tell a floor in this map are carried ("0" misread on texture, "EXIT 2" seen on every floor
-are not). With ``read_policy="belief"`` a frame is read only while the belief is unsure, the frame's
+are not). With ``read_policy="every"`` only every n-th frame is read; with ``"belief"`` a frame is read only while the belief is unsure, the frame's
 VPR disagrees with it, or ``read_every`` frames have gone unread (:meth:`StreamFusion.wants_text`).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
@@ -118,11 +118,13 @@ class StreamFusion:
 
     def wants_text(self, retrieval: Retrieval) -> bool:
         """Whether the next frame, with this (K,) ``retrieval``, should be read (``config.read_policy``):
-        always, or with ``belief`` unless the belief so far is at least ``read_confidence``, the frame's
+        always; with ``every``, every ``read_every``-th frame; with ``belief``, unless the belief so far is at least ``read_confidence``, the frame's
         VPR top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread."""
         config = self.config
         if config.read_policy == "always" or not self.memory or self.unread + 1 >= config.read_every:
             return True
+        if config.read_policy == "every":
+            return False
         believed = int(np.argmax(self.belief))
         if self.belief[believed] < config.read_confidence or not len(retrieval.indices):
             return True

@@ -112,6 +112,20 @@ class TextCounts:
 
 
 _HUNDREDS = re.compile(r"^(\d+)##$")
+_FLOOR_SIGN = re.compile(
+    r"^(?:(?P<below>[BSPU]|-)|L|LEVEL|FLOOR|PISO|PLANTA|ETAGE)?\s*(?P<number>\d{1,2})\s*(?:F|ST|ND|RD|TH|OG)?$",
+    re.IGNORECASE,
+)
+
+
+def floor_sign(text: str) -> int | None:
+    """The floor ``text`` names when it reads as a floor sign, else None: "5", "L5", "5F", "Level 5",
+    "Piso 5" -> 5; a basement or parking level "B2", "S2" (sotano), "U2", "P2", "-2" -> -2."""
+    match = _FLOOR_SIGN.match(text.strip())
+    if match is None:
+        return None
+    number = int(match["number"])
+    return -number if match["below"] else number
 MIN_NUMBERING_IMAGES = 5  # room numbers the map must show before its numbering rule is trusted
 
 
@@ -139,6 +153,11 @@ def _rule(offsets: Counter, min_purity: float) -> tuple[int, float] | None:
 class FloorEvidence:
     """Fragments that point to one floor: at least ``min_purity`` of their images lie on it.
 
+    With ``signs`` (a weight in 0-1, 0: off), a text that reads as a floor sign (:func:`floor_sign`:
+    "5", "Level 5", "B2") and names a floor of the map points to that floor even where the map never
+    showed it there (a lift lobby's plaque on a floor mapped without it), unless the map shows it on
+    several floors (noise such as "0" on texture) or learned it points elsewhere.
+
     With ``numbering``, the map also learns how its rooms are numbered (the floor minus a room number's
     leading digits, the same for most room numbers it shows); a room number whose leading digits the
     map never shows ("412" where no "4##" was seen) then still points to its floor, weighted by the
@@ -146,9 +165,11 @@ class FloorEvidence:
     keeps telling nothing.
     """
 
-    def __init__(self, images: Iterable[PlaceTexts], min_purity: float = 0.8, numbering: bool = False):
+    def __init__(
+        self, images: Iterable[PlaceTexts], min_purity: float = 0.8, numbering: bool = False, signs: float = 0.0
+    ):
         self.counts = TextCounts(images, fragments)
-        self.min_purity, self.numbering = min_purity, numbering
+        self.min_purity, self.numbering, self.signs = min_purity, numbering, signs
         self.floors = {floor for floor, _, _ in self.counts.rows}
         self.floor_of = {key: (s.floor, s.purity) for key, s in self.counts.stats.items() if s.purity >= min_purity}
         self.mixed = {key for key, s in self.counts.stats.items() if s.purity < min_purity}
@@ -183,7 +204,11 @@ class FloorEvidence:
         """(floor, weight) that ``fragment`` points to, or None."""
         if fragment in self.floor_of:
             return self.floor_of[fragment]
-        if self.rule is None or fragment in self.mixed or not (match := _HUNDREDS.match(fragment)):
+        if fragment in self.mixed:
+            return None
+        if self.signs > 0 and (floor := floor_sign(fragment)) is not None and floor in self.floors:
+            return floor, self.signs
+        if self.rule is None or not (match := _HUNDREDS.match(fragment)):
             return None
         floor = int(match[1]) + self.rule[0]
         return (floor, self.rule[1]) if floor in self.floors else None
