@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +23,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "coarse_to_fine.py": ("coarse_to_fine.json", {"machine", "runs", "load_average"}),
     "corridor.py": ("corridor.json", {"machine", "runs"}),
     "detector_graph.py": ("detector_graph.json", {"machine", "load_average", "files"}),
+    "figures.py": ("figures.json", {"machine", "command", "figures"}),
     "icdar2015.py": ("icdar2015.json", {"machine", "runs"}),
     "ie_tower.py": ("ie_tower.json", {"machine", "runs"}),
     "indexing.py": ("indexing.json", {"machine", "images", "runs", "phases", "command"}),
@@ -81,6 +83,32 @@ def test_smoke(run: str, smoke_env: dict[str, str], tmp_path: Path) -> None:
     name, keys = RUNS[run]
     results = json.loads((tmp_path / name).read_text())
     assert keys <= set(results), sorted(results)
+
+
+def test_figures_name_the_absent_results_file_and_its_command(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "benchmarks/figures.py", "--input", str(tmp_path), "--out", str(tmp_path / "img")],
+        cwd=REPO,
+        env=dict(os.environ, TEXTINPLACE_RESULTS=str(tmp_path)),
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 1 and not (tmp_path / "img").exists()
+    assert f"{tmp_path / 'streams.json'} is absent" in done.stderr and "benchmarks/streams.py" in done.stderr
+
+
+def test_figures_screenshot_of_the_page(smoke_env: dict[str, str], tmp_path: Path) -> None:
+    """``figures.py --screenshot``: the page at / of a service on the smoke building, answering a photo."""
+    if shutil.which("chromium") is None:
+        pytest.skip("Debian's chromium is not installed")
+    env = dict(smoke_env, TEXTINPLACE_RESULTS=str(tmp_path))
+    command = [sys.executable, "benchmarks/figures.py", "--smoke", "--screenshot", "--out", str(tmp_path / "img")]
+    done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    made = {f["name"]: f for f in json.loads((tmp_path / "figures.json").read_text())["figures"]}
+    assert set(made) == {"recall_stream", "floor_belief", "latency", "scale", "page"}
+    assert all(0 < f["bytes"] <= 150_000 for f in made.values())
+    assert (tmp_path / "img" / "page.png").is_file()
 
 
 def test_rerun_tables_names_scripts_and_options_that_exist(tmp_path: Path) -> None:
