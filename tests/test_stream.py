@@ -160,15 +160,28 @@ def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localize
 
     reads = []
     read = Extractor.read
-    monkeypatch.setattr(
-        Extractor, "read", lambda self, image, extraction: reads.append(1) or read(self, image, extraction)
-    )
+    monkeypatch.setattr(Extractor, "read", lambda self, *args: reads.append(1) or read(self, *args))
     stream = Stream(localizer, StreamConfig(read_policy="belief", read_confidence=0.5, read_every=4))
     first = stream.push(draw_place(0, 2, jitter=6), 0.0)  # the plate "201": read, the belief is floor 2
     answers = [stream.push(without_plate(1 + t % 2, 2), 1.0 + t) for t in range(7)]
     assert first.floor == 2 and "201" in first.query_texts and all(a.floor == 2 for a in answers)
     assert 2 <= len(reads) < 8  # the first frame and every 4th at least; not all of them
     assert [a.seconds["sts"] == 0.0 for a in [first, *answers]].count(True) == 8 - len(reads)
+
+
+def test_a_stream_reads_its_frames_after_the_first_coarse_to_fine(localizer, monkeypatch):
+    from textinplace.text.spotter import TextSpotter
+
+    sides = []
+    spot = TextSpotter.spot
+    monkeypatch.setattr(TextSpotter, "spot", lambda self, *args: sides.append(args[-1]) or spot(self, *args))
+    stream = Stream(localizer, StreamConfig(read_coarse_side=320))
+    first = stream.push(draw_place(0, 2, jitter=6), 0.0)
+    second = stream.push(draw_place(0, 2, jitter=3), 1.0)
+    assert sides == [0, 320]  # the first frame in full, the next from a 320 px pass's regions
+    assert "201" in first.query_texts and "201" in second.query_texts
+    with pytest.raises(ValueError, match="read_coarse_side"):
+        Stream(localizer, StreamConfig(read_coarse_side=localizer.extractor.model.det_side))
 
 
 def test_timestamps_must_not_go_back():
@@ -250,12 +263,14 @@ def write_streams_to(root, frame_for):
     write_streams(root / "streams.csv", [(q, [frame_for(q)], [1.0]) for q in queries])
 
 
+def write_plate_streams(root):
+    """Each query's stream: the frame under stream/ one metre before it, which still shows the plate."""
+    names = {parse_pose(p).floor * 100 + int(round(parse_pose(p).x + 1.0)): p.name for p in (root / "stream").iterdir()}
+    write_streams_to(root, lambda q: names[parse_pose(q).floor * 100 + int(round(parse_pose(q).x))])
+
+
 def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
-    stream_names = {
-        parse_pose(p).floor * 100 + int(round(parse_pose(p).x + 1.0)): p.name
-        for p in (stream_dataset / "stream").iterdir()
-    }
-    write_streams_to(stream_dataset, lambda q: stream_names[parse_pose(q).floor * 100 + int(round(parse_pose(q).x))])
+    write_plate_streams(stream_dataset)
     result = evaluate(
         stream_dataset, Config(ModelConfig(backbone="effnet")), recall_values=(1,), progress=False, stream=True
     )
@@ -268,6 +283,18 @@ def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
     assert "fusion" in result["latency_ms"]
     page = write_report(result, stream_dataset / "report.html").read_text()
     assert 'id="streams"' in page and 'id="calibration"' in page and page.count('alt="floor posterior"') == 4
+
+
+def test_eval_stream_reads_the_frames_after_the_first_as_told(stream_dataset):
+    write_plate_streams(stream_dataset)
+    config = Config(ModelConfig(backbone="effnet"))
+    queries = sorted(p.name for p in (stream_dataset / "queries").iterdir())
+    twin = {q: f"{3 - parse_pose(q).floor}0{round(parse_pose(q).x / 30.0) + 1}" for q in queries}  # other floor
+    other_plate = {q: [text(plate)] for q, plate in twin.items()}
+    result = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True, stream_texts=other_plate)
+    as_read = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
+    assert [q["rerank_top1"] for q in result["per_query"]] == [q["rerank_top1"] for q in as_read["per_query"]]
+    assert result["results"]["all"]["stream"]["R@1"] < as_read["results"]["all"]["stream"]["R@1"] == 100.0
 
 
 def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):

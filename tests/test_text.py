@@ -163,9 +163,8 @@ def test_answer_first_keeps_the_answer_then_the_alternatives_order():
 def test_floor_signs_point_a_plaque_the_map_never_showed_to_its_floor():
     from textinplace.text.floors import FloorEvidence, floor_sign
 
-    assert [floor_sign(t) for t in ("5", "L5", "5F", "LEVEL5", "PISO12", "B2", "S2", "P1", "3RD")] == [
-        5, 5, 5, 5, 12, -2, -2, -1, 3,
-    ]
+    signs = ("5", "L5", "5F", "LEVEL5", "PISO12", "B2", "S2", "P1", "3RD")
+    assert [floor_sign(t) for t in signs] == [5, 5, 5, 5, 12, -2, -2, -1, 3]
     assert [floor_sign(t) for t in ("412", "EXIT", "5A", "ROOM5")] == [None] * 4
     images = [(f, (f, 0), [f"{f}{i:02d}" for i in range(3)]) for f in (-2, 3, 4, 5)]
     images += [(3, (3, 1), ["0"]), (4, (4, 1), ["0"]), (5, (5, 1), ["7"])]  # "0" on two floors; "7" on 5

@@ -71,40 +71,47 @@ class Extractor:
     def descriptor_dim(self) -> int:
         return self.backbone.descriptor_dim
 
-    def __call__(self, image: np.ndarray, known: Extraction | None = None, read: bool = True) -> Extraction:
+    def __call__(
+        self, image: np.ndarray, known: Extraction | None = None, read: bool = True, coarse_side: int = 0
+    ) -> Extraction:
         """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` (M1 + VPR branch) and
         ``sts`` (the text branch, which may have run beside it).
 
         ``known``: this image's extraction by a configuration with the same :meth:`ModelConfig.text_settings`;
         its texts and text-stage time are taken over and only the VPR branch runs. ``read`` False: only
-        the VPR branch runs and no text is read (:meth:`read` reads it later).
+        the VPR branch runs and no text is read (:meth:`read` reads it later). ``coarse_side``: read coarse
+        to fine from a first pass at this side (0: as the model is set).
         """
         if not read:
             known = Extraction(np.empty(0), [], {"sts": 0.0})
         start = time.perf_counter()
         beside = self._text_threads if known is None else None  # where the text branch runs, if not after
-        reading = beside.submit(self._read, image, None) if beside and not self.backbone.shares_text else None
+        own = not self.backbone.shares_text or coarse_side  # the text branch runs from the image
+        reading = beside.submit(self._read, image, None, coarse_side) if beside and own else None
         shared = self.backbone.shared(image)
-        if beside and self.backbone.shares_text:
+        if beside and not own:
             reading = beside.submit(self._read, image, shared)
         descriptor = self.backbone.describe(shared)
         seconds = {"extraction": time.perf_counter() - start}
         if known is not None:
             return Extraction(descriptor, known.texts, {**seconds, "sts": known.seconds["sts"]})
-        texts, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared)
+        texts, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared, coarse_side)
         return Extraction(descriptor, texts, seconds)
 
-    def read(self, image: np.ndarray, extraction: Extraction) -> Extraction:
-        """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read."""
-        texts, seconds = self._read(image, None)
+    def read(self, image: np.ndarray, extraction: Extraction, coarse_side: int = 0) -> Extraction:
+        """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read; with
+        ``coarse_side``, coarse to fine (a pass at that side finds the regions the detector's side reads)."""
+        texts, seconds = self._read(image, None, coarse_side)
         return Extraction(extraction.descriptor, texts, {**extraction.seconds, "sts": seconds})
 
-    def _read(self, image: np.ndarray, shared: list[torch.Tensor] | None) -> tuple[list[TextBox], float]:
+    def _read(
+        self, image: np.ndarray, shared: list[torch.Tensor] | None, coarse_side: int = 0
+    ) -> tuple[list[TextBox], float]:
         """The text branch on ``image`` (from M1's ``shared`` maps when the detector shares them): texts, seconds."""
         start = time.perf_counter()
-        probability = self.backbone.text_probability(shared) if shared is not None else None
+        probability = self.backbone.text_probability(shared) if shared is not None and not coarse_side else None
         stages = [s.numpy() for s in shared] if probability is not None else None  # the shared ppocr backbone
-        return self.spotter.spot(image, probability, stages), time.perf_counter() - start
+        return self.spotter.spot(image, probability, stages, coarse_side), time.perf_counter() - start
 
 
 @dataclass(frozen=True)

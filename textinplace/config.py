@@ -279,7 +279,11 @@ class StreamConfig:
             VPR top-1 lies on the believed floor, but at least every ``read_every``-th frame (a stream's
             first frame, and any frame after an uncertain or changing belief, are read).
         read_confidence: with ``belief``, the belief at or above which a frame may go unread.
-        read_every: with ``every`` and ``belief``, the longest run of frames between two read ones (1: read every frame).
+        read_coarse_side: 0, or a stream reads its frames after the first coarse to fine: a detector pass
+            at this side finds the text regions and the model's detector side reads only them (the map
+            and single frames are read as the model says).
+        read_every: with ``every`` and ``belief``, the longest run of frames between two read ones (1: read
+            every frame).
         frame_interval_s: the time step assumed for a frame pushed without a timestamp.
         max_frames: frames kept per stream (bounds the state).
     """
@@ -299,6 +303,7 @@ class StreamConfig:
     read_policy: ReadPolicyName = "always"
     read_confidence: float = 0.9
     read_every: int = 4
+    read_coarse_side: int = 0
     frame_interval_s: float = 1.0
     max_frames: int = 16
 
@@ -309,6 +314,10 @@ class StreamConfig:
             raise ValueError(f"stream read_policy {self.read_policy!r}: choose always, every or belief")
         if self.read_every < 1:
             raise ValueError(f"stream read_every must be at least 1, got {self.read_every}")
+        if self.read_coarse_side < 0:
+            raise ValueError(
+                f"stream read_coarse_side must be 0 (off) or a side in pixels, got {self.read_coarse_side}"
+            )
 
 
 @dataclass(frozen=True)

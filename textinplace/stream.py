@@ -15,8 +15,10 @@ consistency; that score picks the answer, and the list goes on with the frame's 
 (``StreamConfig.alternatives``). A stream's first frame is answered exactly as one frame is
 (:func:`~textinplace.api.rank_one_frame`: with ``first_frame_belief``, its own floor posterior). Only
 texts that tell a floor in this map are carried ("0" misread on texture, "EXIT 2" seen on every floor
-are not). With ``read_policy="every"`` only every n-th frame is read; with ``"belief"`` a frame is read only while the belief is unsure, the frame's
-VPR disagrees with it, or ``read_every`` frames have gone unread (:meth:`StreamFusion.wants_text`).
+are not). With ``read_policy="every"`` only every n-th frame is read; with ``"belief"`` a frame is read
+only while the belief is unsure, the frame's VPR disagrees with it, or ``read_every`` frames have gone
+unread (:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first are read
+coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
 adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
@@ -118,8 +120,9 @@ class StreamFusion:
 
     def wants_text(self, retrieval: Retrieval) -> bool:
         """Whether the next frame, with this (K,) ``retrieval``, should be read (``config.read_policy``):
-        always; with ``every``, every ``read_every``-th frame; with ``belief``, unless the belief so far is at least ``read_confidence``, the frame's
-        VPR top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread."""
+        always; with ``every``, every ``read_every``-th frame; with ``belief``, unless the belief so far is
+        at least ``read_confidence``, the frame's VPR top-1 lies on the believed floor and fewer than
+        ``read_every`` - 1 frames went unread."""
         config = self.config
         if config.read_policy == "always" or not self.memory or self.unread + 1 >= config.read_every:
             return True
@@ -218,9 +221,15 @@ class Stream:
 
     def __init__(self, localizer: Localizer, config: StreamConfig | None = None):
         self.localizer = localizer
+        config = config or localizer.stream_config
+        side = localizer.extractor.model.det_side
+        if config.read_coarse_side >= side:
+            raise ValueError(
+                f"stream read_coarse_side {config.read_coarse_side}: expected under the map's detector side {side}"
+            )
         with localizer.lock:  # the records the fusion's rows are of, for renumbering after a removal
             self._records = localizer.records
-            self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config or localizer.stream_config)
+            self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config)
 
     def reset(self) -> None:
         """Start over (a new stream, a lift ride the belief should not survive); cheap."""
@@ -255,9 +264,12 @@ class Stream:
             warnings.warn(f"{name}: skipped, its timestamp {timestamp} is before the last frame's", stacklevel=2)
             return None
         deferred = not isinstance(frame, Extraction) and self.fusion.config.read_policy != "always"
+        coarse = self.fusion.config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
-            extraction = frame if image is None else self.localizer.extractor(image, read=not deferred)
+            extraction = (
+                frame if image is None else self.localizer.extractor(image, read=not deferred, coarse_side=coarse)
+            )
         except (ImageLoadError, ValueError) as error:
             warnings.warn(f"{name}: skipped ({error}); the stream goes on", stacklevel=2)
             return None
@@ -265,7 +277,7 @@ class Stream:
         if deferred:  # the VPR branch first: its retrieval decides whether the frame is read
             read = self.fusion.wants_text(self.localizer.retrieve(extraction.descriptor, exclude))
             if read:
-                extraction = self.localizer.extractor.read(image, extraction)
+                extraction = self.localizer.extractor.read(image, extraction, coarse)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
             if self.fusion.reranker is not self.localizer.reranker:
                 renumbering = self.localizer.renumbering(self._records)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +31,7 @@ from textinplace.evaluation.recall import positives, precision_recall, read_excl
 from textinplace.mapindex import index_label
 from textinplace.mapstore import DB_FILE, MapStore, indexed_copy
 from textinplace.stream import StreamFusion
+from textinplace.text.spotter import TextBox
 
 
 def default_cache_dir(dataset_dir: Path) -> Path:
@@ -54,6 +55,7 @@ def evaluate(
     cache_dir: str | Path | None = None,
     progress: bool = True,
     stream: bool = False,
+    stream_texts: Mapping[str, Sequence[TextBox]] | None = None,
 ) -> dict:
     """Recall@K per floor and overall, VPR alone and re-ranked, and the latency per stage.
 
@@ -62,6 +64,10 @@ def evaluate(
     (``results[group]["stream"]``). No frame of a query's stream may answer it: every retrieval in that
     stream (its frames' and the query's) leaves out the stream's database frames, the query's exclusions
     and each frame's own rows of the ``exclude`` CSV.
+
+    ``stream_texts``: key -> the texts of a stream's frames after its first (the query included) as a
+    stream reads them when not as the map was read (coarse to fine, ``StreamConfig.read_coarse_side``);
+    the stream rows use them, the single-frame rows keep the cached texts.
 
     Leave-out: everything a query's answer uses that is learned from the map (the idf filter, the
     floor evidence, which texts a stream carries) is learned without the images that query (or its
@@ -202,6 +208,7 @@ def evaluate(
                 reranker.without(stream_excluded[q]),
                 view,
                 config,
+                stream_texts or {},
             )
             fusion_s.append(s)
             stream_rankings.append(fused_ranking)
@@ -271,9 +278,10 @@ def evaluate(
     }
 
 
-def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config):
+def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread):
     """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion` over
-    ``reranker`` (the map's, without the stream's left-out images).
+    ``reranker`` (the map's, without the stream's left-out images); the frames after the first with
+    their texts in ``reread`` (key -> texts) where they are there.
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
     exclusions, the frame keys, the floor posterior after each frame and the query, the answer's
@@ -283,10 +291,11 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
     vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
+    streamed = [texts[0], *(reread.get(k, t) for (_, k, _), t in zip(items[1:], texts[1:]))]
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
     reads = []  # what the read policy reads (a frame it leaves unread gives no text)
-    for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, texts):
+    for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
         tick = time.perf_counter()
         reads.append(fusion.wants_text(retrieval))
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])

@@ -126,6 +126,8 @@ def floor_sign(text: str) -> int | None:
         return None
     number = int(match["number"])
     return -number if match["below"] else number
+
+
 MIN_NUMBERING_IMAGES = 5  # room numbers the map must show before its numbering rule is trusted
 
 

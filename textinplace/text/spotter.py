@@ -140,10 +140,10 @@ class PPOCRDetector:
         bgr /= self._std
         return np.ascontiguousarray(bgr.transpose(2, 0, 1))[None]
 
-    def regional_probability(self, image: np.ndarray) -> np.ndarray:
+    def regional_probability(self, image: np.ndarray, coarse_side: int = 0) -> np.ndarray:
         """Coarse to fine: the probability map (1, 1, H', W') at ``long_side``, computed only on the regions a
-        pass at ``coarse_side`` finds text in (zero elsewhere); the whole ``long_side`` pass when those
-        regions cover most of the frame.
+        pass at ``coarse_side`` (0: the detector's) finds text in (zero elsewhere); the whole ``long_side``
+        pass when those regions cover most of the frame.
 
         Regions are the coarse map's connected components above ``coarse_thresh``, scaled to ``long_side``,
         padded by ``REGION_PAD`` pixels of context, snapped to the network's 32-pixel grid and merged where
@@ -152,8 +152,13 @@ class PPOCRDetector:
         """
         import cv2
 
+        coarse_side = coarse_side or self.coarse_side
+        if not 0 < coarse_side < self.long_side:
+            raise ValueError(
+                f"coarse detector side {coarse_side}: expected a side under the detector's {self.long_side}"
+            )
         fine = resize_long_side(image, self.long_side, multiple=32)
-        coarse = self.whole_probability(self.prepare(image, self.coarse_side))[0, 0]
+        coarse = self.whole_probability(self.prepare(image, coarse_side))[0, 0]
         count, _, stats, _ = cv2.connectedComponentsWithStats((coarse > self.coarse_thresh).astype(np.uint8))
         height, width = fine.shape[:2]
         scale_y, scale_x = height / coarse.shape[0], width / coarse.shape[1]
@@ -310,12 +315,17 @@ class TextSpotter:
         )
 
     def spot(
-        self, image: np.ndarray, probability: np.ndarray | None = None, stages: list[np.ndarray] | None = None
+        self,
+        image: np.ndarray,
+        probability: np.ndarray | None = None,
+        stages: list[np.ndarray] | None = None,
+        coarse_side: int = 0,
     ) -> list[TextBox]:
-        """Read the texts of an RGB uint8 (H, W, 3) image; ``stages``: its detector-backbone maps if known."""
+        """Read the texts of an RGB uint8 (H, W, 3) image; ``stages``: its detector-backbone maps if known;
+        ``coarse_side``: read coarse to fine from a first pass at this side (0: as the detector is set)."""
         needs_stages = self.branch is not None and self.branch.bridge is not None
-        if probability is None and self.detector.coarse_side and not needs_stages:
-            probability = self.detector.regional_probability(image)
+        if probability is None and (coarse_side or self.detector.coarse_side) and not needs_stages:
+            probability = self.detector.regional_probability(image, coarse_side)
         elif needs_stages and stages is None:
             stages = self.detector.backbone(self.detector.prepare(image))
             probability = self.detector.probability(stages)

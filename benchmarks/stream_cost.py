@@ -1,0 +1,224 @@
+"""Stream cost (issue 26): the CPU a stream spends per frame by read policy, beside its answers.
+
+    python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj] [--coarse 480,320] [--queries 0]
+
+Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
+is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
+VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``, what a stream does
+today) and the coarse to fine read from a pass at each --coarse side (``StreamConfig.read_coarse_side``).
+Stages are cached per frame under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read,
+and how) then answers every query through ``evaluate(stream=True)`` with leave-out evidence, in the
+split and the +-5 window protocol, from the same cached maps as benchmarks/streams.py (the map itself
+is always read in full). Per policy: stream R@1, the share of frames read, the frames whose full read
+keeps a digit text that the policy skipped or read without one, and the CPU per frame: the VPR branch
+plus the read it ran (and the fusion), mean and p95 over the streams' frames, against reading every
+frame in full. A single query (no stream) is read in full by every policy: its cost does not change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from common import WORK, arguments, command, markdown_table, write
+from streams import WINDOW, ie_tower_sets
+
+from textinplace.api import Extractor, normalised_texts
+from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
+from textinplace.datasets.layout import read_streams
+from textinplace.evaluation.run import evaluate
+from textinplace.images import load_image
+from textinplace.text.filters import digit_filter
+from textinplace.text.spotter import TextBox
+
+FULL = 0  # the read side meaning "in full"
+
+
+def policies(coarse_sides: list[int]) -> dict[str, tuple[StreamConfig, int]]:
+    """Label -> (stream settings, read side): today's default first."""
+    base = StreamConfig()
+    out = {"always, in full (today)": (base, FULL)}
+    for side in coarse_sides:
+        out[f"always, coarse {side} after the first"] = (replace(base, read_coarse_side=side), side)
+    out["belief (read_every 4), in full"] = (replace(base, read_policy="belief"), FULL)
+    out["every 2nd frame, in full"] = (replace(base, read_policy="every", read_every=2), FULL)
+    for side in coarse_sides[:1]:
+        out[f"belief, coarse {side}"] = (replace(base, read_policy="belief", read_coarse_side=side), side)
+    return out
+
+
+def stream_frames(dataset: Path, queries: list[str]) -> dict[str, Path]:
+    """Key -> image file of every frame the streams of ``queries`` use, and of the queries."""
+    streams = read_streams(dataset)
+    frames = {q: dataset / "queries" / q for q in queries}
+    for q in queries:
+        if q in streams:
+            frames |= {key: dataset / side / key for side, key in streams[q].frames}
+    return frames
+
+
+def cpu(call, *args, **kwargs):
+    """(result, CPU seconds of this process) of ``call(*args, **kwargs)``."""
+    start = time.process_time()
+    result = call(*args, **kwargs)
+    return result, time.process_time() - start
+
+
+def measure(frames: dict[str, Path], sides: list[int], cache: Path, extractor: Extractor) -> dict[str, dict]:
+    """Key -> {"vpr": CPU s, "read": {side: [CPU s, texts]}} for every frame, resumed from ``cache``."""
+    stages = json.loads(cache.read_text()) if cache.is_file() else {}
+    todo = [k for k in frames if k not in stages or any(str(s) not in stages[k]["read"] for s in sides)]
+    for done, key in enumerate(todo, start=1):
+        image = load_image(frames[key])
+        extraction, vpr_s = cpu(extractor, image, read=False)
+        entry = stages.setdefault(key, {"vpr": vpr_s, "read": {}})
+        for side in sides:
+            read, read_s = cpu(extractor.read, image, extraction, side)
+            entry["read"][str(side)] = [read_s, [t.to_dict() for t in read.texts]]
+        if done % 50 == 0 or done == len(todo):
+            cache.write_text(json.dumps(stages))
+            print(f"{cache.name}: {done}/{len(todo)} frames measured", flush=True)
+    return {k: stages[k] for k in frames}
+
+
+def has_digit(texts: list[TextBox]) -> bool:
+    return bool(digit_filter(normalised_texts(texts, RerankConfig())))
+
+
+def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float) -> dict:
+    """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run."""
+    per_frame, read, lost, digit = [], 0, 0, 0
+    for entry in result["per_query"]:
+        keys = [*entry["stream_frames"], entry["query"]]
+        for position, (key, was_read) in enumerate(zip(keys, entry["stream_reads"])):
+            stage = stages[key]
+            used = FULL if position == 0 else side  # a stream's first frame is read in full
+            ms = 1000 * stage["vpr"] + fusion_ms
+            if was_read:
+                ms += 1000 * stage["read"][str(used)][0]
+            per_frame.append(ms)
+            read += was_read
+            full_digit = has_digit([TextBox.from_dict(t) for t in stage["read"][str(FULL)][1]])
+            kept = was_read and has_digit([TextBox.from_dict(t) for t in stage["read"][str(used)][1]])
+            digit += full_digit
+            lost += full_digit and not kept
+    return {
+        "cpu_ms_mean": round(float(np.mean(per_frame)), 1),
+        "cpu_ms_p95": round(float(np.percentile(per_frame, 95)), 1),
+        "frames": len(per_frame),
+        "read_share": round(read / len(per_frame), 3),
+        "digit_frames": digit,
+        "digit_frames_lost": lost,
+    }
+
+
+def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> list[dict]:
+    """Every policy on one set, each protocol: R@1 and cost."""
+    runs = []
+    for label, (stream, side) in labelled.items():
+        reread = {k: [TextBox.from_dict(t) for t in s["read"][str(side)][1]] for k, s in stages.items()}
+        for protocol, exclude in protocols:
+            result = evaluate(
+                dataset,
+                Config(stream=stream),
+                exclude=exclude,
+                cache_dir=cache_dir,
+                progress=False,
+                stream=True,
+                stream_texts=reread if side != FULL else None,  # in full: the map's own reading
+            )
+            if queries:
+                kept = set(queries)
+                result["per_query"] = [p for p in result["per_query"] if p["query"] in kept]
+            correct = [p["stream_correct"] for p in result["per_query"]]
+            runs.append(
+                {
+                    "set": name,
+                    "protocol": protocol,
+                    "policy": label,
+                    "queries": len(correct),
+                    "stream_R@1": round(100 * float(np.mean(correct)), 2),
+                    "stream_correct": int(sum(correct)),
+                    **cost(result, stages, side, result["latency_ms"]["fusion"]),
+                }
+            )
+            print(runs[-1], flush=True)
+    return runs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
+    parser.add_argument("--coarse", default="480,320", help="coarse to fine first-pass sides to compare")
+    parser.add_argument("--queries", type=int, default=0, help="a seeded sample of IE Tower queries (0: all)")
+    parser.add_argument("--name", default="stream_cost")
+    args = arguments(parser, coarse="320", queries=3)
+    os.environ.setdefault("TEXTINPLACE_THREADS", "1")
+    sides = [int(s) for s in args.coarse.split(",") if s.strip()]
+    labelled = policies(sides)
+    extractor = Extractor(ModelConfig(), side_by_side=False)  # one thread: CPU time per stage
+    out = WORK / "stream_cost"
+    out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    dataset = ie_tower_sets(4)["dev, all 11 floors"]
+    queries = sorted(p.name for p in (dataset / "queries").iterdir())
+    if args.queries:
+        queries = sorted(random.Random(0).sample(queries, min(args.queries, len(queries))))
+    stages = measure(stream_frames(dataset, queries), [FULL, *sides], out / f"{dataset.name}.json", extractor)
+    protocols = [("split", None), (f"+-{WINDOW} window", dataset / f"exclude_window{WINDOW}.csv")]
+    cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py and streams.py
+    runs += run_set(
+        "IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, args.queries and queries
+    )
+    if args.synthetic:
+        walks = sorted(p.name for p in (args.synthetic / "queries").iterdir())
+        stages = measure(
+            stream_frames(args.synthetic, walks), [FULL, *sides], out / f"{args.synthetic.name}.json", extractor
+        )
+        runs += run_set(
+            f"rendered walks {args.synthetic.name}",
+            args.synthetic,
+            [("trajectories", None)],
+            args.synthetic / ".textinplace",
+            stages,
+            labelled,
+            None,
+        )
+    today = {(r["set"], r["protocol"]): r for r in runs if r["policy"] == next(iter(labelled))}
+    rows = []
+    for r in runs:
+        base = today[(r["set"], r["protocol"])]
+        rows.append(
+            [
+                r["set"],
+                r["protocol"],
+                r["policy"],
+                r["queries"],
+                r["stream_R@1"],
+                r["stream_correct"] - base["stream_correct"],
+                r["cpu_ms_mean"],
+                r["cpu_ms_p95"],
+                round(r["cpu_ms_mean"] / base["cpu_ms_mean"], 2),
+                r["read_share"],
+                f"{r['digit_frames_lost']} of {r['digit_frames']}",
+            ]
+        )
+    header = ["set", "protocol", "policy", "queries", "stream R@1", "queries vs today", "CPU ms/frame"]
+    header += ["p95 ms", "x today", "frames read", "digit-text frames skipped or lost"]
+    load = os.getloadavg()
+    note = (
+        f"\n\nOne thread, process CPU time per stage (VPR branch + the read a policy runs + fusion); "
+        f"load average at the end {load[0]:.1f}. `{command()}`"
+    )
+    payload = {"runs": runs, "load_average": load, "command": command()}
+    write(args.name, payload, markdown_table(header, rows) + note)
+
+
+if __name__ == "__main__":
+    main()
