@@ -14,7 +14,8 @@ the fusion's settings; gallery: those floors), "test" (6, 8, B0, B4: never tuned
 floors only, an easier search than a real building's), "test, all-floor gallery" (the same queries
 against all eleven floors) and "dev" (all queries, all floors). The VPR-Bench corridor (stream: the N
 preceding query frames) checks the fusion does no harm; a synthetic building rendered with
---trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set.
+--trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set, its streams
+written again from its walks.csv at each length (``all``: the walk so far, lift and stair rides included).
 
 Rows at the first length: single frame (VPR, re-ranked) and the ablation of the fusion: floor belief
 alone, carried texts alone, both (the default: the fused answer, then the frame's own ranking), both
@@ -31,6 +32,7 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
+import json
 import os
 from dataclasses import replace
 from pathlib import Path
@@ -42,6 +44,7 @@ from textinplace.datasets.importers import import_ie_tower, import_vpr_bench
 from textinplace.datasets.layout import list_images, parse_pose, read_streams, write_streams
 from textinplace.evaluation.recall import read_exclusion_pairs
 from textinplace.evaluation.run import evaluate
+from textinplace.synth.dataset import write_walk_streams
 
 TUNE_FLOORS, TEST_FLOORS = {3, 4, 5, 7, 9, -2, -3}, {6, 8, 0, -4}
 WINDOW = 5
@@ -192,6 +195,22 @@ def ie_tower_sets(length: int | None) -> dict[str, Path]:
     }
 
 
+def walk_set(building: Path, length: int | None) -> Path:
+    """A building rendered with --trajectories with each query's stream ``length`` frames of its walk
+    (None: the walk so far): the building itself at its rendered length, else a folder under WORK with
+    its images linked and the streams written again from its walks.csv."""
+    rendered = json.loads((building / "meta.json").read_text())["config"]["trajectory"]["stream_length"]
+    if length == rendered:
+        return building
+    folder = WORK / f"{building.name}-stream-{'all' if length is None else length}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for side in ("database", "queries", "stream"):
+        if not (folder / side).exists():
+            (folder / side).symlink_to((building / side).resolve())
+    write_walk_streams(building, length, folder / "streams.csv")
+    return folder
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sets", default="ie_tower,corridor,synthetic")
@@ -269,8 +288,16 @@ def main() -> None:
                 import_vpr_bench(require(DATA / "vpr-bench-corridor"), corridor, stream_length=length)
             add("corridor", "VPR-Bench", length, corridor, None, WORK / "corridor-stream" / ".textinplace")
     if "synthetic" in args.sets and args.synthetic:
-        synthetic = args.synthetic / ".textinplace"  # its streams as rendered (SynthConfig's stream_length, 4)
-        add(f"synthetic {args.synthetic.name}", "trajectories", 4, args.synthetic, None, synthetic)
+        cache = args.synthetic / ".textinplace"  # the rendered building's maps, for every length
+        for length in lengths:
+            add(
+                f"synthetic {args.synthetic.name}",
+                "trajectories",
+                length,
+                walk_set(args.synthetic, length),
+                None,
+                cache,
+            )
     header = [
         "set",
         "protocol",

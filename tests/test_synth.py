@@ -257,6 +257,24 @@ def test_walked_queries_have_their_streams(walked_dataset: tuple[Path, dict]) ->
     assert meta["config"]["trajectory"]["frames_per_walk"] == 24 and meta["walks"]["changing_floors"] == 1
 
 
+def test_walk_streams_are_rewritten_to_any_length(walked_dataset: tuple[Path, dict], tmp_path: Path) -> None:
+    from textinplace.synth.dataset import write_walk_streams
+
+    out, _ = walked_dataset
+    again = write_walk_streams(out, WALKED_TINY.trajectory.stream_length, tmp_path / "streams.csv")
+    assert again.read_text() == (out / "streams.csv").read_text()  # what the render wrote
+    whole = write_walk_streams(out, None, tmp_path / "whole.csv")
+    (tmp_path / "whole").mkdir()
+    for side in ("database", "queries", "stream"):
+        (tmp_path / "whole" / side).symlink_to(out / side)
+    whole.rename(tmp_path / "whole" / "streams.csv")
+    for query, stream in read_streams(tmp_path / "whole").items():
+        index = int(re.search(r"_walk\d+_(\d+)@", query)[1])
+        assert len(stream.frames) == index  # every earlier frame of its walk, the earlier queries too
+    with pytest.raises(FileNotFoundError, match="trajectories"):
+        write_walk_streams(tmp_path, 4)
+
+
 def test_walks_are_deterministic_for_a_seed(walked_dataset: tuple[Path, dict], tmp_path: Path) -> None:
     out, _ = walked_dataset
     again = tmp_path / "again"

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from textinplace.datasets.importers import earlier_frames
 from textinplace.datasets.layout import STREAMS_FILE, Pose, format_name, write_streams
 from textinplace.synth.building import FloorScene, Layout, build_floor, make_layout
 from textinplace.synth.camera import Camera
@@ -388,23 +389,46 @@ def _render_walked(
     return files
 
 
+WALKS_FILE = "walks.csv"
+
+
 def _write_walks(folder: Path, walks: list[list[WalkFrame]], files: dict[tuple[int, int], str], length: int) -> None:
-    """``streams.csv`` (each query's ``length`` preceding frames) and ``walks.csv`` (every frame in time
-    order: walk, index, seconds since the walk began, "side/file name")."""
-    streams = []
-    for walk in walks:
-        for frame in walk:
-            side, name = files[(frame.walk, frame.index)].split("/", 1)
-            if side == "queries":
-                before = walk[frame.index - length : frame.index]
-                frames = [files[(b.walk, b.index)].split("/", 1)[1] for b in before]
-                streams.append((name, frames, [round(frame.seconds - b.seconds, 3) for b in before]))
-    write_streams(folder / STREAMS_FILE, sorted(streams))
-    with open(folder / "walks.csv", "w", newline="") as handle:
+    """``walks.csv`` (every frame in time order: walk, index, seconds since the walk began, "side/file
+    name") and ``streams.csv`` (each query's ``length`` preceding frames, :func:`write_walk_streams`)."""
+    with open(folder / WALKS_FILE, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["walk", "index", "seconds", "file"])
         for walk in walks:
             writer.writerows([f.walk, f.index, f.seconds, files[(f.walk, f.index)]] for f in walk)
+    write_walk_streams(folder, length)
+
+
+def write_walk_streams(folder: str | Path, length: int | None, out: str | Path | None = None) -> Path:
+    """Each query's stream from a rendered building's ``walks.csv``: its walk's ``length`` preceding
+    frames, or with None every earlier frame (the walk so far); written to ``out`` (default
+    ``folder/streams.csv``), which is returned.
+
+    Raises:
+        FileNotFoundError: ``folder`` was not rendered with trajectories (no walks.csv).
+    """
+    folder = Path(folder)
+    if not (folder / WALKS_FILE).is_file():
+        raise FileNotFoundError(f"{folder / WALKS_FILE}: no walks; render the building with --trajectories")
+    walks: dict[str, list[dict]] = {}
+    with open(folder / WALKS_FILE, newline="") as handle:
+        for row in csv.DictReader(handle):
+            walks.setdefault(row["walk"], []).append(row)
+    streams = []
+    for frames in walks.values():
+        for index, frame in enumerate(frames):
+            side, name = frame["file"].split("/", 1)
+            if side == "queries":
+                before = [frames[i] for i in earlier_frames(index, length) if i >= 0]
+                seconds = [round(float(frame["seconds"]) - float(b["seconds"]), 3) for b in before]
+                streams.append((name, [b["file"].split("/", 1)[1] for b in before], seconds))
+    out = Path(out) if out else folder / STREAMS_FILE
+    write_streams(out, sorted(streams))
+    return out
 
 
 def generate(
