@@ -22,9 +22,10 @@ alone, carried texts alone, both (the default: the fused answer, then the frame'
 with the fused list (every candidate on the believed floor first, the default before round 7), both
 with place consistency; at the other lengths the default only. Maps are the evaluation's cached maps
 (the IE Tower ones are shared with benchmarks/ie_tower.py); only the fusion is recomputed per row.
---tune saves every grid point's scores (one frame and 4-frame stream R@1, both protocols), --sweep the
-settings never tuned before (floor change rate, text memory, text half-life), one at a time around the
-chosen point, on the tune floors' whole walks; both on the tune floors only.
+--tune saves every grid point's scores (one frame and 4-frame stream R@1, both protocols), --sweep
+SWEEP's settings (floor change rate, text memory, text half-life, how much one frame's VPR and texts
+may say), one at a time around the chosen point, on the tune floors' whole walks; both on the tune
+floors only. --floor-signs, --floor-numbering and --read-policy set the rows' re-ranking and reading.
 """
 
 from __future__ import annotations
@@ -62,10 +63,12 @@ GRID = {
     "belief_weight": (0.5, 1.0),
     "first_frame_belief": (False, True),
 }
-SWEEP = {  # the settings no grid chose: each swept alone, the others at their default
+SWEEP = {  # each swept alone on whole walks, the others at their default (the first three no grid chose)
     "floor_change_per_s": (0.001, 0.003, 0.01, 0.03, 0.1),
     "text_memory_s": (0.0, 5.0, 10.0, 20.0, 40.0),
     "text_half_life_s": (1.0, 2.5, 5.0, 10.0, 20.0),
+    "vpr_floor_floor": (0.2, 0.5, 0.7, 0.85, 0.95),  # how much one frame's VPR may say, walks being long
+    "text_strength": (2.0, 4.0, 8.0),
 }
 
 
@@ -119,6 +122,8 @@ def summary(result: dict) -> dict:
     overall = result["results"]["all"]
     at95 = {m: (c["at_95_precision"] or {}).get("answered", 0) for m, c in result["calibration"].items()}
     pooled = sum(bool(q["query_texts"]) or bool(q["stream_support"]) for q in result["per_query"])
+    told = [q["stream_correct"] for q in result["per_query"] if q["stream_telling_frames"]]
+    untold = [q["stream_correct"] for q in result["per_query"] if not q["stream_telling_frames"]]
     return {
         "queries": result["num_queries"],
         "vpr": overall["vpr"],
@@ -131,6 +136,9 @@ def summary(result: dict) -> dict:
         "calibration": result["calibration"],
         "fusion_ms": result["latency_ms"].get("fusion"),
         "stream_frames_read": result["stream_frames_read"],
+        "streams_reading_a_floor_text": len(told),  # a frame or the query reads a text telling a floor
+        "stream_R@1_reading_a_floor_text": round(100 * sum(told) / len(told), 2) if told else None,
+        "stream_R@1_reading_none": round(100 * sum(untold) / len(untold), 2) if untold else None,
     }
 
 
@@ -217,7 +225,7 @@ def main() -> None:
     parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
     parser.add_argument("--lengths", default="4", help="IE Tower and corridor stream lengths: numbers or all")
     parser.add_argument("--tune", action="store_true", help="choose the fusion settings on the IE Tower tune floors")
-    parser.add_argument("--sweep", action="store_true", help="sweep the untuned settings on the tune floors")
+    parser.add_argument("--sweep", action="store_true", help="sweep SWEEP's settings on the tune floors' walks")
     parser.add_argument("--det-side", type=int, default=ModelConfig().det_side, help="the detector's input side")
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
     parser.add_argument("--grid-points", type=int, default=0, help="--tune: the first N grid points (0: all)")
@@ -225,7 +233,7 @@ def main() -> None:
     parser.add_argument("--floor-vote", action="store_true", help="the floor-vote settings (common.floor_vote)")
     parser.add_argument("--read-policy", default="always", help="StreamConfig.read_policy: always or belief")
     parser.add_argument("--floor-numbering", action="store_true", help="RerankConfig.floor_numbering on")
-    parser.add_argument("--floor-signs", type=float, default=0.0, help="RerankConfig.floor_signs (0: off)")
+    parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
     parser.add_argument("--name", default="streams")
     args = arguments(
         parser, sets="ie_tower,corridor", lengths="4,all", tune=True, sweep=True, grid_points=2, sweep_values=1
@@ -260,6 +268,8 @@ def main() -> None:
                     result["stream"]["R@5"],
                     result["queries_with_text"],
                     result["stream_answers_supported_by_earlier_texts"],
+                    result["streams_reading_a_floor_text"],
+                    f"{result['stream_R@1_reading_a_floor_text']} / {result['stream_R@1_reading_none']}",
                     at95.get("rerank"),
                     at95.get("stream"),
                     result["fusion_ms"],
@@ -312,6 +322,8 @@ def main() -> None:
         "stream R@5",
         "queries with text",
         "answers with earlier texts",
+        "streams reading a floor text",
+        "stream R@1: those / the others",
         "answered at 95 % precision (single)",
         "answered at 95 % precision (stream)",
         "fusion ms/frame",

@@ -190,16 +190,7 @@ def evaluate(
             "rerank_top1_texts": left_out.database_texts[new_ranking[0]],
         }
         if stream:
-            (
-                fused_ranking,
-                single_ranking,
-                entry["stream_frames"],
-                entry["stream_posteriors"],
-                confidence,
-                support,
-                s,
-                entry["stream_reads"],
-            ) = _run_stream(
+            fused_ranking, single_ranking, fields = _run_stream(
                 key,
                 streams.get(key),
                 stream_excluded[q],
@@ -210,14 +201,13 @@ def evaluate(
                 config,
                 stream_texts or {},
             )
-            fusion_s.append(s)
+            fusion_s.append(fields.pop("fusion_s"))
             stream_rankings.append(fused_ranking)
             single_rankings.append(single_ranking)
             entry.update(
+                fields,
                 stream_top1=db_keys[fused_ranking[0]],
                 stream_correct=bool(np.isin(fused_ranking[:1], positive_sets[q]).any()),
-                stream_confidence=confidence,
-                stream_support=support,
                 stream_excluded=sorted(db_keys[i] for i in stream_excluded[q]),
             )
         per_query.append(entry)
@@ -284,9 +274,11 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     their texts in ``reread`` (key -> texts) where they are there.
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
-    exclusions, the frame keys, the floor posterior after each frame and the query, the answer's
-    confidence, the frames that supported it, the fusion's seconds per frame, whether the read policy
-    read each frame and the query)."""
+    exclusions, the per-query fields: ``stream_frames`` (keys), ``stream_posteriors`` (the floor
+    posterior after each frame and the query), ``stream_confidence``, ``stream_support`` (the frames
+    that supported the answer), ``stream_reads`` (whether the read policy read each frame and the
+    query), ``stream_telling_frames`` (how many of them read a text that tells a floor of the map,
+    learned without the left-out images) and ``fusion_s`` (the fusion's seconds per frame))."""
     fusion = StreamFusion(reranker, view, config.stream)
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
@@ -294,15 +286,26 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     streamed = [texts[0], *(reread.get(k, t) for (_, k, _), t in zip(items[1:], texts[1:]))]
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
-    reads = []  # what the read policy reads (a frame it leaves unread gives no text)
+    reads, telling = [], 0  # what the read policy reads (a frame it leaves unread gives no text)
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
         tick = time.perf_counter()
         reads.append(fusion.wants_text(retrieval))
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
+        telling += any(reranker.floor_evidence.tells_floor(t) for t in fused.query_texts)
     ranking = retrievals[-1].indices[fused.reranked.order]
     single = retrievals[-1].indices[rank_one_frame(reranker, view, retrievals[-1], texts[-1], config.stream)[1].order]
-    confidence = view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream)
-    frames = [k for _, k, _ in items[:-1]]
-    return ranking, single, frames, posteriors, confidence, fused.support, seconds / len(items), reads
+    return (
+        ranking,
+        single,
+        {
+            "stream_frames": [k for _, k, _ in items[:-1]],
+            "stream_posteriors": posteriors,
+            "stream_confidence": view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream),
+            "stream_support": fused.support,
+            "stream_reads": reads,
+            "stream_telling_frames": telling,
+            "fusion_s": seconds / len(items),
+        },
+    )
