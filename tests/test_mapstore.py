@@ -322,6 +322,88 @@ def test_merge_keeps_keys_unique_and_refuses_other_models_and_buildings(tmp_path
     assert not (tmp_path / "out2").exists() and not list(tmp_path.glob(".out2*"))
 
 
+def test_maps_of_two_buildings_merge_into_one_map_of_both(tmp_path):
+    north, south = (MapStore.create(tmp_path / n, ModelConfig(), 16) for n in ("north", "south"))
+    north.add(keyed_records(["x0", "x1"]), keyed(["x0", "x1"]))
+    south.add(keyed_records(["y0", "x1"]), keyed(["y0", "x1"]))
+    north.set_building("north")
+    with pytest.raises(MapError, match=r"south has no building name and .*north is of building north: name it"):
+        merge_maps([tmp_path / "north", tmp_path / "south"], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    south.set_building("south")
+    merged = merge_maps([tmp_path / "north", tmp_path / "south"], tmp_path / "out")
+    # x1 is a key of both buildings: each gets its building's name in front; the others keep theirs
+    assert [r.key for r in merged.records()] == ["x0", "north/x1", "y0", "south/x1"]
+    assert [r.pose.building for r in merged.records()] == ["north", "north", "south", "south"]
+    assert merged.buildings == ["north", "south"] and merged.building is None and merged.names_per_image
+    np.testing.assert_allclose(merged.descriptors(), keyed(["x0", "x1", "y0", "x1"]), atol=1e-6)
+    assert merged.select("building=south and floor=1") == ["south/x1"]
+    assert [c.action for c in merged.log()][:2] == ["building", "added"]
+    # a map of several: each image names its building; bad input changes nothing
+    with pytest.raises(MapError, match=r"holds several buildings \(north, south\); z0 name no building"):
+        merged.add(keyed_records(["z0"]), keyed(["z0"]))
+    with pytest.raises(MapError, match=r"an image's building 'west wing': use 1-64 of A-Z"):
+        merged.add([MapRecord("z0", "/z0", Pose(0, 0, 1, None, "west wing"), [])], keyed(["z0"]))
+    with pytest.raises(MapError, match="holds several buildings"):
+        merged.set_building("campus")
+    assert (
+        len(MapStore.open(tmp_path / "out")) == 4
+        and [c.action for c in MapStore.open(tmp_path / "out").log()][-1] == "added"
+    )
+    merged.add([MapRecord("z0", "/z0", Pose(0, 0, 1, None, "west"), [])], keyed(["z0"]))  # a third building
+    assert MapStore.open(tmp_path / "out").buildings == ["north", "south", "west"]
+    # an image of another building joins a map of one: it becomes a map of several
+    north.add([MapRecord("n2", "/n2", Pose(0, 0, 2, None, "annex"), [])], keyed(["n2"]))
+    again = MapStore.open(tmp_path / "north")
+    assert [(r.key, r.pose.building) for r in again.records()] == [("x0", "north"), ("x1", "north"), ("n2", "annex")]
+    assert again.building is None and again.buildings == ["annex", "north"]
+    # maps of different models are still refused, with nothing written
+    MapStore.create(tmp_path / "other", ModelConfig(backbone="resnet50"), 16).close()
+    MapStore.open(tmp_path / "other").set_building("other")
+    with pytest.raises(MapError, match="another configuration.*only maps of one configuration merge"):
+        merge_maps([tmp_path / "north", tmp_path / "other"], tmp_path / "out2")
+    assert not (tmp_path / "out2").exists() and not list(tmp_path.glob(".out2*"))
+    unnamed = MapStore.create(tmp_path / "unnamed", ModelConfig(), 16)
+    unnamed.add(keyed_records(["u0"]), keyed(["u0"]))
+    with pytest.raises(MapError, match=r"building has no name, and images of south would join it"):
+        unnamed.add([MapRecord("u1", "/u1", Pose(0, 0, 1, None, "south"), [])], keyed(["u1"]))
+    assert len(MapStore.open(tmp_path / "unnamed")) == 1
+
+
+def test_a_compaction_builds_without_the_guard_and_switches_under_it(tmp_path, monkeypatch):
+    """A reader holding the guard (the Localizer's lock) is never kept waiting while the next index
+    generation is built: only the switch takes it."""
+    keys = [f"k{i}" for i in range(100)]
+    store = MapStore.create(tmp_path / "map", ModelConfig(), 16)
+    store.add(keyed_records(keys), keyed(keys))
+    store.remove(keys[:10])  # 10 %: not yet compacted
+    lock = threading.RLock()
+    building, searched = threading.Event(), []
+    real = type(store.index).compacted
+
+    def slow_compacted(index, keep, generation):
+        building.set()
+        reader = threading.Thread(target=lambda: searched.append(search()))
+        reader.start()
+        reader.join(timeout=10)  # a reader that needs the guard: waits for ever if it is held
+        searched.append("reader done" if not reader.is_alive() else "reader blocked")
+        return real(index, keep, generation)
+
+    def search():  # rows, not keys: the map's SQLite connection is the writer's
+        with lock:
+            return store.search(keyed(keys[30:40]), 1)[0][:, 0].tolist()
+
+    monkeypatch.setattr(type(store.index), "compacted", slow_compacted)
+    store.remove(keys[10:30], guard=lock)  # 30 %: compacted
+    assert building.is_set() and searched[-1] == "reader done"
+    assert searched[0] == list(range(10))  # keys[30:40] at rows 0-9, found in the old generation
+    assert (
+        store.generation == 1
+        and len(store.index) == 70
+        and top_keys(store, keyed(keys[30:40]), 1) == [[k] for k in keys[30:40]]
+    )
+
+
 def churn_step(step: int) -> tuple[list[str], list[str], bool]:
     """Step ``step`` of the churn below: (keys removed, keys added, compact after)."""
     removed = [f"s{step - 1}-{j}" for j in range(0, 40, 2)] if step else []
@@ -342,13 +424,33 @@ def churn(root: str, kind: str) -> None:
     subprocess that the test kills)."""
     index = next(c for c in REMOVABLE if c.kind == kind)
     store = MapStore.create(root, ModelConfig(), 16, index)
+    lock = threading.RLock()  # as the Localizer's: a reader searches under it while the changes go on
+    threading.Thread(target=read_forever, args=(store, lock), daemon=True).start()
     print("ready", flush=True)
     for step in range(10_000):
         removed, added, compact = churn_step(step)
-        store.change(removed, keyed_records(added), keyed(added))
+        store.change(removed, keyed_records(added), keyed(added), guard=lock)
         if compact:
-            store.compact()
+            store.compact(guard=lock)
         print(step, flush=True)
+
+
+def read_forever(store: MapStore, lock: threading.RLock) -> None:
+    """Search some live keys of ``store`` under ``lock`` for ever, as a Localizer's reader does; print
+    "bad" when one does not find its own descriptor at its own row."""
+    while True:
+        try:
+            with lock:
+                keys = sorted(store._keys)[:5]
+                if keys:
+                    queries = keyed(keys)
+                    found, distances = store.search(queries, 1)
+                    same = np.allclose(store.descriptors(found[:, 0]), queries, atol=1e-5)
+                    if (found < 0).any() or distances.max() > 1e-4 or not same:
+                        print("bad", flush=True)
+        except Exception as error:  # noqa: BLE001 - any failure of a reader is what the test looks for
+            print("bad", repr(error).replace(" ", "_"), flush=True)
+        time.sleep(0.002)
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL")
@@ -367,6 +469,7 @@ def test_kill_9_at_any_point_of_removing_and_compacting_leaves_the_old_map_or_th
         child.kill()
         lines = child.stdout.read().split()
         child.wait()
+        assert "bad" not in lines  # a search during a change or a compaction saw the old map or the new one
         done = int(lines[-1]) + 1 if lines else 0  # steps acknowledged; the next one may have committed too
         store = MapStore.open(root)
         keys = [r.key for r in store.records()]

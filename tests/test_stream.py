@@ -45,6 +45,57 @@ def retrieval(place: int, favour_floor: int, margin: float = 0.02) -> Retrieval:
     return Retrieval(np.array([near, far, *others]), distances)
 
 
+def campus_map() -> tuple[list[MapRecord], Reranker, FloorView]:
+    """Two buildings with the same floors (4 and 5), three places per floor; place 0 shows its floor's door
+    plate ("401" in A, "2401" in B), place 2 a room number both buildings have on that floor ("410")."""
+    records = []
+    for building in ("A", "B"):
+        for floor in (4, 5):
+            for place in range(3):
+                plate = {0: [text(f"{'2' if building == 'B' else ''}{floor}01")], 1: [], 2: [text(f"{floor}10")]}[place]
+                pose = Pose(30.0 * place, 0.0, floor, 0.0, building)
+                records.append(MapRecord(f"{building}/f{floor}p{place}", "", pose, plate))
+    return records, Reranker(RerankConfig(), records), FloorView.of([r.pose for r in records])
+
+
+def in_building(building: str, floor: int, place: int) -> Retrieval:
+    """A frame at ``place`` of ``floor`` in ``building``: its twin on the other floor next, then that
+    building's other places; the other building looks alike (the same place a little farther)."""
+    first = {"A": 0, "B": 6}[building]
+    near, twin = first + 3 * (floor - 4) + place, first + 3 * (5 - floor) + place
+    elsewhere = 6 - first + 3 * (floor - 4) + place  # the same place in the other building
+    others = [i for i in range(12) if i not in (near, twin, elsewhere)]
+    return Retrieval(np.array([near, twin, elsewhere, *others]), np.array([0.30, 0.33, 0.40] + [1.2] * len(others)))
+
+
+def test_two_buildings_floors_are_told_apart_and_a_stream_walks_into_the_other():
+    records, reranker, view = campus_map()
+    assert view.names == (("A", 4), ("A", 5), ("B", 4), ("B", 5)) and view.labels() == ["A/4", "A/5", "B/4", "B/5"]
+    a4, b4 = view.floors[view.names.index(("A", 4))], view.floors[view.names.index(("B", 4))]
+    evidence = reranker.floor_evidence
+    assert evidence.votes(["401"]) == {a4: 1.0} and evidence.votes(["2401"]) == {b4: 1.0}
+    assert evidence.votes(["410"]) == evidence.votes(["455"]) == {}  # on floor 4 of both: they tell no one floor
+    numbered = Reranker(RerankConfig(floor_numbering=True), records)  # learned per building: too few here
+    assert numbered.floor_evidence.votes(["2401"]) == {b4: 1.0}
+
+    fusion = StreamFusion(reranker, view)
+    walk = [("A", 0, [text("401")]), ("A", 1, []), ("A", 2, []), ("B", 0, [text("2401")])]
+    walk += [("B", place, []) for place in (1, 2, 1, 2)]
+    believed = []
+    for t, (building, place, texts) in enumerate(walk):
+        fused = fusion.observe(f"t{t}", float(t), in_building(building, 4, place), texts)
+        top = int(in_building(building, 4, place).indices[fused.reranked.order[0]])
+        believed.append(view.names[int(np.argmax(fused.posterior))])
+        assert records[top].pose.building == building and records[top].pose.floor == 4
+    assert believed[:3] == [("A", 4)] * 3 and believed[4:] == [("B", 4)] * 4  # moved within two frames
+    assert fusion.belief[view.floors.index(b4)] > 0.8
+
+    fusion = StreamFusion(reranker, view)  # no plate in B: its VPR evidence alone moves the belief over, slower
+    for t, (building, place, texts) in enumerate(walk[:3] + [("B", place % 3, []) for place in range(10)]):
+        fusion.observe(f"t{t}", float(t), in_building(building, 4, place), texts)
+    assert view.names[int(np.argmax(fusion.belief))] == ("B", 4)  # after 7 of the 10 frames in B, with these settings
+
+
 def test_fusion_functions():
     weights = similarity_weights(np.array([0.2, 0.4, 1.6]), 0.05)
     assert weights.sum() == pytest.approx(1.0) and weights[0] > weights[1] > weights[2]

@@ -29,7 +29,7 @@ from textinplace.config import IndexConfig, ModelConfig, RerankConfig, StreamCon
 from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.fusion import floor_mass, observation_likelihood, place_agreement, similarity_weights, update
 from textinplace.images import ImageLoadError, load_image
-from textinplace.mapstore import MapError, MapRecord, MapStore
+from textinplace.mapstore import MapError, MapRecord, MapStore, in_building
 from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
 from textinplace.text.floors import FloorEvidence
@@ -196,8 +196,10 @@ def index_images(
 
     Raises:
         ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
+        MapError: images without a building for a map of several buildings (before any extraction).
     """
     todo = [e for e in entries if e.key not in store or e.key in replacing]
+    store.placed([MapRecord(e.key, "", e.pose, []) for e in todo], len(store) - len(replacing))  # before any work
     if workers is None:
         workers = max(1, min(num_workers(), len(todo) // MIN_IMAGES_PER_WORKER))
     skipped: list[str] = []
@@ -297,6 +299,7 @@ class Candidate:
             "path": self.path,
             "x": self.pose.x,
             "y": self.pose.y,
+            **({} if self.pose.building is None else {"building": self.pose.building}),
             "floor": self.pose.floor,
             "heading": self.pose.heading,
             "distance": round(self.distance, 6),
@@ -314,9 +317,11 @@ class Localization:
         query_texts: the query's normalised, filtered texts that took part in re-ranking.
         text_boxes: every text read in the query frame, with its quadrilateral and confidence.
         floor: the answered floor (the top candidate's), None when nothing was retrieved.
+        building: the answered building in a map of several (the top candidate's), else None.
         confidence: in [0, 1], the belief in the answered floor times the share of the similar images on
             that floor that agree with the top answer's place (:mod:`textinplace.fusion`).
-        floor_posterior: floor -> probability, from this frame alone or, in a stream, fused over frames.
+        floor_posterior: floor -> probability, from this frame alone or, in a stream, fused over frames;
+            in a map of several buildings keyed ``"BUILDING/FLOOR"`` (:func:`floor_label`).
         support: for a stream, the earlier frames whose texts supported the answer (name, age, texts).
     """
 
@@ -327,12 +332,23 @@ class Localization:
     text_boxes: list[TextBox] = field(default_factory=list)
     floor: int | None = None
     confidence: float = 0.0
-    floor_posterior: dict[int, float] = field(default_factory=dict)
+    floor_posterior: dict[int | str, float] = field(default_factory=dict)
     support: list[dict] = field(default_factory=list)
+    building: str | None = None
+
+    @property
+    def floor_belief(self) -> float:
+        """The posterior of the answered floor (0 without an answer)."""
+        if self.floor is None:
+            return 0.0
+        return self.floor_posterior.get(
+            floor_label((self.building, self.floor)), self.floor_posterior.get(self.floor, 0.0)
+        )
 
     def to_dict(self) -> dict:
         return {
             "query": self.query,
+            **({} if self.building is None else {"building": self.building}),
             "floor": self.floor,
             "confidence": round(self.confidence, 4),
             "floor_posterior": {str(f): round(p, 4) for f, p in self.floor_posterior.items()},
@@ -347,6 +363,34 @@ class Localization:
 def place_key(pose: Pose, cell_m: float = 10.0) -> tuple[int, int, int]:
     """A coarse place: the floor and a ``cell_m`` grid cell."""
     return pose.floor, int(np.floor(pose.x / cell_m)), int(np.floor(pose.y / cell_m))
+
+
+FloorName = tuple[str | None, int]  # (building, floor number): a floor as answers name it
+
+
+def floor_ids(poses: Sequence[Pose]) -> tuple[np.ndarray, dict[int, FloorName]]:
+    """(N,) an opaque floor id per pose, and id -> (building, floor) of each id.
+
+    A map of one building (every pose of one building, or of none) numbers its floors by themselves:
+    the id is the floor, as maps always did. A map of several numbers its (building, floor) pairs 0, 1, ...
+    in order, so floor 3 of building A and floor 3 of building B are two floors for the floor evidence,
+    the idf filter, the floor belief and a stream's fusion.
+    """
+    buildings = {p.building for p in poses}
+    if len(buildings) <= 1:
+        building = next(iter(buildings), None)
+        ids = np.array([p.floor for p in poses], dtype=np.int64)
+        return ids, {int(f): (building, int(f)) for f in set(ids.tolist())}
+    names = sorted({(p.building or "", p.floor) for p in poses})
+    number = {name: i for i, name in enumerate(names)}
+    ids = np.array([number[(p.building or "", p.floor)] for p in poses], dtype=np.int64)
+    return ids, {i: (b or None, f) for i, (b, f) in enumerate(names)}
+
+
+def floor_label(name: FloorName) -> int | str:
+    """How an answer names a floor: its number in a map of one building, ``"BUILDING/FLOOR"`` in one of several."""
+    building, floor = name
+    return floor if building is None else f"{building}/{floor}"
 
 
 def normalised_texts(texts: Iterable[TextBox], config: RerankConfig) -> list[str]:
@@ -367,6 +411,9 @@ class Reranker:
         self.config = config
         self.score = get_score(config.score, config.fuzzy_min_ratio)
         self.normalised = [self.normalise(r.texts) for r in records]
+        ids, names = floor_ids([r.pose for r in records])  # floors per building in a map of several
+        several = len({building for building, _ in names.values()}) > 1
+        places = [(int(i), *place_key(r.pose)[1:]) for i, r in zip(ids, records)]
         self.idf: IdfFilter | None = None
         self.query_filters: list[TextFilter] = []
         self.database_filters: list[TextFilter] = []
@@ -376,7 +423,7 @@ class Reranker:
                 self.database_filters.append(digit_filter)
             elif name == "idf":
                 self.idf = IdfFilter(
-                    ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.normalised)),
+                    ((place[0], place, t) for place, t in zip(places, self.normalised)),
                     config.idf_min_purity,
                     config.idf_max_places,
                 )
@@ -390,10 +437,11 @@ class Reranker:
                 raise ValueError(f"unknown filter '{name}'; choose digits, idf or llm")
         self.query_filter = compose(self.query_filters)
         self.database_texts = [compose(self.database_filters)(t) for t in self.normalised]
-        self.floors = np.array([r.pose.floor for r in records])
+        self.floors = ids
         self.floor_evidence = FloorEvidence(
-            ((r.pose.floor, place_key(r.pose), t) for r, t in zip(records, self.database_texts)),
+            ((place[0], place, t) for place, t in zip(places, self.database_texts)),
             numbering=config.floor_numbering,
+            levels=names if several else None,
         )
 
     def without(self, rows: Collection[int]) -> Reranker:
@@ -456,17 +504,27 @@ class Retrieval:
 
 @dataclass(frozen=True)
 class FloorView:
-    """What the floor belief needs of a map: its floors (F,), each image's floor (N,) and (x, y) (N, 2)."""
+    """What the floor belief needs of a map: its floors (F,), each image's floor (N,) and (x, y) (N, 2).
+
+    A floor is an opaque id (:func:`floor_ids`: the floor number in a map of one building, one id per
+    (building, floor) in a map of several); ``names`` (F,) is each one's (building, floor)."""
 
     floors: tuple[int, ...]
     image_floors: np.ndarray
     image_xy: np.ndarray
+    names: tuple[FloorName, ...] = ()
 
     @classmethod
     def of(cls, poses: Sequence[Pose]) -> FloorView:
-        image_floors = np.array([p.floor for p in poses], dtype=np.int64)
+        image_floors, names = floor_ids(poses)
         xy = np.array([(p.x, p.y) for p in poses], dtype=np.float64).reshape(-1, 2)
-        return cls(tuple(sorted(set(image_floors.tolist()))), image_floors, xy)
+        floors = tuple(sorted(names))
+        return cls(floors, image_floors, xy, tuple(names[f] for f in floors))
+
+    def labels(self) -> list[int | str]:
+        """How answers name :attr:`floors` (:func:`floor_label`)."""
+        several = len({building for building, _ in self.names}) > 1
+        return [floor_label(name) for name in self.names] if several else list(self.floors)
 
     def posterior(
         self,
@@ -620,8 +678,9 @@ class Localizer:
             list(extraction.texts),
             None if best is None else self.records[best].pose.floor,
             0.0 if best is None else self.floor_view.confidence(retrieval, best, posterior, self.stream_config),
-            {f: float(p) for f, p in zip(self.floor_view.floors, posterior)},
+            {f: float(p) for f, p in zip(self.floor_view.labels(), posterior)},
             support or [],
+            None if best is None else self.records[best].pose.building,
         )
 
     def localize_extraction(
@@ -681,11 +740,23 @@ class Localizer:
         """
         gone = set(remove)
         self.store.check_change(gone, [r.key for r in records])
+        placed, named = self.store.placed(records, len(self.store) - len(gone))  # as the map will hold them
         kept = [r for r in self._view.records if r.key not in gone]
-        view = MapView.of([*kept, *records], self.config, self._view.cache_dir)  # readers keep the old one
-        with self.lock:
-            self.store.change(gone, records, descriptors, command)
+        if named and not self.store.names_per_image:  # a map of several buildings now: its images get its name
+            kept = [in_building(r, self.store.building) for r in kept]
+        view = MapView.of([*kept, *placed], self.config, self._view.cache_dir)  # readers keep the old one
+
+        def show() -> None:
             self._view = view
+
+        # under the lock: the index growing, the commit and the new view; a compaction this makes due is
+        # built while searches go on, and takes the lock only to switch over
+        self.store.change(gone, records, descriptors, command, guard=self.lock, committed=show)
+
+    def compact(self, command: str | None = None) -> None:
+        """Drop the removed images' descriptors from the index: the next generation is built while searches
+        go on over the current one (they wait only for the switch). One writer, as :meth:`add_extraction`."""
+        self.store.compact(command, guard=self.lock)
 
     def renumbering(self, records: Sequence[MapRecord]) -> np.ndarray | None:
         """(N,) for each row of an earlier view's ``records``, its row in the map now (-1: removed since);

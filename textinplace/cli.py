@@ -199,7 +199,8 @@ def _area(text: str) -> tuple[float, float, float, float]:
 
 @map_app.command("merge")
 def map_merge(maps: Annotated[list[Path], typer.Argument(help="MAP_A MAP_B ... OUT")]) -> None:
-    """Merge mapping runs of one building and one model into a new map OUT (keys must be unique)."""
+    """Merge maps of one model into a new map OUT: runs of one building, or maps of several named buildings
+    (a map of several buildings: a key two buildings share gets its building's name in front, BUILDING/KEY)."""
     from textinplace.mapstore import merge_maps
 
     if len(maps) < 3:
@@ -227,7 +228,8 @@ def map_building(map_dir: Path, name: Annotated[str | None, typer.Argument(help=
     store = _run(MapStore.open, map_dir)
     if name is not None:
         _run(store.set_building, name)
-    console.print(f"{map_dir}: building {store.building or '(not named)'}")
+    named = store.building or (", ".join(store.buildings) if store.buildings else "(not named)")
+    console.print(f"{map_dir}: building {named}")
 
 
 @map_app.command("log")
@@ -344,11 +346,11 @@ def _localize_stream(localizer, sources: list[Path], top: int, step: float, as_j
             if answer is None:  # skipped with a warning
                 continue
             answers.append({"t": round(seconds, 3), **answer.to_dict()})
-            belief = answer.floor_posterior.get(answer.floor, 0.0) if answer.floor is not None else 0.0
+            belief = answer.floor_belief
             table.add_row(
                 name,
                 f"{seconds:.1f}",
-                str(answer.floor),
+                str(answer.floor) if answer.building is None else f"{answer.building}/{answer.floor}",
                 f"{belief:.2f}",
                 f"{answer.confidence:.2f}",
                 ", ".join(answer.query_texts) or "-",

@@ -19,6 +19,13 @@ descriptors as the index's next generation and commits it with the renumbered ro
 deleted after, or by the next writer). Callers see the live images only, as rows 0..N-1 in the order
 they were added (:meth:`MapStore.search` and :meth:`MapStore.records` speak in those rows). Every
 change is a row of the ``log`` table in the same transaction (:meth:`MapStore.log`).
+
+Buildings: a map of one building keeps its name in the meta row (``map building``) and none per image;
+a map of several (a merge of named buildings' maps) names each image's building in its row (the
+``building`` column, added when first needed) and its poses say it (:attr:`Pose.building`).
+
+A compaction builds the next generation outside ``guard`` (a reader's lock: searches go on over the
+current one) and only switches over under it.
 """
 
 from __future__ import annotations
@@ -31,9 +38,9 @@ import shlex
 import shutil
 import sqlite3
 import sys
-from collections.abc import Collection, Iterable, Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +60,8 @@ DB_FILE = "map.sqlite"
 LOCK_FILE = ".writer.lock"
 COMPACT_SHARE = 0.2  # removed positions beyond this share of the index: compacted after the change
 BUILDING_NAME = r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}"
-WHERE_FIELDS = ("floor", "key")
+WHERE_FIELDS = ("floor", "key", "building")
+COLUMNS = ("idx", "key", "path", "x", "y", "floor", "heading", "texts", "seconds")
 
 
 class MapError(ValueError):
@@ -116,7 +124,8 @@ class MapStore:
 
     def _load_state(self) -> None:
         """The committed state: keys, live positions (N,) ascending, positions ever committed, log version,
-        and the building this map is of (its map frame is ``BUILDING/map``; None when not named)."""
+        the building this map is of (its map frame is ``BUILDING/map``; None when not named or when the
+        map holds several) and the buildings its images name (empty for a map of one)."""
         rows = self._db.execute("SELECT idx, key FROM images ORDER BY idx").fetchall()
         self._keys = {key for _, key in rows}
         self._live = np.array([idx for idx, _ in rows], dtype=np.int64)
@@ -124,7 +133,38 @@ class MapStore:
         self._version = _version(self._db)
         self.generation = int(self._meta("generation", "0"))
         self.building = self._meta("building")
+        self._building_column = any(row[1] == "building" for row in self._db.execute("PRAGMA table_info(images)"))
+        self._named = self._building_column and bool(
+            self._db.execute("SELECT 1 FROM images WHERE building IS NOT NULL LIMIT 1").fetchone()
+        )
+        self._read_buildings()
         self.index.set_removed(np.setdiff1d(np.arange(self._positions), self._live))
+
+    @property
+    def names_per_image(self) -> bool:
+        """Whether each image names its building (a map of several buildings) rather than the map."""
+        return self._named
+
+    @property
+    def buildings(self) -> list[str]:
+        """The buildings this map's images are of: several for a map of several, the map's building (or
+        none, unnamed) for a map of one (read by any thread: kept, not queried)."""
+        if not self._named:
+            return [] if self.building is None else [self.building]
+        return self._buildings
+
+    def _read_buildings(self) -> None:
+        self._buildings = (
+            [b for (b,) in self._db.execute("SELECT DISTINCT building FROM images ORDER BY building")]
+            if self._named
+            else []
+        )
+
+    def key_buildings(self) -> dict[str, str | None]:
+        """Key -> the building of that image (the map's for a map of one)."""
+        if not self._named:
+            return dict.fromkeys(self._keys, self.building)
+        return dict(self._db.execute("SELECT key, building FROM images"))
 
     @classmethod
     def create(
@@ -217,24 +257,38 @@ class MapStore:
         """
         self.change((), records, descriptors, command)
 
-    def remove(self, keys: Iterable[str], command: str | None = None) -> None:
+    def remove(
+        self, keys: Iterable[str], command: str | None = None, guard: AbstractContextManager | None = None
+    ) -> None:
         """Remove the images ``keys`` durably, as one step; compacts the index when removed positions
-        pass ``COMPACT_SHARE`` of it.
+        pass ``COMPACT_SHARE`` of it (``guard``: as for :meth:`change`).
 
         Raises:
             MapError: a key that is not in the map (nothing is removed).
         """
-        self.change(keys, (), np.zeros((0, self.descriptor_dim), np.float32), command)
+        self.change(keys, (), np.zeros((0, self.descriptor_dim), np.float32), command, guard)
 
     def change(
-        self, remove: Iterable[str], records: Sequence[MapRecord], descriptors: np.ndarray, command: str | None = None
+        self,
+        remove: Iterable[str],
+        records: Sequence[MapRecord],
+        descriptors: np.ndarray,
+        command: str | None = None,
+        guard: AbstractContextManager | None = None,
+        committed: Callable[[], None] | None = None,
     ) -> None:
         """Remove the images ``remove`` and add ``records`` with their (N, D) ``descriptors`` in one
         transaction: a reader, or a map opened after a crash, has all of it or none of it.
 
+        ``guard``: held (e.g. a reader's lock) while the index grows and the change is committed and
+        shown, then ``committed()`` is called under it; a compaction the change makes due builds the next
+        generation without it and holds it only to switch over.
+
         Raises:
             MapError: a key to remove that is not in the map, a key to add that stays in the map or is
-                twice in ``records``; nothing is changed.
+                twice in ``records``, an image without a building in a map of several, a building name
+                with odd characters, an image of another building in a map whose building has no name;
+                nothing is changed.
         """
         gone = sorted(set(remove))
         if len(records) != len(descriptors):
@@ -242,35 +296,81 @@ class MapStore:
         if not gone and not records:
             return
         self.check_change(gone, [r.key for r in records])
+        records, named = self.placed(records, len(self) - len(gone))
         command = command or this_command()
+        guard = guard or nullcontext()
         with self._writing():
             start = self._positions
             gone_positions = [
                 self._db.execute("SELECT idx FROM images WHERE key = ?", (k,)).fetchone()[0] for k in gone
             ]
-            if records:
-                self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
-            try:
-                with self._db:
-                    self._db.executemany("DELETE FROM images WHERE key = ?", [(k,) for k in gone])
-                    self._db.executemany(
-                        "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                        [_row(start + i, r) for i, r in enumerate(records)],
-                    )
-                    _set_meta(self._db, "positions", start + len(records))
-                    self._log("removed", gone, command)
-                    self._log("added", [r.key for r in records], command)
-            except BaseException:  # rolled back: so are the descriptors
-                self.index.truncate(start)
-                raise
-            self._keys.difference_update(gone)
-            self._keys.update(r.key for r in records)
-            live = np.setdiff1d(self._live, gone_positions, assume_unique=True)
-            self._live = np.concatenate([live, np.arange(start, start + len(records), dtype=np.int64)])
-            self._positions, self._version = start + len(records), _version(self._db)
-            self.index.set_removed(np.concatenate([self.index.removed, gone_positions]).astype(np.int64))
+            with guard:
+                if records:
+                    self.index.add(np.ascontiguousarray(descriptors, dtype=np.float32))
+                try:
+                    if named and not self._building_column:  # the first map of several buildings
+                        self._db.execute("ALTER TABLE images ADD COLUMN building TEXT")
+                    with self._db:
+                        self._db.executemany("DELETE FROM images WHERE key = ?", [(k,) for k in gone])
+                        if named and not self._named:  # becomes a map of several: each row names its own
+                            self._db.execute("UPDATE images SET building = ? WHERE building IS NULL", (self.building,))
+                            self._db.execute("DELETE FROM meta WHERE key = 'building'")
+                            self._log("building", sorted({r.pose.building for r in records}), command)
+                        columns = COLUMNS + (("building",) if named else ())
+                        self._db.executemany(
+                            f"INSERT INTO images ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})",
+                            [_row(start + i, r, named) for i, r in enumerate(records)],
+                        )
+                        _set_meta(self._db, "positions", start + len(records))
+                        self._log("removed", gone, command)
+                        self._log("added", [r.key for r in records], command)
+                except BaseException:  # rolled back: so are the descriptors
+                    self.index.truncate(start)
+                    raise
+                self._keys.difference_update(gone)
+                self._keys.update(r.key for r in records)
+                live = np.setdiff1d(self._live, gone_positions, assume_unique=True)
+                self._live = np.concatenate([live, np.arange(start, start + len(records), dtype=np.int64)])
+                self._positions, self._version = start + len(records), _version(self._db)
+                self.index.set_removed(np.concatenate([self.index.removed, gone_positions]).astype(np.int64))
+                self._building_column |= named
+                if named and not self._named:
+                    self._named, self.building = True, None
+                if named:
+                    self._read_buildings()
+                if committed is not None:
+                    committed()
             if len(self.index.removed) > COMPACT_SHARE * len(self.index):
-                self._compact(command)
+                self._compact(command, guard)
+
+    def placed(self, records: Sequence[MapRecord], staying: int) -> tuple[list[MapRecord], bool]:
+        """(``records`` with the building each row gets, whether the rows name their buildings).
+
+        A map of one building keeps its name in the meta row: an image of it names none. An image of
+        another building makes a map of several, where every row names its own (the rows there were get
+        the map's building). ``staying``: images of the map that stay.
+
+        Raises:
+            MapError: as :meth:`change`.
+        """
+        others = sorted({r.pose.building for r in records} - {None, self.building})
+        for building in others:
+            check_building_name(building, f"{self.root}: an image's building")
+        if not self._named and not others:  # one building, as before
+            return [r if r.pose.building is None else in_building(r, None) for r in records], False
+        if not self._named and staying and self.building is None:
+            raise MapError(
+                f"{self.root}: this map's building has no name, and images of {', '.join(others)} would join it; "
+                f"nothing was changed. Name it first (`textinplace map building {self.root} NAME`)"
+            )
+        default = None if self._named else self.building
+        unnamed = [r.key for r in records if r.pose.building is None and default is None]
+        if unnamed:
+            raise MapError(
+                f"{self.root}: this map holds several buildings ({', '.join(self.buildings) or 'none yet'}); "
+                f"{some_keys(unnamed)} name no building; nothing was changed. Give each image its building"
+            )
+        return [r if r.pose.building else in_building(r, default) for r in records], True
 
     def check_change(self, gone: Collection[str], added: Sequence[str]) -> None:
         """Refuse keys to remove that are not in the map, and added keys that stay in it or repeat, naming them.
@@ -298,14 +398,18 @@ class MapStore:
                 f"{self.root}: {some_keys(repeated)} twice in this batch; nothing was added. Keep one of each"
             )
 
-    def compact(self, command: str | None = None) -> None:
-        """Drop the removed images' descriptors from the index (rows, searches and answers are unchanged)."""
-        with self._writing():
-            self._compact(command or this_command())
+    def compact(self, command: str | None = None, guard: AbstractContextManager | None = None) -> None:
+        """Drop the removed images' descriptors from the index (rows, searches and answers are unchanged).
 
-    def _compact(self, command: str) -> None:
-        """Under the writer lock: the live descriptors as the next generation, then one transaction that
-        renumbers the rows 0..N-1 and switches to it, then the old files go."""
+        ``guard``: a reader's lock, held only to switch over (searches go on while the next generation is built)."""
+        with self._writing():
+            self._compact(command or this_command(), guard or nullcontext())
+
+    def _compact(self, command: str, guard: AbstractContextManager) -> None:
+        """Under the writer lock: the live descriptors as the next generation's files (searches of this
+        store go on over the current one meanwhile), one transaction that renumbers the rows 0..N-1 and
+        commits it (a crash before leaves the current one, after it the next), the switch of what
+        :meth:`search` reads under ``guard``, then the old files go."""
         if not len(self.index.removed):
             return
         generation = self.generation + 1
@@ -317,9 +421,11 @@ class MapStore:
             _set_meta(self._db, "positions", len(self._live))
             _set_meta(self._db, "generation", generation)
             self._log("compacted", [], command)
-        self.index = new
+        with guard:  # a search reads the index, the live rows and the positions together
+            self.index, self.generation = new, generation
+            self._live = np.arange(len(self._live), dtype=np.int64)
+            self._positions, self._version = len(self._live), _version(self._db)
         _remove_other_index_files(self.root, new)
-        self._load_state()
 
     def _log(self, action: str, keys: Sequence[str], command: str) -> None:
         """A change-log row (inside the caller's transaction); none for an empty add or removal."""
@@ -339,9 +445,15 @@ class MapStore:
         """Name the building this map is of.
 
         Raises:
-            MapError: a name other than 1-64 of A-Z a-z 0-9 _ - (starting with a letter or digit).
+            MapError: a name other than 1-64 of A-Z a-z 0-9 _ - (starting with a letter or digit); a map
+                of several buildings (each image names its own).
         """
         check_building_name(name, f"{self.root}: building")
+        if self._named:
+            raise MapError(
+                f"{self.root}: this map holds several buildings ({', '.join(self.buildings)}), each image names "
+                "its own; nothing was changed"
+            )
         with self._writing(), self._db:
             _set_meta(self._db, "building", name)
             self._log("building", [name], command or this_command())
@@ -351,7 +463,7 @@ class MapStore:
         self, where: str | None = None, older_than: datetime.datetime | None = None, area: Area | None = None
     ) -> list[str]:
         """The keys matching every condition: ``where`` ``FIELD=VALUE[,VALUE...]`` joined by ``and``
-        (fields: ``floor``, an integer; ``key``, a glob), added before ``older_than`` (by the log;
+        (fields: ``floor``, an integer; ``key``, a glob; ``building``, a name), added before ``older_than`` (by the log;
         images added before the map had one count as older than any date), taken inside ``area``.
 
         Raises:
@@ -363,6 +475,8 @@ class MapStore:
             for i, r in enumerate(records):
                 if field_name == "floor":
                     keep[i] &= r.pose.floor in {int(v) for v in values}
+                elif field_name == "building":
+                    keep[i] &= (r.pose.building or self.building) in values
                 else:
                     keep[i] &= any(fnmatch.fnmatchcase(r.key, v) for v in values)
         if older_than is not None:
@@ -408,7 +522,7 @@ class MapStore:
         new files are written beside the old ones, the switch is one committed row, then the old files go."""
         command = this_command()
         with self._writing():
-            self._compact(command)
+            self._compact(command, nullcontext())
             new = build_index(self.root, index, self.index.descriptors(), self.generation)
             with self._db:
                 _set_meta(self._db, "index", json.dumps(asdict(index), sort_keys=True))
@@ -474,21 +588,34 @@ def indexed_copy(source: MapStore, root: str | Path, index: IndexConfig, chunk: 
     return target
 
 
-def _copy_rows(source: MapStore, target: MapStore, rows: Sequence[int], chunk: int, command: str | None = None):
-    """Add ``source``'s ``rows`` to ``target`` with their stored descriptors, ``chunk`` at a time."""
+def _copy_rows(
+    source: MapStore,
+    target: MapStore,
+    rows: Sequence[int],
+    chunk: int,
+    command: str | None = None,
+    placed: Callable[[MapRecord], MapRecord] | None = None,
+):
+    """Add ``source``'s ``rows`` to ``target`` with their stored descriptors, ``chunk`` at a time
+    (each record through ``placed`` first, when given)."""
     for start in range(0, len(rows), chunk):
         part = rows[start : start + chunk]
-        target.add(source.records(part), source.descriptors(part), command)
+        records = source.records(part)
+        target.add([placed(r) for r in records] if placed else records, source.descriptors(part), command)
 
 
 def merge_maps(sources: Sequence[str | Path], out: str | Path, chunk: int = 50_000) -> MapStore:
-    """A new map at ``out`` holding every image of ``sources`` (maps of one building, one model), with
-    their stored descriptors and the first source's index type; written in ``.OUT.merging`` beside it and
-    renamed into place when whole.
+    """A new map at ``out`` holding every image of ``sources`` (maps of one model), with their stored
+    descriptors and the first source's index type; written in ``.OUT.merging`` beside it and renamed into
+    place when whole.
+
+    Maps of one building make a map of that building. Maps of several named buildings make a map of
+    several: each image keeps its building, and a key that images of two buildings share becomes
+    ``BUILDING/KEY`` for each of them.
 
     Raises:
-        MapError: ``out`` exists; a source of another configuration (as :meth:`MapStore.create`) or
-            building; a key in two sources. Nothing is written then.
+        MapError: ``out`` exists; a source of another configuration (as :meth:`MapStore.create`); an
+            unnamed source beside a named one; a key in two sources of one building. Nothing is written then.
     """
     out = Path(out)
     if out.exists():
@@ -503,27 +630,45 @@ def merge_maps(sources: Sequence[str | Path], out: str | Path, chunk: int = 50_0
                     f"({_describe(store.model, store.fingerprint)}) than {first.root} "
                     f"({_describe(first.model, first.fingerprint)}); only maps of one configuration merge"
                 )
-            if store.building != first.building:
-                raise MapError(
-                    f"{store.root} is of building {store.building}, {first.root} of {first.building}: a map holds "
-                    "one building's floors; serve the maps side by side (`textinplace serve MAP_A MAP_B`)"
-                )
+        buildings = sorted({b for store in stores for b in store.buildings})
+        unnamed = [store for store in stores if not store.buildings]
+        if buildings and unnamed:
+            named = next(store for store in stores if store.buildings)
+            raise MapError(
+                f"{unnamed[0].root} has no building name and {named.root} is of building "
+                f"{', '.join(named.buildings)}: name it (`textinplace map building {unnamed[0].root} NAME`) to merge "
+                "them into a map of several buildings, or serve the maps side by side (`textinplace serve MAP_A MAP_B`)"
+            )
+        several = len(buildings) > 1
+        of = [store.key_buildings() for store in stores]
+        owners: dict[str, set] = {}
+        for keys in of:
+            for key, building in keys.items():
+                owners.setdefault(key, set()).add(building)
+        shared = {key for key, names in owners.items() if len(names) > 1}  # by images of two buildings
+        renamed = [{k: f"{b}/{k}" if k in shared else k for k, b in keys.items()} for keys in of]
         seen: dict[str, Path] = {}
-        for store in stores:
-            twice = sorted(k for k in store._keys if k in seen)
+        for store, names in zip(stores, renamed):
+            twice = sorted(k for k in names.values() if k in seen)
             if twice:
                 raise MapError(
                     f"{some_keys(twice)} in both {seen[twice[0]]} and {store.root}; nothing was merged. "
                     f"Remove one of each first (`textinplace map remove {store.root} KEY...`)"
                 )
-            seen.update(dict.fromkeys(store._keys, store.root))
+            seen.update(dict.fromkeys(names.values(), store.root))
         scratch = out.parent / f".{out.name}.merging"
         shutil.rmtree(scratch, ignore_errors=True)  # what an interrupted merge left
         target = MapStore.create(scratch, first.model, first.descriptor_dim, first.index.config)
-        if first.building:
-            target.set_building(first.building)
-        for store in stores:
-            _copy_rows(store, target, range(len(store)), chunk, f"textinplace map merge: from {store.root}")
+        if buildings and not several:
+            target.set_building(buildings[0])
+        for store, keys, names in zip(stores, of, renamed):
+
+            def placed(record: MapRecord, keys=keys, names=names) -> MapRecord:
+                building = keys[record.key] if several else None
+                return replace(in_building(record, building), key=names[record.key])
+
+            command = f"textinplace map merge: from {store.root}"
+            _copy_rows(store, target, range(len(store)), chunk, command, placed)
         target.close()
         scratch.rename(out)
     finally:
@@ -601,7 +746,12 @@ def _remove_other_index_files(root: Path, index: MapIndex) -> None:
             path.unlink(missing_ok=True)
 
 
-def _row(idx: int, r: MapRecord) -> tuple:
+def in_building(record: MapRecord, building: str | None) -> MapRecord:
+    return replace(record, pose=replace(record.pose, building=building))
+
+
+def _row(idx: int, r: MapRecord, named: bool = False) -> tuple:
+    """The values of ``COLUMNS`` (and ``building`` when ``named``) of record ``r`` at position ``idx``."""
     return (
         idx,
         r.key,
@@ -612,7 +762,7 @@ def _row(idx: int, r: MapRecord) -> tuple:
         r.pose.heading,
         json.dumps([t.to_dict() for t in r.texts]),
         json.dumps(r.seconds),
-    )
+    ) + ((r.pose.building,) if named else ())
 
 
 def some_keys(keys: Sequence[str], shown: int = 5) -> str:
@@ -622,9 +772,14 @@ def some_keys(keys: Sequence[str], shown: int = 5) -> str:
 
 
 def _record(row: tuple) -> MapRecord:
-    idx, key, path, x, y, floor, heading, texts, seconds = row
+    idx, key, path, x, y, floor, heading, texts, seconds = row[:9]
+    building = row[9] if len(row) > 9 else None
     return MapRecord(
-        key, path, Pose(x, y, floor, heading), [TextBox.from_dict(t) for t in json.loads(texts)], json.loads(seconds)
+        key,
+        path,
+        Pose(x, y, floor, heading, building),
+        [TextBox.from_dict(t) for t in json.loads(texts)],
+        json.loads(seconds),
     )
 
 

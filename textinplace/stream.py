@@ -2,9 +2,11 @@
 
 A door plate passed two seconds ago still tells the floor. Per stream this keeps:
 
-- a floor belief, a discrete Bayes filter over the map's floors: between frames each floor keeps most
-  of its mass and leaks a little to the others (``floor_change_per_s``); each frame multiplies in its
-  VPR evidence (similarity mass of its top-K per floor) and its texts' map-learned floor evidence;
+- a floor belief, a discrete Bayes filter over the map's floors (over (building, floor) in a map of
+  several buildings: walking from one into the other moves it to the other's floors): between frames
+  each floor keeps most of its mass and leaks a little to the others (``floor_change_per_s``); each
+  frame multiplies in its VPR evidence (similarity mass of its top-K per floor) and its texts'
+  map-learned floor evidence;
 - the texts read in the last seconds, which join the current frame's for re-ranking, weighted down
   with age;
 - the recent frames' top-K, for place consistency along the stream (optional, ``sequence_weight``).
@@ -101,9 +103,9 @@ class StreamFusion:
         (the remembered top-Ks are renumbered, removed images dropped); None when the map only grew."""
         if renumbering is not None:
             self.memory = deque((m.renumbered(renumbering) for m in self.memory), maxlen=self.memory.maxlen)
-        if view.floors != self.view.floors:
-            known = dict(zip(self.view.floors, self.belief))
-            belief = np.array([known.get(f, 1.0 / len(view.floors)) for f in view.floors])
+        if view.names != self.view.names or view.floors != self.view.floors:  # by (building, floor): ids may move
+            known = dict(zip(self.view.names or self.view.floors, self.belief))
+            belief = np.array([known.get(f, 1.0 / len(view.floors)) for f in view.names or view.floors])
             self.belief = belief / belief.sum()
         self.reranker, self.view = reranker, view
 

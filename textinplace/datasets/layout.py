@@ -20,12 +20,14 @@ class LayoutError(ValueError):
 
 @dataclass(frozen=True)
 class Pose:
-    """Where an image was taken: metres, integer floor, heading in degrees (None when unknown)."""
+    """Where an image was taken: metres, integer floor, heading in degrees (None when unknown), and the
+    building (None: the map's own; a map of several buildings names it in every pose, its floors are per building)."""
 
     x: float
     y: float
     floor: int = 0
     heading: float | None = None
+    building: str | None = None
 
 
 def _float(text: str) -> float | None:

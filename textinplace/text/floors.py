@@ -115,25 +115,36 @@ _HUNDREDS = re.compile(r"^(\d+)##$")
 MIN_NUMBERING_IMAGES = 5  # room numbers the map must show before its numbering rule is trusted
 
 
-def _numbering(rows: Iterable[tuple[int, frozenset[str]]]) -> Counter:
+def _numbering(rows: Iterable[tuple[int, frozenset[str]]], split: Callable[[int], tuple[object, int]]) -> Counter:
     """(floor - the leading digits of a room number) over ``(floor, keys)`` rows, an image counting once
-    per room-number key it shows: how a building numbers its rooms ("412" on floor 4: offset 0)."""
+    per room-number key it shows: how a building numbers its rooms ("412" on floor 4: offset 0). ``split``:
+    a floor -> (its building, its number); with a building (a map of several), counted per building as
+    (building, offset)."""
     offsets: Counter = Counter()
     for floor, keys in rows:
+        building, level = split(floor)
         for key in keys:
             if match := _HUNDREDS.match(key):
-                offsets[floor - int(match[1])] += 1
+                offset = level - int(match[1])
+                offsets[offset if building is None else (building, offset)] += 1
     return offsets
 
 
-def _rule(offsets: Counter, min_purity: float) -> tuple[int, float] | None:
-    """(offset, share of the map's room numbers that follow it) from ``offsets`` (:func:`_numbering`),
-    when the map shows enough room numbers and at least ``min_purity`` of them follow one offset."""
-    total = sum(offsets.values())
-    if total < MIN_NUMBERING_IMAGES:
-        return None
-    offset, count = offsets.most_common(1)[0]
-    return (offset, count / total) if count / total >= min_purity else None
+def _rules(offsets: Counter, min_purity: float) -> dict[object, tuple[int, float]]:
+    """Per building (None: the map's one building), (offset, share of its room numbers that follow it)
+    from ``offsets`` (:func:`_numbering`), when it shows enough room numbers and at least ``min_purity``
+    of them follow one offset."""
+    per_building: dict[object, Counter] = defaultdict(Counter)
+    for key, count in offsets.items():
+        building, offset = key if isinstance(key, tuple) else (None, key)
+        per_building[building][offset] += count
+    rules = {}
+    for building, counts in per_building.items():
+        total = sum(counts.values())
+        offset, count = counts.most_common(1)[0]
+        if total >= MIN_NUMBERING_IMAGES and count / total >= min_purity:
+            rules[building] = (offset, count / total)
+    return rules
 
 
 class FloorEvidence:
@@ -144,16 +155,34 @@ class FloorEvidence:
     map never shows ("412" where no "4##" was seen) then still points to its floor, weighted by the
     share of the map's room numbers that follow the rule. A fragment the map shows on several floors
     keeps telling nothing.
+
+    ``levels``: for a map of several buildings, each floor (an opaque id) -> (building, floor number):
+    the floors are then told apart by building (a text seen on floor 3 of both is on two floors) and the
+    numbering is learned per building. None: the floors are one building's own numbers.
     """
 
-    def __init__(self, images: Iterable[PlaceTexts], min_purity: float = 0.8, numbering: bool = False):
+    def __init__(
+        self,
+        images: Iterable[PlaceTexts],
+        min_purity: float = 0.8,
+        numbering: bool = False,
+        levels: Mapping[int, tuple[object, int]] | None = None,
+    ):
         self.counts = TextCounts(images, fragments)
         self.min_purity, self.numbering = min_purity, numbering
         self.floors = {floor for floor, _, _ in self.counts.rows}
+        self.levels = levels
+        self._floor_at = {name: floor for floor, name in levels.items()} if levels is not None else None
         self.floor_of = {key: (s.floor, s.purity) for key, s in self.counts.stats.items() if s.purity >= min_purity}
         self.mixed = {key for key, s in self.counts.stats.items() if s.purity < min_purity}
-        self.offsets = _numbering((floor, keys) for floor, _, keys in self.counts.rows) if numbering else Counter()
-        self.rule = _rule(self.offsets, min_purity)
+        self.offsets = (
+            _numbering(((floor, keys) for floor, _, keys in self.counts.rows), self._split) if numbering else Counter()
+        )
+        self.rules = _rules(self.offsets, min_purity)
+
+    def _split(self, floor: int) -> tuple[object, int]:
+        """A floor -> (its building, None for one building's map; its number)."""
+        return (None, floor) if self.levels is None else self.levels[floor]
 
     def without(self, rows: Collection[int], replaced: Mapping[int, Sequence[str]] | None = None) -> FloorEvidence:
         """This evidence as if map images ``rows`` were not in the map and images ``replaced`` (row ->
@@ -175,21 +204,27 @@ class FloorEvidence:
         if self.numbering:
             old = [(self.counts.rows[r][0], self.counts.rows[r][2]) for r in {*rows, *replaced}]
             new = [(self.counts.rows[r][0], self.counts.keys(t)) for r, t in replaced.items() if r not in rows]
-            evidence.offsets = self.offsets - _numbering(old) + _numbering(new)
-            evidence.rule = _rule(evidence.offsets, self.min_purity)
+            evidence.offsets = self.offsets - _numbering(old, self._split) + _numbering(new, self._split)
+            evidence.rules = _rules(evidence.offsets, self.min_purity)
         return evidence
 
-    def _points_to(self, fragment: str) -> tuple[int, float] | None:
-        """(floor, weight) that ``fragment`` points to, or None."""
+    def _points_to(self, fragment: str) -> list[tuple[int, float]]:
+        """The (floor, weight) ``fragment`` points to: one floor, or by a numbering rule its number's floor
+        in each building that follows one (none: it tells nothing)."""
         if fragment in self.floor_of:
-            return self.floor_of[fragment]
-        if self.rule is None or fragment in self.mixed or not (match := _HUNDREDS.match(fragment)):
-            return None
-        floor = int(match[1]) + self.rule[0]
-        return (floor, self.rule[1]) if floor in self.floors else None
+            return [self.floor_of[fragment]]
+        if not self.rules or fragment in self.mixed or not (match := _HUNDREDS.match(fragment)):
+            return []
+        pointed = []
+        for building, (offset, share) in self.rules.items():
+            level = int(match[1]) + offset
+            floor = level if self._floor_at is None else self._floor_at.get((building, level))
+            if floor in self.floors:
+                pointed.append((floor, share))
+        return pointed
 
     def tells_floor(self, text: str) -> bool:
-        """Whether ``text`` (or a fragment of it) points to one floor of the map."""
+        """Whether ``text`` (or a fragment of it) points to a floor of the map."""
         return any(self._points_to(fragment) for fragment in fragments(text))
 
     def votes(self, query_texts: Sequence[str]) -> dict[int, float]:
@@ -197,7 +232,7 @@ class FloorEvidence:
         tally: Counter = Counter()
         for text in query_texts:
             for fragment in fragments(text):
-                if pointed := self._points_to(fragment):
-                    tally[pointed[0]] += pointed[1]
+                for floor, weight in self._points_to(fragment):
+                    tally[floor] += weight
         total = sum(tally.values())
         return {floor: weight / total for floor, weight in tally.items()} if total else {}
