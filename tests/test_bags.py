@@ -337,3 +337,28 @@ def test_benchmark_smoke_runs_and_writes_its_figures(tmp_path):
     assert result["queries"] == result["answers_written"] == 6
     assert 0 < result["import_s"] < result["build_map_s"]
     assert result["r1_difference_queries"] <= 1
+
+
+def test_the_answers_bag_is_in_the_buildings_map_frame(recorded, tmp_path):
+    import shutil
+
+    from rosbags.highlevel import AnyReader
+
+    from textinplace.mapstore import MapStore
+
+    named = tmp_path / "map"
+    shutil.copytree(recorded / "map", named)
+    MapStore.open(named).set_building("tower")
+    answers = tmp_path / "answers.mcap"
+    result = CliRunner().invoke(
+        app,
+        ["localize", str(named), str(recorded / "query"), "--stream", "--image-topic", "/camera/image_raw"]
+        + ["--out", str(answers)],
+    )
+    assert result.exit_code == 0, result.output
+    with AnyReader([answers]) as reader:
+        frames = {
+            reader.deserialize(raw, c.msgtype).header.frame_id
+            for c, _, raw in reader.messages([c for c in reader.connections if c.topic == POSE_TOPIC])
+        }
+    assert frames == {"tower/map"}  # as the service's pose block for this map

@@ -4,6 +4,7 @@ and the service, merging runs, the change log, and one service over several buil
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -199,3 +200,68 @@ def test_a_campus_service_answers_each_building_as_its_map_alone(campus, tmp_pat
             assert answer.json()["candidates"][0]["key"] in {
                 r.key for r in MapStore.open(campus / "maps" / name).records()
             }
+
+
+def test_a_campus_merged_into_one_map_answers_each_frame_in_its_buildings_frame(campus, tmp_path):
+    """east and west (floors 1 and 2 both, their keys alike) merged: one map of two buildings, served alone;
+    a stream that walks from east into west is answered with a belief over (building, floor), each answer
+    in its building's frame; adding an image without a building, or with an odd one, is refused."""
+    merged = tmp_path / "campus"
+    assert cli("map", "merge", campus / "maps" / "east", campus / "maps" / "west", merged)[0] == 0
+    store = MapStore.open(merged)
+    assert store.buildings == ["east", "west"] and len(store) == sum(
+        len(MapStore.open(campus / "maps" / name)) for name in ("east", "west")
+    )
+    assert len({r.key for r in store.records()}) == len(store)  # keys both buildings had got their building's name
+    walk = [("east", p) for p in load_eval_dataset(campus / "east").queries[:3]]
+    walk += [("west", p) for p in load_eval_dataset(campus / "west").queries[:5]]
+    with running_service(merged, tmp_path / "log.txt") as service, service.client() as client:
+        info = client.get("/v1/map").json()
+        assert info["buildings"] == ["east", "west"] and info["building"] is None
+        answers = []
+        for step, (_, path) in enumerate(walk):
+            params = {"stream": "robot", "timestamp": float(step), "top": 1}
+            answer = client.post("/v1/localize", params=params, files={"image": path.read_bytes()})
+            assert answer.status_code == 200, answer.text
+            answers.append(answer.json())
+        refused = client.post("/v1/images", params={"x": 0, "y": 0, "floor": 0}, files={"image": encode(query(0, 1))})
+        assert refused.status_code == 422 and "several buildings (east, west)" in refused.json()["detail"]
+        odd = client.post(
+            "/v1/images",
+            params={"x": 0, "y": 0, "floor": 0, "building": "west wing"},
+            files={"image": encode(query(0, 1))},
+        )
+        assert odd.status_code == 422 and "A-Z a-z 0-9" in odd.json()["detail"]
+    assert len(MapStore.open(merged)) == len(store)  # nothing added
+    building_of = {r.key: r.pose.building for r in store.records()}
+    for answer in answers:
+        assert set(answer["floor_posterior"]) == {f"{b}/{f}" for b in ("east", "west") for f in (1, 2)}
+        assert answer["pose"]["header"]["frame_id"] == f"{answer['building']}/map"
+        assert answer["candidates"][0]["building"] == answer["building"]
+        assert sum(answer["floor_posterior"].values()) == pytest.approx(1.0, abs=1e-3)
+        assert building_of[answer["candidates"][0]["key"]] == answer["building"]
+    # these two renders share their room numbers and look alike to the test model (one frame names the
+    # right building about half the time): no evidence tells them apart here, so the belief moving to the
+    # other building is tested on a campus whose buildings differ (test_stream)
+
+
+def test_a_compaction_lets_searches_go_on_while_it_builds(built, tmp_path, monkeypatch):
+    localizer = Localizer(copy_map(built[1], tmp_path / "map"))
+    descriptor = localizer.store.descriptors([5])[0]
+    found: list = []
+    real = type(localizer.store.index).compacted
+
+    def slow_compacted(index, keep, generation):  # a search from another thread while the next generation builds
+        reader = threading.Thread(target=lambda: found.append(localizer.retrieve(descriptor, k=1)))
+        reader.start()
+        reader.join(timeout=15)  # under the old lock it waited for the whole compaction
+        found.append(reader.is_alive())
+        return real(index, keep, generation)
+
+    monkeypatch.setattr(type(localizer.store.index), "compacted", slow_compacted)
+    keys = [r.key for r in localizer.records]
+    localizer.change(keys[:2], [], np.zeros((0, localizer.store.descriptor_dim), np.float32))  # 2 of 6: compacted
+    assert len(found) == 2 and found[-1] is False, "the search waited for the compaction"
+    assert localizer.records[int(found[0].indices[0])].key == keys[5]  # the new view, the old index generation
+    assert localizer.store.generation == 1 and len(localizer.store.index) == 4
+    assert localizer.records[int(localizer.retrieve(descriptor, k=1).indices[0])].key == keys[5]

@@ -23,7 +23,7 @@ from textinplace.datasets.layout import Pose
 from textinplace.recordings.bags import AnswerWriter
 from textinplace.recordings.selection import FloorRule, SelectionConfig, Summary, select_frames
 from textinplace.recordings.track import Frame
-from textinplace.service.pose import pose_message
+from textinplace.service.pose import map_frame, pose_message
 from textinplace.stream import Stream
 
 
@@ -78,14 +78,18 @@ def localize_recording(
             answer = stream.push(image, frame.timestamp, name=frame.name, top=top)
             if answer is None:
                 continue
-            message = pose_message(answer.candidates, answer.floor, frame.timestamp, config)
+            frame_id = map_frame(answer.building or localizer.store.building)  # the building's map frame
+            message = pose_message(answer.candidates, answer.floor, frame.timestamp, config, frame_id)
             if writer is not None:
                 pose = None if message is None else message.model_dump()
-                writer.write(frame.timestamp, pose, answer.floor, answer.confidence, answer.query_texts)
+                writer.write(
+                    frame.timestamp, pose, answer.floor, answer.confidence, answer.query_texts, answer.building
+                )
             best = answer.candidates[0].pose if answer.candidates else None
             entry = {
                 "t": frame.timestamp,
                 "name": frame.name,
+                **({} if answer.building is None else {"building": answer.building}),
                 "floor": answer.floor,
                 "confidence": round(answer.confidence, 4),
                 "x": None if message is None else message.pose.pose.position.x,

@@ -354,8 +354,10 @@ def write_bag(
 
 class AnswerWriter:
     """A stream's answers as a ROS 2 bag (``ros2 bag play``, Foxglove): ``geometry_msgs/msg/PoseWithCovarianceStamped``
-    on ``/textinplace/pose`` (frame ``map``) and ``std_msgs/msg/String`` on ``/textinplace/floor`` holding JSON
-    ``{"floor", "confidence", "texts"}``, both stamped with the frame's own stamp.
+    on ``/textinplace/pose`` (in the pose block's frame: the building's ``BUILDING/map``, ``map`` for a map
+    without a building) and ``std_msgs/msg/String`` on ``/textinplace/floor`` holding JSON
+    ``{"floor", "confidence", "texts"}`` (and ``"building"`` in a map of several buildings), both stamped
+    with the frame's own stamp.
 
     Use as a context manager; ``out`` (``.mcap``/``.db3`` file or a bag folder) appears only when it closes
     without an error.
@@ -375,7 +377,15 @@ class AnswerWriter:
     def __exit__(self, *exc) -> bool:
         return bool(self._context.__exit__(*exc))
 
-    def write(self, stamp_s: float, pose: dict | None, floor: int | None, confidence: float, texts: list[str]) -> None:
+    def write(
+        self,
+        stamp_s: float,
+        pose: dict | None,
+        floor: int | None,
+        confidence: float,
+        texts: list[str],
+        building: str | None = None,
+    ) -> None:
         """One answer: ``pose`` a ``PoseWithCovarianceStamped`` as a dict (the service's ``pose`` block),
         None when the answer has no candidate (then only the floor topic gets a message)."""
         types, ns = self.store.types, round(stamp_s * 1e9)
@@ -393,7 +403,8 @@ class AnswerWriter:
                 ),
             )
             self.writer.write(self.pose, ns, self.serialize(message, POSE_TYPES[2]))
-        text = json.dumps({"floor": floor, "confidence": round(confidence, 4), "texts": texts})
+        answer = {"floor": floor, "confidence": round(confidence, 4), "texts": texts}
+        text = json.dumps(answer if building is None else {"building": building, **answer})
         self.writer.write(
             self.floor, ns, self.serialize(types["std_msgs/msg/String"](data=text), "std_msgs/msg/String")
         )

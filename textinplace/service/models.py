@@ -58,6 +58,9 @@ class AddImageOptions(BaseModel):
     y: float | None = Field(None, ge=-1e6, le=1e6, description="metres")
     floor: int | None = Field(None, ge=-1000, le=1000)
     heading: float | None = Field(None, ge=-360, le=360, description="degrees")
+    building: str | None = Field(
+        None, max_length=64, description="the image's building: needed in a map of several buildings"
+    )
 
 
 class TextBoxOut(BaseModel):
@@ -72,6 +75,7 @@ class CandidateOut(BaseModel):
     key: str = Field(description="the map key; GET /v1/thumbnails/{key} shows it")
     x: float
     y: float
+    building: str | None = Field(None, description="the image's building in a map of several buildings")
     floor: int
     heading: float | None
     distance: float = Field(description="squared L2 distance of the global descriptors")
@@ -123,9 +127,12 @@ class PoseWithCovarianceStamped(BaseModel):
 class LocalizeAnswer(BaseModel):
     query_texts: list[str] = Field(description="the query's normalised, filtered texts used for re-ranking")
     text_boxes: list[TextBoxOut] = Field(description="every text read in the query, with its box")
+    building: str | None = Field(None, description="the answered building in a map of several buildings")
     floor: int | None = Field(description="the answered floor")
     confidence: float = Field(ge=0, le=1)
-    floor_posterior: dict[int, float]
+    floor_posterior: dict[str, float] = Field(
+        description="floor -> belief; BUILDING/FLOOR -> belief in a map of several buildings"
+    )
     candidates: list[CandidateOut]
     pose: PoseWithCovarianceStamped | None = Field(description="None when the map has no candidate")
     seconds: dict[str, float] = Field(description="seconds per stage")
@@ -151,6 +158,7 @@ class RemovedImage(BaseModel):
 class MapInfo(BaseModel):
     name: str = Field(description="the name the map is served under: its building, else its folder's name")
     building: str | None = Field(description="the building the map is of (textinplace map building)")
+    buildings: list[str] = Field([], description="the buildings its images are of (several: a merged campus)")
     frame_id: str = Field(description="the map frame of this map's poses")
     fingerprint: str
     model: dict = Field(description="the model configuration the map was built with")

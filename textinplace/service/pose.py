@@ -26,6 +26,11 @@ from textinplace.service.models import (
 )
 
 
+def map_frame(building: str | None) -> str:
+    """The map frame poses of ``building`` are in: ``BUILDING/map``, or ``map`` for a map without a building."""
+    return "map" if building is None else f"{building}/map"
+
+
 def yaw_quaternion(heading_deg: float | None) -> Quaternion:
     """The rotation about z by ``heading_deg`` (identity when unknown)."""
     if heading_deg is None:

@@ -11,7 +11,7 @@ import re
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +36,7 @@ from textinplace.service.models import (
     RemovedImage,
     TextBoxOut,
 )
-from textinplace.service.pose import pose_message
+from textinplace.service.pose import map_frame, pose_message
 from textinplace.service.streams import Streams
 from textinplace.service.uploads import DecodedImage, Upload, decode_upload
 from textinplace.service.workers import WorkerPool
@@ -97,6 +97,7 @@ class Runtime:
 
     async def add(self, upload: Upload, options: AddImageOptions) -> AddedImage:
         name, pose = requested_pose(options, upload.filename)
+        pose = self.placed(pose, options.building)
         image, extraction = await self.pool.run(self._extract, upload)
         record = await self._written(self._write, name, pose, upload, image, extraction)
         return AddedImage(
@@ -108,6 +109,23 @@ class Runtime:
             texts=[box_out(t) for t in record.texts],
             images=len(self.localizer.records),
         )
+
+    def placed(self, pose: Pose, building: str | None) -> Pose:
+        """``pose`` in ``building`` (checked), which a map of several buildings needs.
+
+        Raises:
+            HTTPException: 422 for a building name with odd characters, no building in a map of several,
+                or another building in a map whose building has no name.
+        """
+        store = self.localizer.store
+        pose = pose if building is None else replace(pose, building=building)
+        try:  # what the map would refuse, refused before any work (its refusals are 409s of another cause)
+            store.placed([MapRecord("", "", pose, [])], len(store))
+        except MapError as error:
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT, str(error).removeprefix(f"{store.root}: ")
+            ) from error
+        return pose
 
     async def remove(self, key: str) -> RemovedImage:
         return await self._written(self._remove, key)
@@ -135,6 +153,7 @@ class Runtime:
         return MapInfo(
             name=self.name,
             building=self.localizer.store.building,
+            buildings=self.localizer.store.buildings,
             frame_id=self.frame_id,
             fingerprint=self.localizer.store.fingerprint,
             model=asdict(self.localizer.store.model),
@@ -198,9 +217,10 @@ class Runtime:
         return LocalizeAnswer(
             query_texts=localization.query_texts,
             text_boxes=[box_out(t) for t in localization.text_boxes],
+            building=localization.building,
             floor=localization.floor,
             confidence=localization.confidence,
-            floor_posterior=localization.floor_posterior,
+            floor_posterior={str(f): p for f, p in localization.floor_posterior.items()},
             candidates=[
                 CandidateOut(
                     rank=c.rank,
@@ -208,6 +228,7 @@ class Runtime:
                     key=c.key,
                     x=c.pose.x,
                     y=c.pose.y,
+                    building=c.pose.building,
                     floor=c.pose.floor,
                     heading=c.pose.heading,
                     distance=c.distance,
@@ -217,11 +238,15 @@ class Runtime:
                 )
                 for c in candidates
             ],
-            pose=pose_message(candidates, localization.floor, stamp, self.config, self.frame_id),
+            pose=pose_message(candidates, localization.floor, stamp, self.config, self.answer_frame(localization)),
             seconds={k: round(v, 5) for k, v in localization.seconds.items()},
             stream=options.stream,
             support=localization.support,
         )
+
+    def answer_frame(self, localization: Localization) -> str:
+        """The map frame of an answer: its building's (``BUILDING/map``) in a map of several, else the map's."""
+        return map_frame(localization.building) if localization.building else self.frame_id
 
     def _matched_boxes(self, key: str, matched: list[str]) -> list[TextBox]:
         """The boxes of ``key``'s stored texts that read as one of ``matched`` once normalised."""
@@ -277,7 +302,7 @@ async def start(maps: dict[str, Path], config: ServiceConfig, metrics: Metrics) 
     for name, map_dir in maps.items():
         localizer = await pools[1].run(open_localizer, map_dir)
         named = len(maps) > 1 or localizer.store.building is not None
-        runtimes[name] = Runtime(name, map_dir, localizer, config, pools, metrics, f"{name}/map" if named else "map")
+        runtimes[name] = Runtime(name, map_dir, localizer, config, pools, metrics, map_frame(name if named else None))
     pending = {pool.name: (lambda pool=pool: pool.pending) for pool in pools}
     metrics.watch(lambda: sum(len(r.localizer.records) for r in runtimes.values()), pending)
     return runtimes
