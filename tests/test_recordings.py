@@ -323,9 +323,8 @@ def test_a_capture_imports_into_the_layout(tmp_path):
     args = ["import", "tum", str(tmp_path / "traj.txt"), str(tmp_path / "rgb"), str(tmp_path / "cli")]
     result = CliRunner().invoke(app, args + ["--every-m", "1.5", "--floor", "4", "--camera-yaw", "-90"])
     assert result.exit_code == 0, result.output
-    assert (
-        "kept 2 of 4 frames (floor 4: 2); dropped 0 without a pose, 0 outside the floors table, 2 near" in result.output
-    )
+    said = " ".join(result.output.split())  # the console wraps long lines at its width
+    assert "kept 2 of 4 frames (floor 4: 2); dropped 0 without a pose, 0 outside the floors table, 2 near" in said
     poses = [parse_pose(p) for p in sorted((tmp_path / "cli" / "database").iterdir())]
     assert [(p.x, p.floor, p.heading) for p in poses] == [(0.0, 4, 0.0), (2.0, 4, 0.0)]
     bad = CliRunner().invoke(app, args[:-1] + [str(tmp_path / "cli2"), "--floor", "1", "--floor-height", "3"])
