@@ -167,11 +167,12 @@ def test_floor_signs_point_a_plaque_the_map_never_showed_to_its_floor():
     assert [floor_sign(t) for t in signs] == [5, 5, 5, 5, 12, -2, -2, -1, 3]
     assert [floor_sign(t) for t in ("412", "EXIT", "5A", "ROOM5")] == [None] * 4
     images = [(f, (f, 0), [f"{f}{i:02d}" for i in range(3)]) for f in (-2, 3, 4, 5)]
-    images += [(3, (3, 1), ["0"]), (4, (4, 1), ["0"]), (5, (5, 1), ["7"])]  # "0" on two floors; "7" on 5
+    images += [(3, (3, 1), ["0"]), (4, (4, 1), ["0"]), (5, (5, 1), ["7"]), (5, (5, 2), ["3"])]
     signs = FloorEvidence(images, signs=0.5)
     assert signs.votes(["4"]) == {4: 1.0} and signs.votes(["B2"]) == {-2: 1.0}
     assert FloorEvidence(images).votes(["4"]) == {}  # off by default
-    assert signs.votes(["0"]) == {}  # seen on several floors: noise, not a sign
-    assert signs.votes(["7"]) == {5: 1.0}  # what the map learned comes first
+    assert signs.votes(["3"]) == {3: 1.0} and FloorEvidence(images).votes(["3"]) == {5: 1.0}  # the sign first
+    assert signs.votes(["7"]) == {5: 1.0}  # no floor 7 here: what the map learned
+    assert signs.votes(["0"]) == {} and floor_sign("00") is None  # a bare zero is texture, not a sign
     assert signs.votes(["9"]) == {}  # not a floor of this map
     assert signs.tells_floor("4") and not FloorEvidence(images).tells_floor("4")

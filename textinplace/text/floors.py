@@ -120,9 +120,10 @@ _FLOOR_SIGN = re.compile(
 
 def floor_sign(text: str) -> int | None:
     """The floor ``text`` names when it reads as a floor sign, else None: "5", "L5", "5F", "Level 5",
-    "Piso 5" -> 5; a basement or parking level "B2", "S2" (sotano), "U2", "P2", "-2" -> -2."""
+    "Piso 5" -> 5; a basement or parking level "B2", "S2" (sotano), "U2", "P2", "-2" -> -2. A bare "0"
+    is not one (the recogniser's commonest misreading of texture)."""
     match = _FLOOR_SIGN.match(text.strip())
-    if match is None:
+    if match is None or match[0].strip("0 ") == "":
         return None
     number = int(match["number"])
     return -number if match["below"] else number
@@ -167,9 +168,9 @@ class FloorEvidence:
     """Fragments that point to one floor: at least ``min_purity`` of their images lie on it.
 
     With ``signs`` (a weight in 0-1, 0: off), a text that reads as a floor sign (:func:`floor_sign`:
-    "5", "Level 5", "B2") and names a floor of the map points to that floor even where the map never
-    showed it there (a lift lobby's plaque on a floor mapped without it), unless the map shows it on
-    several floors (noise such as "0" on texture) or learned it points elsewhere.
+    "5", "Level 5", "B2") and names a floor of the map points to that floor, whatever the map's
+    statistics say of it: a lift lobby's plaque on a floor mapped without it, or a number the map also
+    shows elsewhere inside room numbers and misreadings ("8" on floors 0 and 4 of IE Tower).
 
     With ``numbering``, the map also learns how its rooms are numbered (the floor minus a room number's
     leading digits, the same for most room numbers it shows); a room number whose leading digits the
@@ -233,12 +234,12 @@ class FloorEvidence:
     def _points_to(self, fragment: str) -> list[tuple[int, float]]:
         """The (floor, weight) ``fragment`` points to: one floor, or by a numbering rule its number's floor
         in each building that follows one (none: it tells nothing)."""
+        if self.signs > 0 and (level := floor_sign(fragment)) is not None and (floors := self._numbered(level)):
+            return [(floor, self.signs) for floor in floors]
         if fragment in self.floor_of:
             return [self.floor_of[fragment]]
         if fragment in self.mixed:
             return []
-        if self.signs > 0 and (level := floor_sign(fragment)) is not None:
-            return [(floor, self.signs) for floor in self._numbered(level)]
         if not self.rules or not (match := _HUNDREDS.match(fragment)):
             return []
         pointed = []
