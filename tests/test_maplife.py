@@ -77,6 +77,27 @@ def write_run(folder, floor: int, places: int = 3) -> list[str]:
     return keys
 
 
+def test_index_names_the_building_of_a_run_and_grows_a_map_of_several(tmp_path):
+    east, west = tmp_path / "east", tmp_path / "west"
+    write_run(east, floor=1, places=2)
+    write_run(west, floor=1, places=2)  # the same names: a key both buildings have
+    code, output = cli("index", east, tmp_path / "map", "--backbone", "effnet", "--building", "west wing")
+    assert code == 2 and "A-Z a-z 0-9" in output and not (tmp_path / "map").exists()  # before any extraction
+    assert cli("index", east, tmp_path / "map", "--backbone", "effnet", "--building", "east")[0] == 0
+    assert MapStore.open(tmp_path / "map").building == "east"
+    code, output = cli("index", west, tmp_path / "map", "--backbone", "effnet", "--building", "west")
+    assert (
+        code == 2 and "as another building's" in " ".join(output.split()) and len(MapStore.open(tmp_path / "map")) == 2
+    )
+    for path in sorted(west.iterdir()):
+        path.rename(path.with_name(path.name.replace("remap", "west")))
+    code, output = cli("index", west, tmp_path / "map", "--backbone", "effnet", "--building", "west")
+    assert code == 0, output
+    store = MapStore.open(tmp_path / "map")
+    assert sorted(store.buildings) == ["east", "west"] and len(store) == 4
+    assert sorted({r.pose.building for r in store.records()}) == ["east", "west"]
+
+
 def test_cli_remove_replace_merge_and_log(built, tmp_path):
     map_dir = copy_map(built[1], tmp_path / "map")
     keys = [r.key for r in MapStore.open(map_dir).records()]

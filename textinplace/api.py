@@ -16,7 +16,7 @@ import time
 import warnings
 from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 
@@ -29,7 +29,7 @@ from textinplace.config import IndexConfig, ModelConfig, RerankConfig, StreamCon
 from textinplace.datasets.layout import Pose, list_images, parse_pose
 from textinplace.fusion import floor_mass, observation_likelihood, place_agreement, similarity_weights, update
 from textinplace.images import ImageLoadError, load_image
-from textinplace.mapstore import MapError, MapRecord, MapStore, in_building
+from textinplace.mapstore import MapError, MapRecord, MapStore, check_building_name, in_building
 from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
 from textinplace.text.floors import FloorEvidence
@@ -123,14 +123,18 @@ class ImageEntry:
     pose: Pose
 
 
-def image_entries(folder: str | Path) -> list[ImageEntry]:
-    """Every image under ``folder`` with its key and pose, all names checked before any work starts.
+def image_entries(folder: str | Path, building: str | None = None) -> list[ImageEntry]:
+    """Every image under ``folder`` with its key and pose (of ``building``: None, the map's own), all
+    names checked before any work starts.
 
     Raises:
         LayoutError: an empty folder, or a file name without coordinates.
     """
     folder = Path(folder)
-    return [ImageEntry(p, p.relative_to(folder).as_posix(), parse_pose(p)) for p in list_images(folder)]
+    return [
+        ImageEntry(p, p.relative_to(folder).as_posix(), replace(parse_pose(p), building=building))
+        for p in list_images(folder)
+    ]
 
 
 MIN_IMAGES_PER_WORKER = 32  # fewer images per process than this: starting one (~5 s) costs about what it saves
@@ -203,8 +207,18 @@ def index_images(
 
     Raises:
         ImageLoadError: an unreadable image (unless ``skip_bad``; the map keeps what was done).
-        MapError: images without a building for a map of several buildings (before any extraction).
+        MapError: images without a building for a map of several buildings, an image whose key the map
+            holds as another building's (before any extraction).
     """
+    if any(e.pose.building is not None for e in entries):  # a key the map holds as another building's image
+        held = {r.key: r.pose.building or store.building for r in store.records()}
+        clash = [e.key for e in entries if e.key in held and held[e.key] != e.pose.building]
+        if clash:
+            raise MapError(
+                f"{store.root}: {len(clash)} image(s) are in the map as another building's (e.g. {clash[0]}); "
+                "nothing was changed: name the files apart, or map the run alone and `map merge` (it prefixes "
+                "keys two buildings share)"
+            )
     todo = [e for e in entries if e.key not in store or e.key in replacing]
     store.placed([MapRecord(e.key, "", e.pose, []) for e in todo], len(store) - len(replacing))  # before any work
     if workers is None:
@@ -264,15 +278,20 @@ def build_map(
     skip_bad: bool = False,
     progress: bool = True,
     index: IndexConfig | None = None,
+    building: str | None = None,
 ) -> MapStore:
     """Index every image under ``images_dir`` (named ``@x@y@floor@heading@name@.jpg``) into ``map_dir``.
 
     Images already in the map are skipped; a map of another configuration, or of another ``index`` than
     one asked for, is refused (MapError). ``index`` None: the map's own, ``flat`` for a new map.
+    ``building``: the building these images are of (another than the map's makes a map of several).
     """
-    entries = image_entries(images_dir)
+    if building is not None:
+        check_building_name(building, f"{map_dir}: --building")  # before the map is made
+    entries = image_entries(images_dir, building)
     extractor = Extractor(model)
     store = MapStore.create(map_dir, extractor.model, extractor.descriptor_dim, index)
+    store.first_building(building)
     index_images(store, extractor, entries, skip_bad=skip_bad, progress=progress)
     return store
 

@@ -124,6 +124,9 @@ def index(
         str | None, typer.Option(help="a Ray cluster to extract on (ray://HOST:10001, or auto); implies --ray")
     ] = None,
     workers: Annotated[int, typer.Option(help="--ray: extraction actors (one Extractor each)")] = 2,
+    building: Annotated[
+        str | None, typer.Option(help="the building of these images (another than the map's: a map of several)")
+    ] = None,
 ) -> None:
     """Index IMAGES_DIR (files named @x@y@floor@heading@name@.jpg) into the map MAP_DIR; resumes."""
     model = _model(backbone, aggregator, checkpoint, det_side, vpr_side)
@@ -131,11 +134,21 @@ def index(
     if not ray and ray_address is None:
         from textinplace.api import build_map
 
-        store = _run(build_map, images_dir, map_dir, model, skip_bad=skip_bad, index=index_config)
+        store = _run(build_map, images_dir, map_dir, model, skip_bad=skip_bad, index=index_config, building=building)
     else:
         from textinplace.distributed import build_map_on_ray
 
-        store = _run(build_map_on_ray, images_dir, map_dir, model, ray_address, workers, skip_bad, index_config)
+        store = _run(
+            build_map_on_ray,
+            images_dir,
+            map_dir,
+            model,
+            ray_address,
+            workers,
+            skip_bad,
+            index_config,
+            building=building,
+        )
     console.print(f"{map_dir}: {len(store)} images, index {store.index.config.kind}, fingerprint {store.fingerprint}")
 
 

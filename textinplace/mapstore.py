@@ -441,6 +441,12 @@ class MapStore:
         rows = self._db.execute("SELECT id, time, command, action, keys FROM log ORDER BY id").fetchall()
         return [Change(i, t, c, a, json.loads(k)) for i, t, c, a, k in rows]
 
+    def first_building(self, name: str | None) -> None:
+        """An empty map without a building takes ``name`` as its own, so that a first run indexed with a
+        building makes a map of that one building (None, or a map with images or a name: nothing)."""
+        if name is not None and not len(self) and self.building is None and not self._named:
+            self.set_building(name)
+
     def set_building(self, name: str, command: str | None = None) -> None:
         """Name the building this map is of.
 

@@ -21,7 +21,7 @@ import numpy as np
 from textinplace.api import FLUSH_EVERY, Extractor, image_entries
 from textinplace.config import IndexConfig, ModelConfig
 from textinplace.images import ImageLoadError, load_image
-from textinplace.mapstore import DB_FILE, MapRecord, MapStore
+from textinplace.mapstore import DB_FILE, MapRecord, MapStore, check_building_name
 from textinplace.text.spotter import TextBox
 
 LOCAL_OBJECT_STORE_BYTES = 512 * 2**20  # a local runtime shares this machine: keep Ray's store small
@@ -82,6 +82,7 @@ def build_map_on_ray(
     threads_per_worker: int = 1,
     batch_size: int = 4,
     progress: bool = True,
+    building: str | None = None,
 ) -> MapStore:
     """:func:`textinplace.api.build_map` with the extraction on Ray: ``workers`` actors of
     ``threads_per_worker`` threads on the cluster at ``address`` (None: a local runtime of ``workers`` CPUs,
@@ -93,7 +94,9 @@ def build_map_on_ray(
     """
     ray = import_ray()
     model = model or ModelConfig()
-    entries = {e.key: e for e in image_entries(images_dir)}
+    if building is not None:
+        check_building_name(building, f"{map_dir}: --building")  # before the map is made
+    entries = {e.key: e for e in image_entries(images_dir, building)}
     store = _existing_map(Path(map_dir), model, index)
     todo = [e for e in entries.values() if store is None or e.key not in store]
     if not todo:
@@ -129,6 +132,7 @@ def build_map_on_ray(
                 continue
             if store is None:
                 store = MapStore.create(map_dir, model, batch["descriptor"].shape[1], index)
+                store.first_building(building)
             records = [_record(entries[batch["key"][i]], batch["texts"][i], batch["seconds"][i]) for i in keep]
             store.add(records, batch["descriptor"][keep])
     finally:
