@@ -239,6 +239,7 @@ def test_a_campus_merged_into_one_map_answers_each_frame_in_its_buildings_frame(
     with running_service(merged, tmp_path / "log.txt") as service, service.client() as client:
         info = client.get("/v1/map").json()
         assert info["buildings"] == ["east", "west"] and info["building"] is None
+        assert set(info["images_per_floor"]) == {"east/1", "east/2", "west/1", "west/2"}
         answers = []
         for step, (_, path) in enumerate(walk):
             params = {"stream": "robot", "timestamp": float(step), "top": 1}

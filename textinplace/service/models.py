@@ -164,7 +164,7 @@ class MapInfo(BaseModel):
     model: dict = Field(description="the model configuration the map was built with")
     rerank: dict = Field(description="the default re-ranking configuration")
     images: int
-    images_per_floor: dict[int, int]
+    images_per_floor: dict[str, int] = Field(description='images per floor: "3", or "BUILDING/3" in a map of several')
 
 
 class Health(BaseModel):

@@ -18,7 +18,7 @@ import numpy as np
 from fastapi import HTTPException, status
 from PIL import Image
 
-from textinplace.api import Extraction, Extractor, Localization, Localizer
+from textinplace.api import Extraction, Extractor, Localization, Localizer, floor_label
 from textinplace.atomic import write_atomically
 from textinplace.config import ServiceConfig
 from textinplace.datasets.layout import LayoutError, Pose, format_name, parse_pose
@@ -65,6 +65,13 @@ def served_maps(paths: Sequence[str | Path]) -> dict[str, Path]:
             raise MapError(f"{served[name]} and {path} are both named {name!r}; name one (`textinplace map building`)")
         served[name] = path
     return served
+
+
+def images_per_floor(records: Sequence[MapRecord], several: bool) -> dict[str, int]:
+    """Images per floor, in floor order: keyed by the floor's number, or ``"BUILDING/FLOOR"`` in a map of
+    ``several`` buildings (floor 1 of two buildings is two floors)."""
+    counts = Counter((r.pose.building if several else None, r.pose.floor) for r in records)
+    return {str(floor_label(name)): n for name, n in sorted(counts.items(), key=lambda c: (c[0][0] or "", c[0][1]))}
 
 
 class Runtime:
@@ -159,7 +166,7 @@ class Runtime:
             model=asdict(self.localizer.store.model),
             rerank=rerank,
             images=len(records),
-            images_per_floor=dict(sorted(Counter(r.pose.floor for r in records).items())),
+            images_per_floor=images_per_floor(records, self.localizer.store.names_per_image),
         )
 
     def drop_stream(self, stream_id: str) -> bool:
