@@ -96,6 +96,18 @@ def test_index_names_the_building_of_a_run_and_grows_a_map_of_several(tmp_path):
     store = MapStore.open(tmp_path / "map")
     assert sorted(store.buildings) == ["east", "west"] and len(store) == 4
     assert sorted({r.pose.building for r in store.records()}) == ["east", "west"]
+    again = tmp_path / "west-again"
+    write_run(again, floor=1, places=1)
+    for path in again.iterdir():
+        path.rename(path.with_name(path.name.replace("remap", "west-again")))
+    code, output = cli("map", "replace", tmp_path / "map", again, "--floor", "1", "--building", "west")
+    assert code == 0, output
+    kept = MapStore.open(tmp_path / "map").records()  # west's floor 1 re-mapped, east's left as it was
+    assert sorted((r.pose.building, r.key.split("@")[-2]) for r in kept) == [
+        ("east", "remap0"),
+        ("east", "remap1"),
+        ("west", "west-again0"),
+    ]
 
 
 def test_cli_remove_replace_merge_and_log(built, tmp_path):

@@ -192,12 +192,13 @@ def map_replace(
     floor: Annotated[int, typer.Option(help="the floor the new run re-maps")],
     area: Annotated[str | None, typer.Option(help="x0,y0,x1,y1 (m): only this part of the floor")] = None,
     skip_bad: Annotated[bool, typer.Option(help="skip unreadable images with a warning")] = False,
+    building: Annotated[str | None, typer.Option(help="in a map of several buildings: the one re-mapped")] = None,
 ) -> None:
     """Re-map a place: MAP_DIR's images on --floor (in --area) go, NEW_RUN's images come, in one transaction."""
     from textinplace.maplife import replace_run
 
     bounds = _run(_area, area) if area else None
-    removed, added = _run(replace_run, map_dir, new_run, floor, bounds, skip_bad)
+    removed, added = _run(replace_run, map_dir, new_run, floor, bounds, skip_bad, building=building)
     console.print(
         f"{map_dir}: floor {floor}{f' {bounds}' if bounds else ''}: {len(removed)} removed, {len(added)} added"
     )

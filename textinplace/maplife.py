@@ -19,11 +19,12 @@ def replace_run(
     area: Area | None = None,
     skip_bad: bool = False,
     progress: bool = True,
+    building: str | None = None,
 ) -> tuple[list[str], list[str]]:
-    """Replace the place a new mapping run covers: the map's images on ``floor`` (inside ``area``,
-    (x0, y0, x1, y1) metres, when given) go and the run's images (``run_dir``, named as for indexing)
-    come in, one transaction after the whole run is extracted: a reader, or a map opened after a crash,
-    has the old place or the new one.
+    """Replace the place a new mapping run covers: the map's images on ``floor`` (of ``building``, in a
+    map of several; inside ``area``, (x0, y0, x1, y1) metres, when given) go and the run's images
+    (``run_dir``, named as for indexing, of ``building``) come in, one transaction after the whole run
+    is extracted: a reader, or a map opened after a crash, has the old place or the new one.
 
     Returns:
         (keys removed, keys added).
@@ -32,7 +33,7 @@ def replace_run(
         MapError: a run image off that floor or area (named), or a run key that another image of the map
             keeps; nothing is changed. LayoutError, ImageLoadError: as for indexing.
     """
-    entries = image_entries(run_dir)
+    entries = image_entries(run_dir, building)
     outside = [e.key for e in entries if e.pose.floor != floor or not inside(e.pose, area)]
     if outside:
         raise MapError(
@@ -41,7 +42,8 @@ def replace_run(
         )
     store = MapStore.open(map_dir)
     try:
-        covered = store.select(f"floor={floor}", area=area)
+        where = f"floor={floor}" + ("" if building is None else f" and building={building}")
+        covered = store.select(where, area=area)
         store.check_change(covered, [e.key for e in entries])
         extractor = Extractor(store.model)
         skipped = set(index_images(store, extractor, entries, skip_bad, progress, "re-mapping", replacing=covered))
