@@ -91,9 +91,10 @@ def has_digit(texts: list[TextBox]) -> bool:
     return bool(digit_filter(normalised_texts(texts, RerankConfig())))
 
 
-def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float) -> dict:
-    """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run."""
-    per_frame, read, lost, digit = [], 0, 0, 0
+def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float, digit: dict[int, dict]) -> dict:
+    """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run;
+    ``digit``: side -> key -> whether that read of the frame keeps a digit text."""
+    per_frame, read, lost, digits = [], 0, 0, 0
     for entry in result["per_query"]:
         keys = [*entry["stream_frames"], entry["query"]]
         for position, (key, was_read) in enumerate(zip(keys, entry["stream_reads"])):
@@ -104,16 +105,14 @@ def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float) -> 
                 ms += 1000 * stage["read"][str(used)][0]
             per_frame.append(ms)
             read += was_read
-            full_digit = has_digit([TextBox.from_dict(t) for t in stage["read"][str(FULL)][1]])
-            kept = was_read and has_digit([TextBox.from_dict(t) for t in stage["read"][str(used)][1]])
-            digit += full_digit
-            lost += full_digit and not kept
+            digits += digit[FULL][key]
+            lost += digit[FULL][key] and not (was_read and digit[used][key])
     return {
         "cpu_ms_mean": round(float(np.mean(per_frame)), 1),
         "cpu_ms_p95": round(float(np.percentile(per_frame, 95)), 1),
         "frames": len(per_frame),
         "read_share": round(read / len(per_frame), 3),
-        "digit_frames": digit,
+        "digit_frames": digits,
         "digit_frames_lost": lost,
     }
 
@@ -121,8 +120,12 @@ def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float) -> 
 def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> list[dict]:
     """Every policy on one set, each protocol: R@1 and cost."""
     runs = []
+    sides = {FULL} | {side for _, side in labelled.values()}
+    texts = {
+        side: {k: [TextBox.from_dict(t) for t in s["read"][str(side)][1]] for k, s in stages.items()} for side in sides
+    }
+    digit = {side: {k: has_digit(t) for k, t in texts[side].items()} for side in sides}
     for label, (stream, side) in labelled.items():
-        reread = {k: [TextBox.from_dict(t) for t in s["read"][str(side)][1]] for k, s in stages.items()}
         for protocol, exclude in protocols:
             result = evaluate(
                 dataset,
@@ -131,7 +134,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> l
                 cache_dir=cache_dir,
                 progress=False,
                 stream=True,
-                stream_texts=reread if side != FULL else None,  # in full: the map's own reading
+                stream_texts=texts[side] if side != FULL else None,  # in full: the map's own reading
             )
             if queries:
                 kept = set(queries)
@@ -145,7 +148,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> l
                     "queries": len(correct),
                     "stream_R@1": round(100 * float(np.mean(correct)), 2),
                     "stream_correct": int(sum(correct)),
-                    **cost(result, stages, side, result["latency_ms"]["fusion"]),
+                    **cost(result, stages, side, result["latency_ms"]["fusion"], digit),
                 }
             )
             print(runs[-1], flush=True)

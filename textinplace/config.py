@@ -174,8 +174,8 @@ class RerankConfig:
             room number's leading digits), so a room number whose hundreds the map never showed still
             points to its floor (:class:`~textinplace.text.floors.FloorEvidence`).
         floor_signs: weight (0-1; 0: off) of a text that reads as a floor sign ("5", "Level 5", "B2")
-            naming a floor of the map, where the map learned nothing else of it
-            (:func:`~textinplace.text.floors.floor_sign`).
+            naming a floor of the map: it points to that floor before what the map's statistics say of
+            it (:func:`~textinplace.text.floors.floor_sign`).
     """
 
     top_k: int = 100

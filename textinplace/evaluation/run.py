@@ -293,7 +293,7 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
-        telling += any(reranker.floor_evidence.tells_floor(t) for t in fused.query_texts)
+        telling += bool(fusion.memory[-1].texts)  # the texts of this frame that tell a floor
     ranking = retrievals[-1].indices[fused.reranked.order]
     single = retrievals[-1].indices[rank_one_frame(reranker, view, retrievals[-1], texts[-1], config.stream)[1].order]
     return (

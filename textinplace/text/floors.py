@@ -232,8 +232,9 @@ class FloorEvidence:
         return evidence
 
     def _points_to(self, fragment: str) -> list[tuple[int, float]]:
-        """The (floor, weight) ``fragment`` points to: one floor, or by a numbering rule its number's floor
-        in each building that follows one (none: it tells nothing)."""
+        """The (floor, weight) ``fragment`` points to: as a floor sign, the floor it names (in each
+        building); else the one floor the map learned; else by a numbering rule its number's floor in each
+        building that follows one (none: it tells nothing)."""
         if self.signs > 0 and (level := floor_sign(fragment)) is not None and (floors := self._numbered(level)):
             return [(floor, self.signs) for floor in floors]
         if fragment in self.floor_of:
