@@ -48,6 +48,12 @@ from textinplace.evaluation.run import evaluate
 from textinplace.synth.dataset import write_walk_streams
 
 TUNE_FLOORS, TEST_FLOORS = {3, 4, 5, 7, 9, -2, -3}, {6, 8, 0, -4}
+IE_SETS = {  # --ie-sets name -> the query set's name, with the gallery it searches
+    "tune": "tune floors (gallery: tune floors)",
+    "test": "test floors (gallery: test floors only)",
+    "test-all": "test floors (gallery: all 11 floors)",
+    "dev": "dev, all 11 floors",
+}
 WINDOW = 5
 ABLATION = {
     "belief alone": {"text_memory_s": 0.0},
@@ -196,10 +202,10 @@ def ie_tower_sets(length: int | None) -> dict[str, Path]:
         import_ie_tower(require(DATA / "ie-tower-dev"), full, window=WINDOW, stream_length=length)
     every = TUNE_FLOORS | TEST_FLOORS
     return {
-        "tune floors (gallery: tune floors)": floor_subset(full, WORK / f"{full.name}-tune", TUNE_FLOORS),
-        "test floors (gallery: test floors only)": floor_subset(full, WORK / f"{full.name}-test", TEST_FLOORS),
-        "test floors (gallery: all 11 floors)": floor_subset(full, WORK / f"{full.name}-test-all", TEST_FLOORS, every),
-        "dev, all 11 floors": full,
+        IE_SETS["tune"]: floor_subset(full, WORK / f"{full.name}-tune", TUNE_FLOORS),
+        IE_SETS["test"]: floor_subset(full, WORK / f"{full.name}-test", TEST_FLOORS),
+        IE_SETS["test-all"]: floor_subset(full, WORK / f"{full.name}-test-all", TEST_FLOORS, every),
+        IE_SETS["dev"]: full,
     }
 
 
@@ -234,6 +240,10 @@ def main() -> None:
     parser.add_argument("--read-policy", default="always", help="StreamConfig.read_policy: always or belief")
     parser.add_argument("--floor-numbering", action="store_true", help="RerankConfig.floor_numbering on")
     parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
+    parser.add_argument(
+        "--floor-signs-mirrored", type=int, default=int(RerankConfig().floor_signs_mirrored), help="0: off, 1: on"
+    )
+    parser.add_argument("--ie-sets", default="tune,test,test-all,dev", help="which IE Tower query sets")
     parser.add_argument("--name", default="streams")
     args = arguments(
         parser, sets="ie_tower,corridor", lengths="4,all", tune=True, sweep=True, grid_points=2, sweep_values=1
@@ -243,7 +253,11 @@ def main() -> None:
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     rows, runs, payload = [], [], {}
     base = replace(floor_vote() if args.floor_vote else StreamConfig(), read_policy=args.read_policy)
-    rerank = RerankConfig(floor_numbering=args.floor_numbering, floor_signs=args.floor_signs)
+    rerank = RerankConfig(
+        floor_numbering=args.floor_numbering,
+        floor_signs=args.floor_signs,
+        floor_signs_mirrored=bool(args.floor_signs_mirrored),
+    )
 
     def add(set_name: str, protocol: str, length: int | None, dataset: Path, exclude: Path | None, cache: Path) -> None:
         """The rows of one set and protocol (the ablation at the first length, else the default)."""
@@ -279,15 +293,18 @@ def main() -> None:
 
     if "ie_tower" in args.sets:
         cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py
-        tune_set = ie_tower_sets(4)["tune floors (gallery: tune floors)"]
+        tune_set = ie_tower_sets(4)[IE_SETS["tune"]]
         if args.tune:
             base, payload["tune_grid"] = tune(tune_set, cache, model, args.grid_points)
             print("chosen", base, flush=True)
         if args.sweep:  # on whole walks, where how fast a belief may change and texts fade matters most
-            whole_walks = ie_tower_sets(None)["tune floors (gallery: tune floors)"]
+            whole_walks = ie_tower_sets(None)[IE_SETS["tune"]]
             payload["sweep"] = sweep(whole_walks, base, cache, model, args.sweep_values)
         for length in lengths:
+            chosen = {IE_SETS[key.strip()] for key in args.ie_sets.split(",")}
             for name, dataset in ie_tower_sets(length).items():
+                if name not in chosen:
+                    continue
                 window = dataset / f"exclude_window{WINDOW}.csv"
                 add(f"IE Tower {name}", "split", length, dataset, None, cache)
                 add(f"IE Tower {name}", f"+-{WINDOW} window", length, dataset, window, cache)
@@ -330,7 +347,11 @@ def main() -> None:
     ]
     payload = {
         "stream_config": vars(base),
-        "rerank_config": {"floor_numbering": args.floor_numbering, "floor_signs": args.floor_signs},
+        "rerank_config": {
+            "floor_numbering": args.floor_numbering,
+            "floor_signs": args.floor_signs,
+            "floor_signs_mirrored": rerank.floor_signs_mirrored,
+        },
         "model": model.text_settings(),
         "command": command(),
         **payload,

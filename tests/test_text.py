@@ -176,3 +176,15 @@ def test_floor_signs_point_a_plaque_the_map_never_showed_to_its_floor():
     assert signs.votes(["0"]) == {} and floor_sign("00") is None  # a bare zero is texture, not a sign
     assert signs.votes(["9"]) == {}  # not a floor of this map
     assert signs.tells_floor("4") and not FloorEvidence(images).tells_floor("4")
+
+
+def test_mirrored_a_bare_number_sign_points_to_its_floor_and_its_basement_alike():
+    from textinplace.text.floors import FloorEvidence, bare_number
+
+    assert [bare_number(t) for t in ("4", "04", "-4", "B4", "L4", "412")] == [True, True, False, False, False, False]
+    images = [(f, (f, 0), [f"X{f}"]) for f in (-4, -2, 2, 3, 4)]
+    mirrored = FloorEvidence(images, signs=1.0, mirrored=True)
+    assert mirrored.votes(["4"]) == {4: 0.5, -4: 0.5}  # basement 4's plaque without its minus
+    assert mirrored.votes(["L4"]) == {4: 1.0} and mirrored.votes(["-4"]) == {-4: 1.0}  # not bare: one floor
+    assert mirrored.votes(["3"]) == {3: 1.0}  # no basement 3 in this map
+    assert FloorEvidence(images, signs=1.0).votes(["4"]) == {4: 1.0}  # off: the floor it names

@@ -468,6 +468,7 @@ class Reranker:
             ((place[0], place, t) for place, t in zip(places, self.database_texts)),
             numbering=config.floor_numbering,
             signs=config.floor_signs,
+            mirrored=config.floor_signs_mirrored,
             levels=names if several else None,
         )
 

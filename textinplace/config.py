@@ -176,6 +176,8 @@ class RerankConfig:
         floor_signs: weight (0-1; 0: off) of a text that reads as a floor sign ("5", "Level 5", "B2")
             naming a floor of the map: it points to that floor before what the map's statistics say of
             it (:func:`~textinplace.text.floors.floor_sign`).
+        floor_signs_mirrored: a bare number read as a floor sign ("4") points to both floor 4 and
+            basement 4 where the map has both, equally (a plaque's "B" or minus is easily lost).
     """
 
     top_k: int = 100
@@ -189,6 +191,7 @@ class RerankConfig:
     floor_weight: float = 0.5
     floor_numbering: bool = False
     floor_signs: float = 1.0
+    floor_signs_mirrored: bool = True
     llm: LLMConfig = field(default_factory=LLMConfig)
 
 

@@ -129,6 +129,12 @@ def floor_sign(text: str) -> int | None:
     return -number if match["below"] else number
 
 
+def bare_number(text: str) -> bool:
+    """Whether ``text`` is a number alone ("4", "04"): as a floor sign it may be floor 4 or basement 4
+    whose "B" or minus the recogniser lost ("-4" on IE Tower's basement 4 also reads "4")."""
+    return text.strip().isdigit() and len(text.strip()) <= 2
+
+
 MIN_NUMBERING_IMAGES = 5  # room numbers the map must show before its numbering rule is trusted
 
 
@@ -172,6 +178,9 @@ class FloorEvidence:
     statistics say of it: a lift lobby's plaque on a floor mapped without it, or a number the map also
     shows elsewhere inside room numbers and misreadings ("8" on floors 0 and 4 of IE Tower).
 
+    With ``mirrored`` too, a bare number ("4", :func:`bare_number`) in a map with both floor 4 and
+    basement 4 points to both, equally: the appearance (the VPR evidence) then tells them apart.
+
     With ``numbering``, the map also learns how its rooms are numbered (the floor minus a room number's
     leading digits, the same for most room numbers it shows); a room number whose leading digits the
     map never shows ("412" where no "4##" was seen) then still points to its floor, weighted by the
@@ -189,10 +198,11 @@ class FloorEvidence:
         min_purity: float = 0.8,
         numbering: bool = False,
         signs: float = 0.0,
+        mirrored: bool = False,
         levels: Mapping[int, tuple[object, int]] | None = None,
     ):
         self.counts = TextCounts(images, fragments)
-        self.min_purity, self.numbering, self.signs = min_purity, numbering, signs
+        self.min_purity, self.numbering, self.signs, self.mirrored = min_purity, numbering, signs, mirrored
         self.floors = {floor for floor, _, _ in self.counts.rows}
         self.levels = levels
         self._floor_at = {name: floor for floor, name in levels.items()} if levels is not None else None
@@ -233,10 +243,14 @@ class FloorEvidence:
 
     def _points_to(self, fragment: str) -> list[tuple[int, float]]:
         """The (floor, weight) ``fragment`` points to: as a floor sign, the floor it names (in each
-        building); else the one floor the map learned; else by a numbering rule its number's floor in each
+        building; a bare number also the basement of that number, when ``mirrored``); else the one floor the map learned; else by a numbering rule its number's floor in each
         building that follows one (none: it tells nothing)."""
-        if self.signs > 0 and (level := floor_sign(fragment)) is not None and (floors := self._numbered(level)):
-            return [(floor, self.signs) for floor in floors]
+        if self.signs > 0 and (level := floor_sign(fragment)) is not None:
+            floors = self._numbered(level)
+            if floors and self.mirrored and level > 0 and bare_number(fragment):
+                floors += self._numbered(-level)
+            if floors:
+                return [(floor, self.signs) for floor in floors]
         if fragment in self.floor_of:
             return [self.floor_of[fragment]]
         if fragment in self.mixed:
