@@ -4,15 +4,15 @@
 
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
-VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``, what a stream does
-today) and the coarse to fine read from a pass at each --coarse side (``StreamConfig.read_coarse_side``).
+VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine read from a pass at each --coarse side (``StreamConfig.read_coarse_side``).
 Stages are cached per frame under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read,
 and how) then answers every query through ``evaluate(stream=True)`` with leave-out evidence, in the
 split and the +-5 window protocol, from the same cached maps as benchmarks/streams.py (the map itself
-is always read in full). Per policy: stream R@1, the share of frames read, the frames whose full read
+is always read in full); the IE Tower tune floors' walks too (their frames are dev's), where the
+``map`` gate's settings were chosen. Per policy: stream R@1, the share of frames read, the frames whose full read
 keeps a digit text that the policy skipped or read without one, and the CPU per frame: the VPR branch
 plus the read it ran (and the fusion), mean and p95 over the streams' frames, against reading every
-frame in full. A single query (no stream) is read in full by every policy: its cost does not change.
+frame in full (round 9's default, the first row). A single query (no stream) is read in full by every policy: its cost does not change.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from common import WORK, arguments, command, markdown_table, write
-from streams import WINDOW, ie_tower_sets
+from streams import IE_SETS, WINDOW, ie_tower_sets
 
 from textinplace.api import Extractor, normalised_texts
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
@@ -41,15 +41,22 @@ FULL = 0  # the read side meaning "in full"
 
 
 def policies(coarse_sides: list[int]) -> dict[str, tuple[StreamConfig, int]]:
-    """Label -> (stream settings, read side): today's default first."""
+    """Label -> (stream settings, read side): reading every frame in full (round 9's default) first,
+    the ``map`` gate (the default) next, then the gate's settings around it and the other policies."""
     base = StreamConfig()
-    out = {"always, in full (today)": (base, FULL)}
+    always = replace(base, read_policy="always")
+    out = {"always, in full (round 9)": (always, FULL)}
+    out[f"map gate (top {base.read_neighbours}, every {base.read_every}; the default)"] = (base, FULL)
+    for neighbours, every in ((1, 8), (2, 8), (3, 8), (5, 4), (10, 8)):
+        gate = replace(base, read_policy="map", read_neighbours=neighbours, read_every=every)
+        out[f"map gate (top {neighbours}, every {every})"] = (gate, FULL)
     for side in coarse_sides:
-        out[f"always, coarse {side} after the first"] = (replace(base, read_coarse_side=side), side)
-    out["belief (read_every 4), in full"] = (replace(base, read_policy="belief"), FULL)
+        out[f"always, coarse {side} after the first"] = (replace(always, read_coarse_side=side), side)
+    out["belief (read_every 4), in full"] = (replace(base, read_policy="belief", read_every=4), FULL)
     out["every 2nd frame, in full"] = (replace(base, read_policy="every", read_every=2), FULL)
     for side in coarse_sides[:1]:
-        out[f"belief, coarse {side}"] = (replace(base, read_policy="belief", read_coarse_side=side), side)
+        out[f"belief, coarse {side}"] = (replace(base, read_policy="belief", read_every=4, read_coarse_side=side), side)
+        out[f"map gate, coarse {side}"] = (replace(base, read_coarse_side=side), side)
     return out
 
 
@@ -169,13 +176,17 @@ def main() -> None:
     out = WORK / "stream_cost"
     out.mkdir(parents=True, exist_ok=True)
     runs = []
-    dataset = ie_tower_sets(4)["dev, all 11 floors"]
+    dataset = ie_tower_sets(4)[IE_SETS["dev"]]
     queries = sorted(p.name for p in (dataset / "queries").iterdir())
     if args.queries:
         queries = sorted(random.Random(0).sample(queries, min(args.queries, len(queries))))
     stages = measure(stream_frames(dataset, queries), [FULL, *sides], out / f"{dataset.name}.json", extractor)
     protocols = [("split", None), (f"+-{WINDOW} window", dataset / f"exclude_window{WINDOW}.csv")]
     cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py and streams.py
+    if not args.queries:  # the gate's settings are chosen on the tune floors (their frames are dev's)
+        tune = ie_tower_sets(4)[IE_SETS["tune"]]
+        tune_protocols = [("split", None), (f"+-{WINDOW} window", tune / f"exclude_window{WINDOW}.csv")]
+        runs += run_set(f"IE Tower {IE_SETS['tune']}", tune, tune_protocols, cache, stages, labelled, None)
     runs += run_set(
         "IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, args.queries and queries
     )
@@ -193,10 +204,10 @@ def main() -> None:
             labelled,
             None,
         )
-    today = {(r["set"], r["protocol"]): r for r in runs if r["policy"] == next(iter(labelled))}
+    always = {(r["set"], r["protocol"]): r for r in runs if r["policy"] == next(iter(labelled))}
     rows = []
     for r in runs:
-        base = today[(r["set"], r["protocol"])]
+        base = always[(r["set"], r["protocol"])]
         rows.append(
             [
                 r["set"],
@@ -212,8 +223,8 @@ def main() -> None:
                 f"{r['digit_frames_lost']} of {r['digit_frames']}",
             ]
         )
-    header = ["set", "protocol", "policy", "queries", "stream R@1", "queries vs today", "CPU ms/frame"]
-    header += ["p95 ms", "x today", "frames read", "digit-text frames skipped or lost"]
+    header = ["set", "protocol", "policy", "queries", "stream R@1", "queries vs always", "CPU ms/frame"]
+    header += ["p95 ms", "x always", "frames read", "digit-text frames skipped or lost"]
     load = os.getloadavg()
     note = (
         f"\n\nOne thread, process CPU time per stage (VPR branch + the read a policy runs + fusion); "

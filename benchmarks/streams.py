@@ -237,7 +237,7 @@ def main() -> None:
     parser.add_argument("--grid-points", type=int, default=0, help="--tune: the first N grid points (0: all)")
     parser.add_argument("--sweep-values", type=int, default=0, help="--sweep: the first N values each (0: all)")
     parser.add_argument("--floor-vote", action="store_true", help="the floor-vote settings (common.floor_vote)")
-    parser.add_argument("--read-policy", default="always", help="StreamConfig.read_policy: always or belief")
+    parser.add_argument("--read-policy", default=StreamConfig().read_policy, help="StreamConfig.read_policy")
     parser.add_argument("--floor-numbering", action="store_true", help="RerankConfig.floor_numbering on")
     parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
     parser.add_argument(

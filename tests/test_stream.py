@@ -207,6 +207,20 @@ def test_the_belief_read_policy_skips_frames_while_sure_and_reads_after_a_floor_
         StreamConfig(read_policy="never")
 
 
+def test_the_map_read_policy_reads_where_the_nearest_map_images_show_a_number():
+    reranker, view = twin_map()  # place 0 shows its floor's door plate, places 1 and 2 none
+    fusion = StreamFusion(reranker, view, StreamConfig(read_policy="map", read_neighbours=2, read_every=3))
+    assert fusion.wants_text(retrieval(1, favour_floor=4))  # a stream's first frame is read
+    fusion.observe("f4-0", 0.0, retrieval(1, favour_floor=4), [])
+    assert not fusion.wants_text(retrieval(1, favour_floor=4))  # no plate near: the gate stays shut
+    fusion.observe("f4-1", 1.0, retrieval(1, favour_floor=4), [], read=False)
+    assert fusion.wants_text(retrieval(0, favour_floor=5))  # the nearest images show "501" / "401": read
+    fusion.observe("f4-2", 2.0, retrieval(2, favour_floor=4), [], read=False)
+    assert fusion.wants_text(retrieval(2, favour_floor=4))  # a third unread would exceed read_every - 1
+    with pytest.raises(ValueError, match="read_neighbours"):
+        StreamConfig(read_policy="map", read_neighbours=0)
+
+
 def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localizer, monkeypatch):
     from textinplace.api import Extractor
 

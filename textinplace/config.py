@@ -16,7 +16,7 @@ ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
 NormalisationName = Literal["half", "imagenet"]
 AlternativesName = Literal["frame", "fused"]
-ReadPolicyName = Literal["always", "every", "belief"]
+ReadPolicyName = Literal["always", "every", "belief", "map"]
 
 
 @dataclass(frozen=True)
@@ -280,12 +280,16 @@ class StreamConfig:
             ``every``: every ``read_every``-th frame (and a stream's first; carried texts fill the gaps),
             or ``belief``: not while the floor belief is at least ``read_confidence`` and the frame's own
             VPR top-1 lies on the believed floor, but at least every ``read_every``-th frame (a stream's
-            first frame, and any frame after an uncertain or changing belief, are read).
+            first frame, and any frame after an uncertain or changing belief, are read), or ``map``: only
+            when one of the frame's ``read_neighbours`` nearest map images shows a text the re-ranking
+            uses (with the digits filter: a number), but at least every ``read_every``-th frame: where
+            the map shows no door plate, the frame is unlikely to show one (a stream's first is read).
         read_confidence: with ``belief``, the belief at or above which a frame may go unread.
         read_coarse_side: 0, or a stream reads its frames after the first coarse to fine: a detector pass
             at this side finds the text regions and the model's detector side reads only them (the map
             and single frames are read as the model says).
-        read_every: with ``every`` and ``belief``, the longest run of frames between two read ones (1: read
+        read_neighbours: with ``map``, how many of the frame's retrieved map images (best first) decide.
+        read_every: with ``every``, ``belief`` and ``map``, the longest run of frames between two read ones (1: read
             every frame).
         frame_interval_s: the time step assumed for a frame pushed without a timestamp.
         max_frames: frames kept per stream (bounds the state).
@@ -303,9 +307,10 @@ class StreamConfig:
     sequence_weight: float = 0.0
     sequence_radius_m: float = 15.0
     first_frame_belief: bool = False
-    read_policy: ReadPolicyName = "always"
+    read_policy: ReadPolicyName = "map"
     read_confidence: float = 0.9
-    read_every: int = 4
+    read_every: int = 8
+    read_neighbours: int = 5
     read_coarse_side: int = 0
     frame_interval_s: float = 1.0
     max_frames: int = 16
@@ -313,8 +318,10 @@ class StreamConfig:
     def __post_init__(self):
         if self.alternatives not in ("frame", "fused"):
             raise ValueError(f"stream alternatives {self.alternatives!r}: choose frame or fused")
-        if self.read_policy not in ("always", "every", "belief"):
-            raise ValueError(f"stream read_policy {self.read_policy!r}: choose always, every or belief")
+        if self.read_policy not in ("always", "every", "belief", "map"):
+            raise ValueError(f"stream read_policy {self.read_policy!r}: choose always, every, belief or map")
+        if self.read_neighbours < 1:
+            raise ValueError(f"stream read_neighbours must be at least 1, got {self.read_neighbours}")
         if self.read_every < 1:
             raise ValueError(f"stream read_every must be at least 1, got {self.read_every}")
         if self.read_coarse_side < 0:

@@ -19,7 +19,8 @@ consistency; that score picks the answer, and the list goes on with the frame's 
 texts that tell a floor in this map are carried ("0" misread on texture, "EXIT 2" seen on every floor
 are not). With ``read_policy="every"`` only every n-th frame is read; with ``"belief"`` a frame is read
 only while the belief is unsure, the frame's VPR disagrees with it, or ``read_every`` frames have gone
-unread (:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first are read
+unread; with ``"map"`` only where the frame's nearest map images show a text the re-ranking uses
+(:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first are read
 coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side).
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
@@ -124,12 +125,16 @@ class StreamFusion:
         """Whether the next frame, with this (K,) ``retrieval``, should be read (``config.read_policy``):
         always; with ``every``, every ``read_every``-th frame; with ``belief``, unless the belief so far is
         at least ``read_confidence``, the frame's VPR top-1 lies on the believed floor and fewer than
-        ``read_every`` - 1 frames went unread."""
+        ``read_every`` - 1 frames went unread; with ``map``, when one of its ``read_neighbours`` nearest
+        map images shows a text the re-ranking uses (or ``read_every`` - 1 frames went unread)."""
         config = self.config
         if config.read_policy == "always" or not self.memory or self.unread + 1 >= config.read_every:
             return True
         if config.read_policy == "every":
             return False
+        if config.read_policy == "map":
+            nearest = retrieval.indices[: config.read_neighbours]
+            return any(self.reranker.database_texts[i] for i in nearest)
         believed = int(np.argmax(self.belief))
         if self.belief[believed] < config.read_confidence or not len(retrieval.indices):
             return True
