@@ -50,9 +50,13 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-def start_service(map_dir: Path, workers: int, log: Path) -> tuple[subprocess.Popen, str]:
+def start_service(
+    map_dir: Path, workers: int, log: Path, options: tuple[str, ...] = ()
+) -> tuple[subprocess.Popen, str]:
+    """``textinplace serve MAP_DIR`` (with ``options``) on a free loopback port, once /healthz answers."""
     port = free_port()
     command = [str(TEXTINPLACE), "serve", str(map_dir), "--port", str(port), "--workers", str(workers), "--queue", "16"]
+    command += options
     with log.open("wb") as output:
         process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"

@@ -4,15 +4,17 @@
 
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
-VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine read from a pass at each --coarse side (``StreamConfig.read_coarse_side``).
-Stages are cached per frame under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read,
-and how) then answers every query through ``evaluate(stream=True)`` with leave-out evidence, in the
-split and the +-5 window protocol, from the same cached maps as benchmarks/streams.py (the map itself
-is always read in full); the IE Tower tune floors' walks too (their frames are dev's), where the
-``map`` gate's settings were chosen. Per policy: stream R@1, the share of frames read, the frames whose full read
-keeps a digit text that the policy skipped or read without one, and the CPU per frame: the VPR branch
-plus the read it ran (and the fusion), mean and p95 over the streams' frames, against reading every
-frame in full (round 9's default, the first row). A single query (no stream) is read in full by every policy: its cost does not change.
+VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine
+read from a pass at each --coarse side (``StreamConfig.read_coarse_side``). Stages are cached per frame
+under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read, and how) then answers every
+query through ``evaluate(stream=True)`` with leave-out evidence, in the split and the +-5 window
+protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
+the IE Tower tune floors' walks too (their frames are dev's), where the ``map`` gate's settings were
+chosen. Per policy: stream R@1, the share of frames read, the frames whose full read keeps a digit text
+that the policy skipped or read without one, and the CPU per frame: the VPR branch plus the read it
+ran (and the fusion), mean and p95 over the streams' frames, against reading every frame in full
+(round 9's default, the first row). A single query (no stream) is read in full by every policy: its
+cost does not change.
 """
 
 from __future__ import annotations

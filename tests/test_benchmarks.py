@@ -34,6 +34,7 @@ RUNS: dict[str, tuple[str, set[str]]] = {
     "scale.py": ("scale_smoke.json", {"machine", "size", "recall", "recall_flat", "removal"}),
     "runtimes.py": ("runtimes.json", {"machine", "input", "runs", "cpu_flags"}),
     "serving.py": ("serving.json", {"machine", "map_images", "levels", "cli_seconds", "memory_peak_mb"}),
+    "serving_streams.py": ("serving_streams.json", {"machine", "map_images", "walks", "phases", "command"}),
     "stream_cost.py": ("stream_cost.json", {"machine", "runs", "load_average", "command"}),
     "streams.py": ("streams.json", {"machine", "stream_config", "tune_grid", "sweep", "runs"}),
     "synthetic.py": ("synthetic_smoke.json", {"machine", "preset", "render_s", "runs"}),

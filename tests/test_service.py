@@ -183,6 +183,20 @@ def test_a_stream_carries_its_floor_belief_until_it_is_dropped(client):
     assert client.post("/v1/localize", params={"stream": "../x"}, files={"image": query_jpeg(0, 1)}).status_code == 422
 
 
+def test_a_served_stream_reads_its_frames_as_its_read_policy_says(built, tmp_path):
+    reads, floors = [], []
+    with running_service(built[1], tmp_path / "log.txt", "--read-policy", "every") as service:
+        with service.client() as client:
+            for timestamp in (0.0, 1.0, 2.0):
+                params = {"stream": "robot-2", "timestamp": timestamp}
+                answer = client.post("/v1/localize", params=params, files={"image": query_jpeg(0, 2)}).json()
+                reads.append(answer["seconds"].get("sts", 0.0) > 0)
+                floors.append(answer["floor"])
+            single = client.post("/v1/localize", files={"image": query_jpeg(0, 2)}).json()
+    assert reads == [True, False, False] and floors == [2, 2, 2]  # the first read, then every 8th frame
+    assert single["seconds"]["sts"] > 0 and "201" in single["query_texts"]  # one photo is always read
+
+
 def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path):
     localizer = Localizer(copy_map(built[1], tmp_path / "map"))
     stream = Stream(localizer)

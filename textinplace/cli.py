@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig, ServiceConfig
+from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig, ServiceConfig, StreamConfig
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
@@ -38,6 +38,10 @@ IndexKind = Annotated[
     typer.Option("--index", help="map index: flat (exact), ivfpq or hnsw (compressed codes, exact re-ranking)"),
 ]
 CodeBytes = Annotated[int, typer.Option(help="ivfpq/hnsw: bytes of PQ code per image")]
+ReadPolicy = Annotated[
+    str,
+    typer.Option(help="streams: when a frame is read: map (where the map shows a number near), always, every, belief"),
+]
 StreamLength = Annotated[
     str, typer.Option(help="frames before each query in streams.csv: a number (0: no streams) or all (the walk so far)")
 ]
@@ -45,6 +49,7 @@ StreamLength = Annotated[
 DEFAULTS = ModelConfig()
 RERANK = RerankConfig()
 INDEX = IndexConfig()
+STREAM = StreamConfig()
 DEFAULT_FILTERS = ",".join(RERANK.filters)
 
 
@@ -82,6 +87,11 @@ def _filters(filters: str) -> tuple[str, ...]:
 
 def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankConfig:
     return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
+
+
+def _stream(read_policy: str) -> StreamConfig:
+    """``--read-policy``: the stream settings with that policy (a bad name: a clear error)."""
+    return StreamConfig(read_policy=read_policy)
 
 
 def _stream_length(value: str) -> int | None:
@@ -295,6 +305,7 @@ def localize(
     floor: FloorOpt = None,
     floor_height: Annotated[float | None, typer.Option(help="ground truth and answers: metres per floor")] = None,
     floors: FloorsCsv = None,
+    read_policy: ReadPolicy = STREAM.read_policy,
 ) -> None:
     """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts.
 
@@ -304,7 +315,7 @@ def localize(
     from textinplace.api import Localizer
     from textinplace.recordings.bags import is_bag
 
-    localizer = _run(Localizer, map_dir, _rerank(k, filters, score, fix_confusions))
+    localizer = _run(Localizer, map_dir, _rerank(k, filters, score, fix_confusions), _run(_stream, read_policy))
     if stream and len(images) == 1 and is_bag(images[0]):
         truth = pose_topic or tf
         options = {"camera_yaw_deg": camera_yaw, "threshold_m": threshold, "reset_gap_s": reset_gap, "top": top}
@@ -880,6 +891,7 @@ def serve(
     queue: Annotated[int, typer.Option(min=0, help="requests that may wait; beyond, 503")] = SERVICE.queue,
     max_upload_mb: Annotated[float, typer.Option(min=0.001, help="largest upload (413)")] = SERVICE.max_upload_mb,
     floor_height: Annotated[float, typer.Option(help="metres per floor (the pose's z)")] = SERVICE.floor_height_m,
+    read_policy: ReadPolicy = STREAM.read_policy,
 ) -> None:
     """Serve MAPS over HTTP: POST /v1/localize, POST and DELETE /v1/images, GET /v1/map, /metrics, a page at /;
     with several maps, GET /v1/maps and /v1/maps/{name}/... (the plain routes use the first)."""
@@ -887,7 +899,13 @@ def serve(
 
     token = _run(read_token, token_file)
     config = ServiceConfig(
-        host=host, port=port, workers=workers, queue=queue, max_upload_mb=max_upload_mb, floor_height_m=floor_height
+        host=host,
+        port=port,
+        workers=workers,
+        queue=queue,
+        max_upload_mb=max_upload_mb,
+        floor_height_m=floor_height,
+        stream=_run(_stream, read_policy),
     )
     _run(check_binding, config.host, token)  # before the networks are imported
 

@@ -460,6 +460,7 @@ class ServiceConfig:
         unknown_variance: the variance of the angles the map does not know (roll, pitch; yaw without headings).
         max_streams: streams kept at once; the least recently used is dropped beyond.
         thumbnail_side: the longer side of the map thumbnails the page shows (px).
+        stream: how the service's streams are fused and read (:class:`StreamConfig`).
     """
 
     host: str = "127.0.0.1"
@@ -475,6 +476,7 @@ class ServiceConfig:
     unknown_variance: float = 1e6
     max_streams: int = 64
     thumbnail_side: int = 320
+    stream: StreamConfig = field(default_factory=StreamConfig)
 
     @property
     def max_upload_bytes(self) -> int:

@@ -190,16 +190,23 @@ class Runtime:
         Image.fromarray(small).save(buffer, format="JPEG", quality=85)
         return buffer.getvalue(), small.shape[1] / image.shape[1]
 
-    def _extract(self, upload: Upload) -> tuple[DecodedImage, Extraction]:
+    def _decode(self, upload: Upload) -> tuple[DecodedImage, float]:
+        """The upload's image and the seconds its decoding took."""
         start = time.perf_counter()
         image = decode_upload(upload, self.config.max_pixels)
-        decoded = time.perf_counter() - start
+        return image, time.perf_counter() - start
+
+    def _extract(self, upload: Upload) -> tuple[DecodedImage, Extraction]:
+        image, decoded = self._decode(upload)
         extraction = self.localizer.extractor(image.pixels)
         extraction.seconds = {"decode": decoded, **extraction.seconds}
         return image, extraction
 
     def _localize(self, upload: Upload, options: LocalizeOptions, stamp: float) -> LocalizeAnswer:
-        _, extraction = self._extract(upload)
+        if options.stream is None:
+            _, extraction = self._extract(upload)
+        else:
+            image, decoded = self._decode(upload)  # the stream extracts it: its read policy decides what is read
         if not self.localizer.records:
             raise HTTPException(status.HTTP_409_CONFLICT, "the map is empty; add images with POST /v1/images first")
         name = upload.filename or "<upload>"
@@ -208,7 +215,9 @@ class Runtime:
         else:
             lock, stream = self.streams.get(options.stream)
             with lock:
-                pushed = stream.push(extraction, options.timestamp, name, options.top)
+                pushed = stream.push(image.pixels, options.timestamp, name, options.top)
+            if pushed is not None:
+                pushed.seconds = {"decode": decoded, **pushed.seconds}
             if pushed is None:
                 raise HTTPException(
                     status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -301,7 +310,7 @@ async def start(maps: dict[str, Path], config: ServiceConfig, metrics: Metrics) 
         store = MapStore.open(map_dir)
         fingerprint = store.fingerprint
         store.close()
-        localizer = Localizer(map_dir, extractor=extractors.get(fingerprint))
+        localizer = Localizer(map_dir, stream=config.stream, extractor=extractors.get(fingerprint))
         extractors.setdefault(fingerprint, localizer.extractor)
         return localizer
 

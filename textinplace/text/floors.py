@@ -243,8 +243,9 @@ class FloorEvidence:
 
     def _points_to(self, fragment: str) -> list[tuple[int, float]]:
         """The (floor, weight) ``fragment`` points to: as a floor sign, the floor it names (in each
-        building; a bare number also the basement of that number, when ``mirrored``); else the one floor the map learned; else by a numbering rule its number's floor in each
-        building that follows one (none: it tells nothing)."""
+        building; a bare number also the basement of that number, when ``mirrored``); else the one floor
+        the map learned; else by a numbering rule its number's floor in each building that follows one
+        (none: it tells nothing)."""
         if self.signs > 0 and (level := floor_sign(fragment)) is not None:
             floors = self._numbered(level)
             if floors and self.mirrored and level > 0 and bare_number(fragment):

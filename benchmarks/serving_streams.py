@@ -1,0 +1,187 @@
+"""The service with streams (issue 26): answers per second for one client that posts IE Tower dev walks
+frame by frame (``POST /v1/localize?stream=ID``), reading every frame against the map gate (the default),
+each on a quiet machine and beside one busy process, side by side in one run.
+
+    TEXTINPLACE_WORK=runs/benchmarks python benchmarks/serving_streams.py [--walks 24] [--policies always,map]
+
+The walks are IE Tower dev's 4-frame streams and their queries, one per video (a seeded sample). The
+served map is the dev gallery without every image those walks' frames may not retrieve (each frame's
++-5 window of its own video, the frames themselves): what a robot's map of the other places holds, so
+that no frame is answered with itself and the gate cannot look up the frame's own reading. Per policy
+and load: answers per second (frames / wall time of the whole sequence), the latency per frame (p50,
+p95), the service process's CPU per frame, the frames read, the queries' floor R@1 and the queries whose
+answer differs from reading every frame on the quiet machine. The service runs with one worker and one
+thread (``TEXTINPLACE_THREADS=1``); the busy process is ``python -c "while True: pass"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import random
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+from common import WORK, arguments, command, markdown_table, write
+from serving import load_average, start_service
+from streams import IE_SETS, WINDOW, ie_tower_sets
+
+from textinplace.api import build_map
+from textinplace.config import ModelConfig, StreamConfig
+from textinplace.datasets.layout import parse_pose, read_streams
+from textinplace.mapstore import MapStore
+
+TEXTINPLACE = Path(sys.executable).with_name("textinplace")
+
+
+def sample_walks(dataset: Path, count: int) -> list[tuple[str, list[tuple[str, float]]]]:
+    """``count`` walks, one per video (seeded): (query key, [(side/key, timestamp s)] its frames then itself)."""
+    streams = read_streams(dataset)
+    by_video: dict[str, str] = {}
+    for query in sorted(streams):
+        by_video.setdefault(query.rsplit("_frame_", 1)[0], query)
+    chosen = sorted(random.Random(0).sample(sorted(by_video.values()), min(count, len(by_video))))
+    walks = []
+    for query in chosen:
+        frames = streams[query]
+        last = max(frames.seconds) + 1.0
+        timed = [(f"{side}/{key}", last - s) for (side, key), s in zip(frames.frames, frames.seconds)]
+        walks.append((query, [*timed, (f"queries/{query}", last)]))
+    return walks
+
+
+def served_map(dataset: Path, walks, out: Path) -> tuple[Path, int]:
+    """A copy of the dataset's cached map (built when absent) without the images the walks' frames may not
+    retrieve; (its folder, the images it holds)."""
+    model = ModelConfig()
+    target = out / f"map-{model.fingerprint()}-{len(walks)}"
+    if not target.is_dir():
+        cached = WORK / "ie-tower" / ".textinplace" / f"database-{model.fingerprint()}"
+        partial = target.with_name(target.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        if cached.is_dir():
+            shutil.copytree(cached, partial)
+        else:
+            build_map(dataset / "database", partial, model, progress=False)
+        names = {key.split("/", 1)[1] for _, frames in walks for key, _ in frames}
+        with (dataset / f"exclude_window{WINDOW}.csv").open(newline="") as handle:
+            left_out = {row["database_name"] for row in csv.DictReader(handle) if row["query_name"] in names}
+        store = MapStore.open(partial)
+        keys = {r.key for r in store.records()}
+        store.remove(sorted((left_out | names) & keys), "serving_streams: the sampled walks' exclusions")
+        store.close()
+        partial.rename(target)
+    store = MapStore.open(target)
+    images = len(store.records())
+    store.close()
+    return target, images
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (/proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def post_walks(url: str, dataset: Path, walks, pid: int) -> dict:
+    """Every walk's frames in order, one stream each, from one client: timings, reads and query answers."""
+    latencies, read, answers = [], 0, {}
+    with httpx.Client(base_url=url, timeout=300) as session:
+        session.post("/v1/localize", files={"image": ("w.jpg", (dataset / walks[0][1][0][0]).read_bytes())})  # warm
+        frames = [(f"walk{n}", key, t) for n, (_, timed) in enumerate(walks) for key, t in timed]
+        images = {key: (dataset / key).read_bytes() for _, key, _ in frames}
+        cpu_before, began = cpu_seconds(pid), time.perf_counter()
+        for stream, key, timestamp in frames:
+            start_s = time.perf_counter()
+            response = session.post(
+                "/v1/localize",
+                params={"stream": stream, "timestamp": timestamp},
+                files={"image": (Path(key).name, images[key])},
+            )
+            latencies.append(time.perf_counter() - start_s)
+            response.raise_for_status()
+            answer = response.json()
+            read += answer["seconds"].get("sts", 0.0) > 0
+            if key.startswith("queries/"):
+                answers[key.split("/", 1)[1]] = answer["floor"]
+        wall, cpu = time.perf_counter() - began, cpu_seconds(pid) - cpu_before
+    ms = 1000 * np.array(latencies)
+    return {
+        "frames": len(frames),
+        "answers_per_s": round(len(frames) / wall, 2),
+        "p50_ms": round(float(np.percentile(ms, 50)), 1),
+        "p95_ms": round(float(np.percentile(ms, 95)), 1),
+        "cpu_ms_per_frame": round(1000 * cpu / len(frames), 1),
+        "frames_read": read,
+        "answers": answers,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--walks", type=int, default=24, help="walks posted (one per video)")
+    parser.add_argument("--policies", default=f"always,{StreamConfig().read_policy}", help="read policies compared")
+    parser.add_argument("--name", default="serving_streams")
+    args = arguments(parser, walks=2)
+    os.environ.setdefault("TEXTINPLACE_THREADS", "1")
+    out = WORK / "serving_streams"
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = ie_tower_sets(4)[IE_SETS["dev"]]
+    walks = sample_walks(dataset, args.walks)
+    map_dir, images = served_map(dataset, walks, out)
+    truth = {query: parse_pose(query).floor for query, _ in walks}
+    phases = []
+    for busy in (False, True):
+        for policy in args.policies.split(","):
+            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+            process, url = start_service(map_dir, 1, out / "service.log", ("--read-policy", policy))
+            try:
+                load = load_average()
+                result = post_walks(url, dataset, walks, process.pid)
+            finally:
+                process.terminate()
+                process.wait(60)
+                if spinner is not None:
+                    spinner.kill()
+            phases.append({"policy": policy, "busy": busy, "load_average": load, **result})
+            print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
+    base = phases[0]
+    rows = []
+    for phase in phases:
+        idle = next(p for p in phases if p["policy"] == phase["policy"] and not p["busy"])
+        correct = sum(phase["answers"][q] == truth[q] for q in truth)
+        differ = sum(phase["answers"][q] != base["answers"][q] for q in truth)
+        rows.append(
+            [
+                phase["policy"],
+                "one busy process" if phase["busy"] else "quiet",
+                phase["frames"],
+                phase["answers_per_s"],
+                round(phase["answers_per_s"] / base["answers_per_s"], 2),
+                phase["p50_ms"],
+                phase["p95_ms"],
+                round(phase["p50_ms"] / idle["p50_ms"], 2),
+                phase["cpu_ms_per_frame"],
+                f"{phase['frames_read']} of {phase['frames']}",
+                f"{round(100 * correct / len(truth), 1)} ({correct} of {len(truth)})",
+                differ,
+            ]
+        )
+    header = ["read policy", "machine", "frames", "answers/s", "x always, quiet", "p50 ms", "p95 ms"]
+    header += ["p50 x quiet", "service CPU ms/frame", "frames read", "query floor R@1", "answers differing"]
+    note = (
+        f"\n\n{len(walks)} walks of 5 frames, one client, one worker, one thread; the served map holds {images} "
+        f"images (the walks' exclusions removed). `{command()}`"
+    )
+    payload = {"map_images": images, "walks": [q for q, _ in walks], "phases": phases, "command": command()}
+    write(args.name, payload, markdown_table(header, rows) + note)
+
+
+if __name__ == "__main__":
+    main()
