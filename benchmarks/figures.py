@@ -1,7 +1,7 @@
 """The figures of README.md and RESULTS.md, drawn from the results JSON already under benchmarks/results/
 (nothing is measured again), and a screenshot of the service's page answering a photo.
 
-    python benchmarks/figures.py                 # docs/img/{recall_stream,floor_belief,latency,scale}.png
+    python benchmarks/figures.py                 # docs/img/{recall_stream,floor_belief,latency,stream_cost,scale}.png
     python benchmarks/figures.py --screenshot    # the same, and docs/img/page.png (Debian's chromium)
     python benchmarks/figures.py --smoke         # the same figures into SMOKE/results/figures, not docs/img
 
@@ -42,6 +42,7 @@ SOURCES = {
     "demo_walks_eval.json": "textinplace synth runs/synth/demo-traj --preset demo --seed 0 --trajectories && "
     "textinplace eval runs/synth/demo-traj --stream --json benchmarks/results/demo_walks_eval.json",
     "latency.json": "python benchmarks/latency.py --images 40 --det-sides 640,960",
+    "stream_cost.json": "python benchmarks/stream_cost.py --synthetic runs/synth/demo-traj --coarse 480,320",
     "scale.json": "python benchmarks/scale.py --size N --index flat|ivfpq|hnsw --json RUN.json (N = 10000, 100000,"
     " 1000000), then python benchmarks/scale.py --collect RUN.json ...",
 }
@@ -115,6 +116,49 @@ def floor_belief(evaluation: dict, query: str = WALK_QUERY):
     return figure
 
 
+def stream_cost(results: dict):
+    """Stream R@1 against the CPU per frame of each read policy (results/stream_cost.json): IE Tower dev in
+    both protocols and the rendered demo walks; reading every frame and the default marked."""
+    panels = [(DEV, "split"), (DEV, "+-5 window"), ("rendered walks demo-traj", "trajectories")]
+    figure, axes = plt.subplots(1, 3, figsize=(10, 3.4))
+    for axis, (name, protocol) in zip(axes, panels):
+        rows = [r for r in results["runs"] if r["set"] == name and r["protocol"] == protocol]
+        half = next(r["cpu_ms_mean"] for r in rows if r["policy"].startswith("always, in full")) / 2
+        axis.axvline(half, color="#bbbbbb", linestyle="--", linewidth=0.8)
+        axis.annotate(
+            "half",
+            (half, 0),
+            xycoords=("data", "axes fraction"),
+            fontsize=7,
+            xytext=(2, 3),
+            textcoords="offset points",
+            color="#888888",
+        )
+        for row in rows:
+            always, default = row["policy"].startswith("always, in full"), "the default" in row["policy"]
+            colour = "#08519c" if default else "#d94801" if always else "#999999"
+            axis.scatter(row["cpu_ms_mean"], row["stream_R@1"], s=40 if always or default else 18, color=colour)
+            if always or default:
+                label = "every frame in full" if always else "map gate (default)"
+                axis.annotate(
+                    label,
+                    (row["cpu_ms_mean"], row["stream_R@1"]),
+                    fontsize=7,
+                    ha="right",
+                    xytext=(-4, 6 if always else -10),
+                    textcoords="offset points",
+                    color=colour,
+                )
+        axis.set_xlim(0.4 * half, 2.15 * half)
+        axis.set_title(f"{'IE Tower dev' if name == DEV else 'rendered demo walks'}, {protocol}", fontsize=9)
+        axis.set_xlabel("CPU ms per frame (one thread)", fontsize=8)
+        axis.tick_params(labelsize=7)
+    axes[0].set_ylabel("stream R@1 (4 frames)", fontsize=8)
+    figure.suptitle("Read policies: answers against cost (grey: the other policies of the table)", fontsize=9)
+    figure.tight_layout()
+    return figure
+
+
 def latency(results: dict):
     """Milliseconds per query by stage and in all, per image size, backbone and detector side
     (results/latency.json; an effnet query's two branches run side by side, so its total is about the
@@ -181,6 +225,7 @@ FIGURES = {
     "recall_stream": (recall_stream, "streams.json"),
     "floor_belief": (floor_belief, "demo_walks_eval.json"),
     "latency": (latency, "latency.json"),
+    "stream_cost": (stream_cost, "stream_cost.json"),
     "scale": (scale, "scale.json"),
 }
 
