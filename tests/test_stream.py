@@ -235,6 +235,16 @@ def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localize
     assert [a.seconds["sts"] == 0.0 for a in [first, *answers]].count(True) == 8 - len(reads)
 
 
+def test_a_gated_stream_searches_the_map_once_per_frame(localizer, monkeypatch):
+    searches = []
+    retrieve = Localizer.retrieve
+    monkeypatch.setattr(Localizer, "retrieve", lambda self, *args: searches.append(1) or retrieve(self, *args))
+    stream = Stream(localizer, StreamConfig(read_policy="map"))
+    answers = [stream.push(draw_place(0, 2, jitter=6), float(t)) for t in range(3)]
+    assert len(searches) == 3 and all(a.floor == 2 for a in answers)  # the gate's search answers the frame
+    assert all(a.seconds["retrieval"] > 0 for a in answers)
+
+
 def test_a_stream_reads_its_frames_after_the_first_coarse_to_fine(localizer, monkeypatch):
     from textinplace.text.spotter import TextSpotter
 

@@ -280,9 +280,10 @@ class Stream:
         except (ImageLoadError, ValueError) as error:
             warnings.warn(f"{name}: skipped ({error}); the stream goes on", stacklevel=2)
             return None
-        read = True
+        read, searched = True, None
         if deferred:  # the VPR branch first: its retrieval decides whether the frame is read
-            read = self.fusion.wants_text(self.localizer.retrieve(extraction.descriptor, exclude))
+            searched = self._search(extraction.descriptor, exclude)
+            read = self.fusion.wants_text(searched[1])
             if read:
                 extraction = self.localizer.extractor.read(image, extraction, coarse)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
@@ -290,12 +291,13 @@ class Stream:
                 renumbering = self.localizer.renumbering(self._records)
                 self.fusion.follow(self.localizer.reranker, self.localizer.floor_view, renumbering)
                 self._records = self.localizer.records
-            start = time.perf_counter()
-            retrieval = self.localizer.retrieve(extraction.descriptor, exclude)
+            if searched is None or searched[0] is not self.localizer.reranker:  # none yet, or the map changed
+                searched = self._search(extraction.descriptor, exclude)
+            _, retrieval, retrieval_s = searched
             retrieved = time.perf_counter()
             left_out = self.localizer.reranker.without(exclude) if exclude else None  # learned without them too
             fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts, left_out, read)
-            seconds = {"retrieval": retrieved - start, "fusion": time.perf_counter() - retrieved}
+            seconds = {"retrieval": retrieval_s, "fusion": time.perf_counter() - retrieved}
             return self.localizer.answer(
                 name,
                 extraction,
@@ -307,6 +309,14 @@ class Stream:
                 seconds,
                 fused.support,
             )
+
+    def _search(self, descriptor: np.ndarray, exclude: Collection[int]) -> tuple[Reranker, Retrieval, float]:
+        """(the map's re-ranker at the search, the (K,) top-K of a (D,) descriptor, seconds), under the map's
+        lock: a search kept while the map's re-ranker is the same one answers the frame without a second."""
+        with self.localizer.lock:
+            start = time.perf_counter()
+            reranker, retrieval = self.localizer.reranker, self.localizer.retrieve(descriptor, exclude)
+            return reranker, retrieval, time.perf_counter() - start
 
 
 def _image(frame: np.ndarray | str | Path) -> np.ndarray:
