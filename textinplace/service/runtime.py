@@ -216,8 +216,6 @@ class Runtime:
             lock, stream = self.streams.get(options.stream)
             with lock:
                 pushed = stream.push(image.pixels, options.timestamp, name, options.top)
-            if pushed is not None:
-                pushed.seconds = {"decode": decoded, **pushed.seconds}
             if pushed is None:
                 raise HTTPException(
                     status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -225,6 +223,7 @@ class Runtime:
                     f"or reset the stream (DELETE /v1/streams/{options.stream})",
                 )
             localization = pushed
+            localization.seconds = {"decode": decoded, **localization.seconds}
         self.metrics.observe_stages(localization.seconds)
         return self._answer(localization, options, stamp)
 
