@@ -1,6 +1,6 @@
 """Stream cost (issue 26): the CPU a stream spends per frame by read policy, beside its answers.
 
-    python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj] [--coarse 480,320] [--queries 0]
+    python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj] [--coarse 480,320] [--whole-walks]
 
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
@@ -10,11 +10,12 @@ under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read, and
 query through ``evaluate(stream=True)`` with leave-out evidence, in the split and the +-5 window
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
 the IE Tower tune floors' walks too (their frames are dev's), where the ``map`` gate's settings were
-chosen. Per policy: stream R@1, the share of frames read, the frames whose full read keeps a digit text
-that the policy skipped or read without one, and the CPU per frame: the VPR branch plus the read it
-ran (and the fusion), mean and p95 over the streams' frames, against reading every frame in full
-(round 9's default, the first row). A single query (no stream) is read in full by every policy: its
-cost does not change.
+chosen; with --whole-walks also every query's walk so far (a robot's stream: IE Tower's 17 frames on
+average), where a stream's first frame, always read in full, weighs less. Per policy: stream R@1, the
+share of frames read, the frames whose full read keeps a digit text that the policy skipped or read
+without one, and the CPU per frame: the VPR branch plus the read it ran (and the fusion), mean and p95
+over the streams' frames, against reading every frame in full (round 9's default, the first row). A
+single query (no stream) is read in full by every policy: its cost does not change.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 from common import WORK, arguments, command, markdown_table, write
-from streams import IE_SETS, WINDOW, ie_tower_sets
+from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
 from textinplace.api import Extractor, normalised_texts
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
@@ -169,8 +170,9 @@ def main() -> None:
     parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
     parser.add_argument("--coarse", default="480,320", help="coarse to fine first-pass sides to compare")
     parser.add_argument("--queries", type=int, default=0, help="a seeded sample of IE Tower queries (0: all)")
+    parser.add_argument("--whole-walks", action="store_true", help="also every walk so far (IE Tower, --synthetic)")
     parser.add_argument("--name", default="stream_cost")
-    args = arguments(parser, coarse="320", queries=3)
+    args = arguments(parser, coarse="320", queries=3, whole_walks=True)
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     sides = [int(s) for s in args.coarse.split(",") if s.strip()]
     labelled = policies(sides)
@@ -192,20 +194,24 @@ def main() -> None:
     runs += run_set(
         "IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, args.queries and queries
     )
+    if args.whole_walks:  # a robot's stream: every earlier frame of the walk (17 on average)
+        whole = ie_tower_sets(None)[IE_SETS["dev"]]
+        frames = stream_frames(whole, queries)
+        stages = measure(frames, [FULL, *sides], out / f"{dataset.name}.json", extractor)  # one cache for both
+        window = (f"+-{WINDOW} window", whole / f"exclude_window{WINDOW}.csv")
+        name = "IE Tower dev, all 11 floors, whole walks"
+        runs += run_set(name, whole, [("split", None), window], cache, stages, labelled, args.queries and queries)
     if args.synthetic:
         walks = sorted(p.name for p in (args.synthetic / "queries").iterdir())
-        stages = measure(
-            stream_frames(args.synthetic, walks), [FULL, *sides], out / f"{args.synthetic.name}.json", extractor
-        )
-        runs += run_set(
-            f"rendered walks {args.synthetic.name}",
-            args.synthetic,
-            [("trajectories", None)],
-            args.synthetic / ".textinplace",
-            stages,
-            labelled,
-            None,
-        )
+        sets = [(f"rendered walks {args.synthetic.name}", args.synthetic)]
+        if args.whole_walks:
+            sets.append((f"rendered walks {args.synthetic.name}, whole walks", walk_set(args.synthetic, None)))
+        for name, walked in sets:
+            stages = measure(
+                stream_frames(walked, walks), [FULL, *sides], out / f"{args.synthetic.name}.json", extractor
+            )
+            trajectories = [("trajectories", None)]
+            runs += run_set(name, walked, trajectories, args.synthetic / ".textinplace", stages, labelled, None)
     always = {(r["set"], r["protocol"]): r for r in runs if r["policy"] == next(iter(labelled))}
     rows = []
     for r in runs:
