@@ -108,7 +108,7 @@ def test_figures_screenshot_of_the_page(smoke_env: dict[str, str], tmp_path: Pat
     done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     made = {f["name"]: f for f in json.loads((tmp_path / "figures.json").read_text())["figures"]}
-    assert set(made) == {"recall_stream", "floor_belief", "latency", "scale", "page"}
+    assert set(made) == {"recall_stream", "floor_belief", "latency", "stream_cost", "scale", "page"}
     assert all(0 < f["bytes"] <= 150_000 for f in made.values())
     assert (tmp_path / "img" / "page.png").is_file()
 
