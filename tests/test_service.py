@@ -19,7 +19,7 @@ from textinplace.config import ServiceConfig
 from textinplace.datasets.layout import Pose
 from textinplace.mapstore import MapStore
 from textinplace.service.pose import pose_message
-from textinplace.stream import Stream
+from textinplace.stream import Stream, StreamFusion
 
 TOKEN = "s3cret-token-for-tests"
 
@@ -197,9 +197,16 @@ def test_a_served_stream_reads_its_frames_as_its_read_policy_says(built, tmp_pat
     assert single["seconds"]["sts"] > 0 and "201" in single["query_texts"]  # one photo is always read
 
 
-def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path):
+def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path, monkeypatch):
     localizer = Localizer(copy_map(built[1], tmp_path / "map"))
     stream = Stream(localizer)
+    gated = []  # the read gate sees the rows of the map its search returned, also after the map grew
+    wants_text = StreamFusion.wants_text
+    monkeypatch.setattr(
+        StreamFusion,
+        "wants_text",
+        lambda self, r: gated.append(len(self.reranker.database_texts) > max(r.indices)) or wants_text(self, r),
+    )
     before = stream.push(draw_place(0, 1, jitter=6), 0.0, "t0")
     assert before.floor == 1 and set(before.floor_posterior) == {1, 2}
     image = draw_place(0, 3)
@@ -208,6 +215,7 @@ def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path):
     after = stream.push(draw_place(0, 3, jitter=6), 1.0, "t1")
     assert after.floor == 3 and after.candidates[0].key == "f3p0.jpg" and set(after.floor_posterior) == {1, 2, 3}
     assert sum(after.floor_posterior.values()) == pytest.approx(1.0)
+    assert gated == [True, True]  # both frames; the second after the map grew (top-K: every image)
 
 
 def test_metrics_count_requests_stages_and_the_map(client):

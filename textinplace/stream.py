@@ -287,10 +287,6 @@ class Stream:
             if read:
                 extraction = self.localizer.extractor.read(image, extraction, coarse)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
-            if self.fusion.reranker is not self.localizer.reranker:
-                renumbering = self.localizer.renumbering(self._records)
-                self.fusion.follow(self.localizer.reranker, self.localizer.floor_view, renumbering)
-                self._records = self.localizer.records
             if searched is None or searched[0] is not self.localizer.reranker:  # none yet, or the map changed
                 searched = self._search(extraction.descriptor, exclude)
             _, retrieval, retrieval_s = searched
@@ -312,8 +308,13 @@ class Stream:
 
     def _search(self, descriptor: np.ndarray, exclude: Collection[int]) -> tuple[Reranker, Retrieval, float]:
         """(the map's re-ranker at the search, the (K,) top-K of a (D,) descriptor, seconds), under the map's
-        lock: a search kept while the map's re-ranker is the same one answers the frame without a second."""
+        lock, the fusion following the map first if it changed (so the read gate and the fusion index the
+        rows the search returns); a search kept while the map's re-ranker is the same one answers the frame."""
         with self.localizer.lock:
+            if self.fusion.reranker is not self.localizer.reranker:
+                renumbering = self.localizer.renumbering(self._records)
+                self.fusion.follow(self.localizer.reranker, self.localizer.floor_view, renumbering)
+                self._records = self.localizer.records
             start = time.perf_counter()
             reranker, retrieval = self.localizer.reranker, self.localizer.retrieve(descriptor, exclude)
             return reranker, retrieval, time.perf_counter() - start
