@@ -193,7 +193,10 @@ def test_a_served_stream_reads_its_frames_as_its_read_policy_says(built, tmp_pat
                 reads.append(answer["seconds"].get("sts", 0.0) > 0)
                 floors.append(answer["floor"])
             single = client.post("/v1/localize", files={"image": query_jpeg(0, 2)}).json()
+            metrics = client.get("/metrics").text
     assert reads == [True, False, False] and floors == [2, 2, 2]  # the first read, then every 8th frame
+    assert 'textinplace_stream_frames_total{read="yes"} 1.0' in metrics
+    assert 'textinplace_stream_frames_total{read="no"} 2.0' in metrics
     assert single["seconds"]["sts"] > 0 and "201" in single["query_texts"]  # one photo is always read
 
 

@@ -1,5 +1,5 @@
 """Prometheus metrics of one service (its own registry): requests, latency per route and per stage,
-map size, the pools' load and what they turned away."""
+stream frames read and not, map size, the pools' load and what they turned away."""
 
 from __future__ import annotations
 
@@ -34,6 +34,12 @@ class Metrics:
         )
         self.rejected = Counter(
             "textinplace_rejected", "requests answered 503 because a pool was full", ["pool"], registry=self.registry
+        )
+        self.stream_frames = Counter(
+            "textinplace_stream_frames",
+            "stream frames by whether the read policy read their text (yes) or answered from the VPR branch (no)",
+            ["read"],
+            registry=self.registry,
         )
         self.map_images = Gauge("textinplace_map_images", "images in the map", registry=self.registry)
         self.pending = Gauge(

@@ -224,6 +224,7 @@ class Runtime:
                 )
             localization = pushed
             localization.seconds = {"decode": decoded, **localization.seconds}
+            self.metrics.stream_frames.labels("yes" if localization.seconds.get("sts", 0.0) > 0 else "no").inc()
         self.metrics.observe_stages(localization.seconds)
         return self._answer(localization, options, stamp)
 
