@@ -129,8 +129,11 @@ def image_entries(folder: str | Path, building: str | None = None) -> list[Image
 
     Raises:
         LayoutError: an empty folder, or a file name without coordinates.
+        MapError: a ``building`` name a map cannot hold.
     """
     folder = Path(folder)
+    if building is not None:
+        check_building_name(building, f"{folder}: --building")
     return [
         ImageEntry(p, p.relative_to(folder).as_posix(), replace(parse_pose(p), building=building))
         for p in list_images(folder)
@@ -286,9 +289,7 @@ def build_map(
     one asked for, is refused (MapError). ``index`` None: the map's own, ``flat`` for a new map.
     ``building``: the building these images are of (another than the map's makes a map of several).
     """
-    if building is not None:
-        check_building_name(building, f"{map_dir}: --building")  # before the map is made
-    entries = image_entries(images_dir, building)
+    entries = image_entries(images_dir, building)  # the names checked before the map is made
     extractor = Extractor(model)
     store = MapStore.create(map_dir, extractor.model, extractor.descriptor_dim, index)
     store.first_building(building)

@@ -21,7 +21,7 @@ import numpy as np
 from textinplace.api import FLUSH_EVERY, Extractor, image_entries
 from textinplace.config import IndexConfig, ModelConfig
 from textinplace.images import ImageLoadError, load_image
-from textinplace.mapstore import DB_FILE, MapRecord, MapStore, check_building_name
+from textinplace.mapstore import DB_FILE, MapRecord, MapStore
 from textinplace.text.spotter import TextBox
 
 LOCAL_OBJECT_STORE_BYTES = 512 * 2**20  # a local runtime shares this machine: keep Ray's store small
@@ -94,9 +94,7 @@ def build_map_on_ray(
     """
     ray = import_ray()
     model = model or ModelConfig()
-    if building is not None:
-        check_building_name(building, f"{map_dir}: --building")  # before the map is made
-    entries = {e.key: e for e in image_entries(images_dir, building)}
+    entries = {e.key: e for e in image_entries(images_dir, building)}  # the names checked before the map is made
     store = _existing_map(Path(map_dir), model, index)
     todo = [e for e in entries.values() if store is None or e.key not in store]
     if not todo:
