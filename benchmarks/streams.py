@@ -300,8 +300,8 @@ def main() -> None:
         if args.sweep:  # on whole walks, where how fast a belief may change and texts fade matters most
             whole_walks = ie_tower_sets(None)[IE_SETS["tune"]]
             payload["sweep"] = sweep(whole_walks, base, cache, model, args.sweep_values)
+        chosen = {IE_SETS[key.strip()] for key in args.ie_sets.split(",")}
         for length in lengths:
-            chosen = {IE_SETS[key.strip()] for key in args.ie_sets.split(",")}
             for name, dataset in ie_tower_sets(length).items():
                 if name not in chosen:
                     continue

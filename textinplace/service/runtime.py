@@ -216,6 +216,7 @@ class Runtime:
             lock, stream = self.streams.get(options.stream)
             with lock:
                 pushed = stream.push(image.pixels, options.timestamp, name, options.top)
+                read = stream.fusion.unread == 0  # whether the read policy read this frame
             if pushed is None:
                 raise HTTPException(
                     status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -224,7 +225,7 @@ class Runtime:
                 )
             localization = pushed
             localization.seconds = {"decode": decoded, **localization.seconds}
-            self.metrics.stream_frames.labels("yes" if localization.seconds.get("sts", 0.0) > 0 else "no").inc()
+            self.metrics.stream_frames.labels("yes" if read else "no").inc()
         self.metrics.observe_stages(localization.seconds)
         return self._answer(localization, options, stamp)
 
