@@ -330,6 +330,22 @@ def test_trajectory_knobs_are_checked() -> None:
         plan_walks(make_layout(TINY, 0), with_trajectories("tiny", frames_per_walk=8), 0)
 
 
+def test_a_faster_camera_walks_the_same_metres_in_more_frames() -> None:
+    from textinplace.demo import ensure_building
+    from textinplace.synth.config import TrajectoryConfig
+
+    walks = TrajectoryConfig().at_spacing(0.25)  # 0.75 m -> 0.25 m: three frames where there was one
+    assert (walks.frames_per_walk, walks.query_every, walks.stream_length) == (120, 15, 12)
+    config = with_trajectories("demo", frame_spacing_m=0.25, frames_per_walk=120)
+    for walk in plan_walks(make_layout(config, 0), config, 0)[:3]:
+        steps = [b.seconds - a.seconds for a, b in zip(walk, walk[1:]) if a.floor == b.floor]
+        assert np.allclose(steps, 0.25)  # 4 frames a second at the same walking speed
+    with pytest.raises(ValueError, match="positive"):
+        TrajectoryConfig().at_spacing(0.0)
+    with pytest.raises(ValueError, match="trajectories"):
+        ensure_building(Path("unused"), "tiny", 0, frame_spacing_m=0.25)
+
+
 def test_a_building_without_walks_is_not_taken_for_one(tmp_path: Path) -> None:
     from textinplace.demo import ensure_building
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from textinplace.config import Config
@@ -12,9 +13,12 @@ from textinplace.evaluation.run import evaluate
 DEMO_RECALLS = (1, 2, 3, 5, 10, 20)
 
 
-def ensure_building(out: Path, preset: str, seed: int, trajectories: bool = False) -> Path:
+def ensure_building(
+    out: Path, preset: str, seed: int, trajectories: bool = False, frame_spacing_m: float | None = None
+) -> Path:
     """The synthetic building at ``out`` (rendered unless a complete one is already there); with
-    ``trajectories`` its query run is walked (stream/ frames and streams.csv).
+    ``trajectories`` its query run is walked (stream/ frames and streams.csv), ``frame_spacing_m`` apart
+    (None: the walks' default; :meth:`~textinplace.synth.config.TrajectoryConfig.at_spacing`).
 
     Raises:
         ValueError: ``out`` holds a building with walks where none are asked for, or the other way round.
@@ -25,10 +29,14 @@ def ensure_building(out: Path, preset: str, seed: int, trajectories: bool = Fals
             raise ValueError(f"{out} holds a building {kind} walks (streams.csv); choose another folder")
         return out
     from textinplace.synth import generate, with_trajectories
+    from textinplace.synth.config import TrajectoryConfig
     from textinplace.text.spotter import PPOCRDetector, finds_text
 
     detector = PPOCRDetector(Config().model.det_side)
-    config = with_trajectories(preset) if trajectories else preset
+    if frame_spacing_m is not None and not trajectories:
+        raise ValueError("a frame spacing is for walked query runs: ask for trajectories too")
+    walks = TrajectoryConfig() if frame_spacing_m is None else TrajectoryConfig().at_spacing(frame_spacing_m)
+    config = with_trajectories(preset, **asdict(walks)) if trajectories else preset
     generate(out, preset=config, seed=seed, has_text=lambda image: finds_text(detector, image))
     return out
 

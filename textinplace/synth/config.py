@@ -37,6 +37,21 @@ class TrajectoryConfig:
     query_needs_text: bool = True
     people_clearance_m: float = 0.8
 
+    def at_spacing(self, frame_spacing_m: float) -> TrajectoryConfig:
+        """These walks with frames ``frame_spacing_m`` apart (a faster camera at the same walking speed):
+        the walks, their query spacing and their streams keep their lengths in metres (``frames_per_walk``,
+        ``query_every`` and ``stream_length`` scaled, rounded)."""
+        if frame_spacing_m <= 0:
+            raise ValueError(f"frame spacing {frame_spacing_m} m: expected a positive distance")
+        scale = self.frame_spacing_m / frame_spacing_m
+        return replace(
+            self,
+            frame_spacing_m=frame_spacing_m,
+            frames_per_walk=max(2, round(self.frames_per_walk * scale)),
+            query_every=max(1, round(self.query_every * scale)),
+            stream_length=max(1, round(self.stream_length * scale)),
+        )
+
 
 @dataclass(frozen=True)
 class SynthConfig:
