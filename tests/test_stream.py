@@ -221,6 +221,20 @@ def test_the_map_read_policy_reads_where_the_nearest_map_images_show_a_number():
         StreamConfig(read_policy="map", read_neighbours=0)
 
 
+def test_a_read_interval_reads_by_the_time_walked_not_the_frame_rate():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view, StreamConfig(read_policy="always", read_interval_s=0.7))
+    reads = []
+    for t in range(9):  # 4 frames per second: read at 0, 0.75, 1.5 s; the first frame whatever its time
+        frame, timestamp = retrieval(0, favour_floor=4), 0.25 * t
+        reads.append(fusion.wants_text(frame, timestamp))
+        fusion.observe(f"f4-{t}", timestamp, frame, [text("401")] if reads[-1] else [], read=reads[-1])
+    assert reads == [True, False, False, True, False, False, True, False, False]
+    assert fusion.wants_text(retrieval(0, favour_floor=4))  # no timestamp: the interval cannot hold it back
+    with pytest.raises(ValueError, match="read_interval_s"):
+        StreamConfig(read_interval_s=-1.0)
+
+
 def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localizer, monkeypatch):
     from textinplace.api import Extractor
 
@@ -249,8 +263,8 @@ def test_a_stream_reads_its_frames_after_the_first_coarse_to_fine(localizer, mon
     from textinplace.text.spotter import TextSpotter
 
     sides = []
-    spot = TextSpotter.spot
-    monkeypatch.setattr(TextSpotter, "spot", lambda self, *args: sides.append(args[-1]) or spot(self, *args))
+    read_lines = TextSpotter.read_lines
+    monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *args: sides.append(args[3]) or read_lines(self, *args))
     stream = Stream(localizer, StreamConfig(read_coarse_side=320))
     first = stream.push(draw_place(0, 2, jitter=6), 0.0)
     second = stream.push(draw_place(0, 2, jitter=3), 1.0)
@@ -258,6 +272,38 @@ def test_a_stream_reads_its_frames_after_the_first_coarse_to_fine(localizer, mon
     assert "201" in first.query_texts and "201" in second.query_texts
     with pytest.raises(ValueError, match="read_coarse_side"):
         Stream(localizer, StreamConfig(read_coarse_side=localizer.extractor.model.det_side))
+
+
+def test_a_carrying_stream_reads_a_plate_once_and_a_still_view_not_at_all(localizer, monkeypatch):
+    import textinplace.text.spotter as spotter_module
+    from textinplace.text.spotter import PPOCRDetector
+
+    crops, detections = [], []
+    read_crops, detect = spotter_module.read_crops, PPOCRDetector.whole_probability
+    monkeypatch.setattr(spotter_module, "read_crops", lambda c, *a: crops.append(len(c)) or read_crops(c, *a))
+    monkeypatch.setattr(PPOCRDetector, "whole_probability", lambda self, x: detections.append(1) or detect(self, x))
+    stream = Stream(localizer, StreamConfig(read_policy="always", read_carry=True))
+    frames = [draw_place(0, 2, jitter=6), draw_place(0, 2, jitter=10), draw_place(0, 2, jitter=10)]
+    answers = [stream.push(frame, float(t)) for t, frame in enumerate(frames)]
+    assert all("201" in a.query_texts and a.floor == 2 for a in answers)
+    assert crops[0] >= 1 and len(crops) == 1  # read in the first frame; the moved plate is carried, not read
+    assert len(detections) == 2  # the third frame shows the second's view unmoved: no detector either
+    assert 30_000 < stream.nbytes < 64_000  # the thumbnail (256 x 192) and the fusion's frames
+    stream.reset()
+    assert stream.last_read is None and stream.push(frames[0], 10.0).query_texts == answers[0].query_texts
+    assert len(crops) == 2  # after a reset the plate is read again
+
+
+def test_a_carried_line_is_taken_where_detected_again_unless_it_grew():
+    from textinplace.text.spotter import ReadLine, carried_line
+
+    plate = np.array([[100, 50], [160, 50], [160, 80], [100, 80]], np.float32)
+    line = ReadLine(tuple(map(tuple, plate)), 0.99, (TextBox("201", 0.99, tuple(map(tuple, plate))),), 30.0)
+    moved = carried_line(plate + 4, [line])
+    assert moved is not None and moved.words[0].text == "201" and np.allclose(moved.words[0].quad, plate + 4)
+    assert carried_line(plate + 40, [line]) is None  # elsewhere: a new line, read
+    nearer = np.array([[95, 45], [175, 45], [175, 85], [95, 85]], np.float32)  # 40 px tall against 30
+    assert carried_line(nearer, [line]) is None  # nearer, it may read better: read again
 
 
 def test_timestamps_must_not_go_back():

@@ -35,18 +35,20 @@ from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, 
 from textinplace.text.floors import FloorEvidence
 from textinplace.text.normalize import normalize_text
 from textinplace.text.scores import get_score
-from textinplace.text.spotter import PPOCRDetector, TextBox, TextSpotter
+from textinplace.text.spotter import PPOCRDetector, ReadLine, TextBox, TextSpotter, line_words
 
 FLUSH_EVERY = 32
 
 
 @dataclass
 class Extraction:
-    """What the two branches make of one image: its descriptor (D,), its texts, seconds per stage."""
+    """What the two branches make of one image: its descriptor (D,), its texts, seconds per stage, and the
+    text lines those texts were read in (for carrying them into a stream's next frame; empty when unknown)."""
 
     descriptor: np.ndarray
     texts: list[TextBox]
     seconds: dict[str, float]
+    lines: tuple[ReadLine, ...] = ()
 
 
 class Extractor:
@@ -95,23 +97,33 @@ class Extractor:
         seconds = {"extraction": time.perf_counter() - start}
         if known is not None:
             return Extraction(descriptor, known.texts, {**seconds, "sts": known.seconds["sts"]})
-        texts, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared, coarse_side)
-        return Extraction(descriptor, texts, seconds)
+        lines, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared, coarse_side)
+        return Extraction(descriptor, line_words(lines), seconds, tuple(lines))
 
-    def read(self, image: np.ndarray, extraction: Extraction, coarse_side: int = 0) -> Extraction:
+    def read(
+        self, image: np.ndarray, extraction: Extraction, coarse_side: int = 0, carried: Sequence[ReadLine] = ()
+    ) -> Extraction:
         """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read; with
-        ``coarse_side``, coarse to fine (a pass at that side finds the regions the detector's side reads)."""
-        texts, seconds = self._read(image, None, coarse_side)
-        return Extraction(extraction.descriptor, texts, {**extraction.seconds, "sts": seconds})
+        ``coarse_side``, coarse to fine (a pass at that side finds the regions the detector's side reads);
+        ``carried``: lines of an earlier frame moved into this one, taken over where detected again."""
+        lines, seconds = self._read(image, None, coarse_side, carried)
+        return Extraction(
+            extraction.descriptor, line_words(lines), {**extraction.seconds, "sts": seconds}, tuple(lines)
+        )
 
     def _read(
-        self, image: np.ndarray, shared: list[torch.Tensor] | None, coarse_side: int = 0
-    ) -> tuple[list[TextBox], float]:
-        """The text branch on ``image`` (from M1's ``shared`` maps when the detector shares them): texts, seconds."""
+        self,
+        image: np.ndarray,
+        shared: list[torch.Tensor] | None,
+        coarse_side: int = 0,
+        carried: Sequence[ReadLine] = (),
+    ) -> tuple[list[ReadLine], float]:
+        """The text branch on ``image`` (from M1's ``shared`` maps when the detector shares them): lines, seconds."""
         start = time.perf_counter()
         probability = self.backbone.text_probability(shared) if shared is not None and not coarse_side else None
         stages = [s.numpy() for s in shared] if probability is not None else None  # the shared ppocr backbone
-        return self.spotter.spot(image, probability, stages, coarse_side), time.perf_counter() - start
+        lines = self.spotter.read_lines(image, probability, stages, coarse_side, carried)
+        return lines, time.perf_counter() - start
 
 
 @dataclass(frozen=True)

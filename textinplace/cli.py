@@ -42,6 +42,12 @@ ReadPolicy = Annotated[
     str,
     typer.Option(help="streams: when a frame is read: map (where the map shows a number near), always, every, belief"),
 ]
+ReadInterval = Annotated[
+    float, typer.Option(help="streams: seconds a read frame's texts stand before another frame is read (0: none)")
+]
+ReadCarry = Annotated[
+    bool, typer.Option(help="streams: take over the last read frame's lines where seen again (optical flow)")
+]
 StreamLength = Annotated[
     str, typer.Option(help="frames before each query in streams.csv: a number (0: no streams) or all (the walk so far)")
 ]
@@ -89,9 +95,9 @@ def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankCon
     return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
 
 
-def _stream(read_policy: str) -> StreamConfig:
-    """``--read-policy``: the stream settings with that policy (a bad name: a clear error)."""
-    return StreamConfig(read_policy=read_policy)
+def _stream(read_policy: str, read_interval: float, read_carry: bool) -> StreamConfig:
+    """``--read-policy``, ``--read-interval``, ``--read-carry``: the stream settings (bad values: a clear error)."""
+    return StreamConfig(read_policy=read_policy, read_interval_s=read_interval, read_carry=read_carry)
 
 
 def _stream_length(value: str) -> int | None:
@@ -306,6 +312,8 @@ def localize(
     floor_height: Annotated[float | None, typer.Option(help="ground truth and answers: metres per floor")] = None,
     floors: FloorsCsv = None,
     read_policy: ReadPolicy = STREAM.read_policy,
+    read_interval: ReadInterval = STREAM.read_interval_s,
+    read_carry: ReadCarry = STREAM.read_carry,
 ) -> None:
     """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts.
 
@@ -315,7 +323,12 @@ def localize(
     from textinplace.api import Localizer
     from textinplace.recordings.bags import is_bag
 
-    localizer = _run(Localizer, map_dir, _rerank(k, filters, score, fix_confusions), _run(_stream, read_policy))
+    localizer = _run(
+        Localizer,
+        map_dir,
+        _rerank(k, filters, score, fix_confusions),
+        _run(_stream, read_policy, read_interval, read_carry),
+    )
     if stream and len(images) == 1 and is_bag(images[0]):
         truth = pose_topic or tf
         options = {"camera_yaw_deg": camera_yaw, "threshold_m": threshold, "reset_gap_s": reset_gap, "top": top}
@@ -749,11 +762,15 @@ def synth(
     trajectories: Annotated[
         bool, typer.Option(help="walk the query run: stream/ frames, streams.csv, some walks change floors")
     ] = False,
+    frame_spacing: Annotated[
+        float | None,
+        typer.Option(help="with --trajectories: metres between walk frames (default 0.75; walks keep their length)"),
+    ] = None,
 ) -> None:
     """Render a synthetic multi-floor building with scene text into OUT (the evaluation layout)."""
     from textinplace.demo import ensure_building
 
-    _run(ensure_building, out, preset, seed, trajectories)
+    _run(ensure_building, out, preset, seed, trajectories, frame_spacing)
 
 
 @app.command("synth-train")
@@ -892,6 +909,8 @@ def serve(
     max_upload_mb: Annotated[float, typer.Option(min=0.001, help="largest upload (413)")] = SERVICE.max_upload_mb,
     floor_height: Annotated[float, typer.Option(help="metres per floor (the pose's z)")] = SERVICE.floor_height_m,
     read_policy: ReadPolicy = STREAM.read_policy,
+    read_interval: ReadInterval = STREAM.read_interval_s,
+    read_carry: ReadCarry = STREAM.read_carry,
 ) -> None:
     """Serve MAPS over HTTP: POST /v1/localize, POST and DELETE /v1/images, GET /v1/map, /metrics, a page at /;
     with several maps, GET /v1/maps and /v1/maps/{name}/... (the plain routes use the first)."""
@@ -905,7 +924,7 @@ def serve(
         queue=queue,
         max_upload_mb=max_upload_mb,
         floor_height_m=floor_height,
-        stream=_run(_stream, read_policy),
+        stream=_run(_stream, read_policy, read_interval, read_carry),
     )
     _run(check_binding, config.host, token)  # before the networks are imported
 

@@ -288,6 +288,12 @@ class StreamConfig:
         read_coarse_side: 0, or a stream reads its frames after the first coarse to fine: a detector pass
             at this side finds the text regions and the model's detector side reads only them (the map
             and single frames are read as the model says).
+        read_carry: a read frame takes over the lines of the stream's last read frame that it shows again
+            (tracked by optical flow, :mod:`textinplace.text.carry`) instead of reading them again, and a
+            frame whose whole view has not moved is not read at all: its lines are the last read frame's.
+        read_interval_s: under any policy, no frame within this many seconds of the stream's last read
+            frame is read (its texts carried from that frame fill the gap): what a stream reads then depends
+            on the time walked, not on the camera's frame rate. 0: no such limit.
         read_neighbours: with ``map``, how many of the frame's retrieved map images (best first) decide.
         read_every: with ``every``, ``belief`` and ``map``, the longest run of frames between two read ones (1: read
             every frame).
@@ -312,6 +318,8 @@ class StreamConfig:
     read_every: int = 8
     read_neighbours: int = 5
     read_coarse_side: int = 0
+    read_carry: bool = False
+    read_interval_s: float = 0.0
     frame_interval_s: float = 1.0
     max_frames: int = 16
 
@@ -322,6 +330,8 @@ class StreamConfig:
             raise ValueError(f"stream read_policy {self.read_policy!r}: choose always, every, belief or map")
         if self.read_neighbours < 1:
             raise ValueError(f"stream read_neighbours must be at least 1, got {self.read_neighbours}")
+        if self.read_interval_s < 0:
+            raise ValueError(f"stream read_interval_s must be 0 (off) or positive, got {self.read_interval_s}")
         if self.read_every < 1:
             raise ValueError(f"stream read_every must be at least 1, got {self.read_every}")
         if self.read_coarse_side < 0:

@@ -21,7 +21,10 @@ are not). With ``read_policy="every"`` only every n-th frame is read; with ``"be
 only while the belief is unsure, the frame's VPR disagrees with it, or ``read_every`` frames have gone
 unread; with ``"map"`` only where the frame's nearest map images show a text the re-ranking uses
 (:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first are read
-coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side).
+coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side); with
+``read_carry`` a read frame takes over the lines of the last read frame that it shows again instead of
+reading them (:mod:`textinplace.text.carry`); ``read_interval_s`` reads no frame within that many
+seconds of the last read one, whatever the camera's frame rate.
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
 adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
@@ -38,12 +41,13 @@ from pathlib import Path
 
 import numpy as np
 
-from textinplace.api import Extraction, FloorView, Localization, Localizer, Reranker, Retrieval
+from textinplace.api import Extraction, Extractor, FloorView, Localization, Localizer, Reranker, Retrieval
 from textinplace.config import StreamConfig
 from textinplace.fusion import predict, similarity_weights
 from textinplace.images import ImageLoadError, load_image
 from textinplace.rerank import Reranked, answer_first, rerank
-from textinplace.text.spotter import TextBox
+from textinplace.text.carry import CarriedView, follow, thumbnail
+from textinplace.text.spotter import TextBox, line_words
 
 
 @dataclass(frozen=True)
@@ -98,6 +102,7 @@ class StreamFusion:
         self.belief = np.full(len(self.view.floors), 1.0 / max(1, len(self.view.floors)))
         self.memory: deque[FrameMemory] = deque(maxlen=self.config.max_frames)
         self.last_timestamp: float | None = None
+        self.last_read_timestamp: float | None = None
         self.unread = 0  # frames since the last one read
 
     def follow(self, reranker: Reranker, view: FloorView, renumbering: np.ndarray | None = None) -> None:
@@ -121,14 +126,21 @@ class StreamFusion:
         """The time of a frame pushed without one: one ``frame_interval_s`` after the last."""
         return 0.0 if self.last_timestamp is None else self.last_timestamp + self.config.frame_interval_s
 
-    def wants_text(self, retrieval: Retrieval) -> bool:
-        """Whether the next frame, with this (K,) ``retrieval``, should be read (``config.read_policy``):
-        always; with ``every``, every ``read_every``-th frame; with ``belief``, unless the belief so far is
-        at least ``read_confidence``, the frame's VPR top-1 lies on the believed floor and fewer than
-        ``read_every`` - 1 frames went unread; with ``map``, when one of its ``read_neighbours`` nearest
-        map images shows a text the re-ranking uses (or ``read_every`` - 1 frames went unread)."""
+    def wants_text(self, retrieval: Retrieval, timestamp: float | None = None) -> bool:
+        """Whether the next frame, with this (K,) ``retrieval``, taken at ``timestamp`` (None: unknown),
+        should be read (``config.read_policy``): a stream's first frame always; no frame within
+        ``read_interval_s`` of the last one read; then always; with ``every``, every ``read_every``-th
+        frame; with ``belief``, unless the belief so far is at least ``read_confidence``, the frame's VPR
+        top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread; with
+        ``map``, when one of its ``read_neighbours`` nearest map images shows a text the re-ranking uses
+        (or ``read_every`` - 1 frames went unread)."""
         config = self.config
-        if config.read_policy == "always" or not self.memory or self.unread + 1 >= config.read_every:
+        if not self.memory:
+            return True
+        last = self.last_read_timestamp
+        if timestamp is not None and last is not None and timestamp - last < config.read_interval_s:
+            return False
+        if config.read_policy == "always" or self.unread + 1 >= config.read_every:
             return True
         if config.read_policy == "every":
             return False
@@ -197,6 +209,7 @@ class StreamFusion:
         self.memory.append(FrameMemory(name, timestamp, telling, indices.copy(), weights))
         self.belief, self.last_timestamp = posterior, timestamp
         self.unread = 0 if read else self.unread + 1
+        self.last_read_timestamp = timestamp if read else self.last_read_timestamp
         return Fused(query, reranked, posterior, support)
 
     def _place_consistency(self, indices: np.ndarray, recent: Sequence[FrameMemory], timestamp: float) -> np.ndarray:
@@ -237,14 +250,17 @@ class Stream:
         with localizer.lock:  # the records the fusion's rows are of, for renumbering after a removal
             self._records = localizer.records
             self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config)
+        self.last_read: CarriedView | None = None  # with read_carry: the last read frame's thumbnail and lines
 
     def reset(self) -> None:
         """Start over (a new stream, a lift ride the belief should not survive); cheap."""
         self.fusion.reset()
+        self.last_read = None
 
     @property
     def nbytes(self) -> int:
-        return self.fusion.nbytes
+        """Bytes held by this stream's state: the fusion's, and the last read frame's thumbnail and lines."""
+        return self.fusion.nbytes + (self.last_read.nbytes if self.last_read is not None else 0)
 
     def push(
         self,
@@ -270,8 +286,9 @@ class Stream:
         if self.fusion.last_timestamp is not None and timestamp < self.fusion.last_timestamp:
             warnings.warn(f"{name}: skipped, its timestamp {timestamp} is before the last frame's", stacklevel=2)
             return None
-        deferred = not isinstance(frame, Extraction) and self.fusion.config.read_policy != "always"
-        coarse = self.fusion.config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
+        config = self.fusion.config
+        deferred = not isinstance(frame, Extraction) and (config.read_policy != "always" or config.read_carry)
+        coarse = config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
             extraction = (
@@ -283,9 +300,9 @@ class Stream:
         read, searched = True, None
         if deferred:  # the VPR branch first: its retrieval decides whether the frame is read
             searched = self._search(extraction.descriptor, exclude)
-            read = self.fusion.wants_text(searched[1])
+            read = self.fusion.wants_text(searched[1], timestamp)
             if read:
-                extraction = self.localizer.extractor.read(image, extraction, coarse)
+                extraction = self._read(image, extraction, coarse)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
             if searched is None or searched[0] is not self.localizer.reranker:  # none yet, or the map changed
                 searched = self._search(extraction.descriptor, exclude)
@@ -306,6 +323,15 @@ class Stream:
                 fused.support,
             )
 
+    def _read(self, image: np.ndarray, extraction: Extraction, coarse_side: int) -> Extraction:
+        """``extraction`` with ``image``'s texts read; with ``read_carry``, as :func:`read_carrying` reads."""
+        if not self.fusion.config.read_carry:
+            return self.localizer.extractor.read(image, extraction, coarse_side)
+        extraction, self.last_read = read_carrying(
+            self.localizer.extractor, image, extraction, coarse_side, self.last_read
+        )
+        return extraction
+
     def _search(self, descriptor: np.ndarray, exclude: Collection[int]) -> tuple[Reranker, Retrieval, float]:
         """(the map's re-ranker at the search, the (K,) top-K of a (D,) descriptor, seconds), under the map's
         lock, the fusion following the map first if it changed (so the read gate and the fusion index the
@@ -318,6 +344,31 @@ class Stream:
             start = time.perf_counter()
             reranker, retrieval = self.localizer.reranker, self.localizer.retrieve(descriptor, exclude)
             return reranker, retrieval, time.perf_counter() - start
+
+
+def read_carrying(
+    extractor: Extractor,
+    image: np.ndarray,
+    extraction: Extraction,
+    coarse_side: int = 0,
+    last_read: CarriedView | None = None,
+) -> tuple[Extraction, CarriedView]:
+    """Read ``image`` (RGB uint8 (H, W, 3); ``extraction`` made with ``read=False``) taking over the lines of
+    ``last_read`` (a stream's last read frame) that it shows again, moved by optical flow
+    (:func:`~textinplace.text.carry.follow`); when the whole view has not moved, nothing is read and the
+    lines are the last frame's. Returns (the extraction with its texts, this frame as the last read one);
+    the flow's seconds count in ``sts``."""
+    start = time.perf_counter()
+    gray, scale = thumbnail(image)
+    carried, still = follow(last_read, gray) if last_read is not None else ([], False)
+    if still:
+        seconds = {**extraction.seconds, "sts": time.perf_counter() - start}
+        extraction = Extraction(extraction.descriptor, line_words(carried), seconds, tuple(carried))
+    else:
+        followed = time.perf_counter() - start
+        extraction = extractor.read(image, extraction, coarse_side, carried)
+        extraction.seconds["sts"] += followed
+    return extraction, CarriedView(gray, scale, extraction.lines)
 
 
 def _image(frame: np.ndarray | str | Path) -> np.ndarray:

@@ -55,7 +55,7 @@ def evaluate(
     cache_dir: str | Path | None = None,
     progress: bool = True,
     stream: bool = False,
-    stream_texts: Mapping[str, Sequence[TextBox]] | None = None,
+    stream_texts: Mapping[str | tuple[str, str], Sequence[TextBox]] | None = None,
 ) -> dict:
     """Recall@K per floor and overall, VPR alone and re-ranked, and the latency per stage.
 
@@ -67,6 +67,8 @@ def evaluate(
 
     ``stream_texts``: key -> the texts of a stream's frames after its first (the query included) as a
     stream reads them when not as the map was read (coarse to fine, ``StreamConfig.read_coarse_side``);
+    a key (query key, frame key) gives that query's stream its own reading of the frame (carried lines,
+    which depend on the frames before it, ``StreamConfig.read_carry``);
     the stream rows use them, the single-frame rows keep the cached texts.
 
     Leave-out: everything a query's answer uses that is learned from the map (the idf filter, the
@@ -271,7 +273,7 @@ def evaluate(
 def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread):
     """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion` over
     ``reranker`` (the map's, without the stream's left-out images); the frames after the first with
-    their texts in ``reread`` (key -> texts) where they are there.
+    their texts in ``reread`` where they are there (keyed by (query key, frame key), else by frame key).
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
     exclusions, the per-query fields: ``stream_frames`` (keys), ``stream_posteriors`` (the floor
@@ -283,13 +285,13 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
     vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
-    streamed = [texts[0], *(reread.get(k, t) for (_, k, _), t in zip(items[1:], texts[1:]))]
+    streamed = [texts[0], *(reread.get((key, k), reread.get(k, t)) for (_, k, _), t in zip(items[1:], texts[1:]))]
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
     reads, telling = [], 0  # what the read policy reads (a frame it leaves unread gives no text)
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
         tick = time.perf_counter()
-        reads.append(fusion.wants_text(retrieval))
+        reads.append(fusion.wants_text(retrieval, timestamp))
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])

@@ -11,7 +11,8 @@ Nothing is downloaded: every weight comes inside the rapidocr package.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from functools import cache
 
 import numpy as np
@@ -47,6 +48,63 @@ class TextBox:
     @classmethod
     def from_dict(cls, data: dict) -> TextBox:
         return cls(str(data["text"]), float(data["score"]), tuple(tuple(map(float, p)) for p in data["quad"]))
+
+
+@dataclass(frozen=True)
+class ReadLine:
+    """One detected text line as read: its quadrilateral (4 x [x, y]), the recogniser's confidence, the
+    words kept of it (cleaned, none empty; none below the spotter's ``min_score``) and the line's height
+    in pixels when it was read."""
+
+    quad: tuple[tuple[float, float], ...]
+    score: float
+    words: tuple[TextBox, ...]
+    read_height: float
+
+    def moved(self, quad: np.ndarray) -> ReadLine:
+        """This line at ``quad`` (4, 2): its words follow the map between the two lines' bounding boxes."""
+        (x0, y0), (x1, y1) = np.min(self.quad, axis=0), np.max(self.quad, axis=0)
+        (u0, v0), (u1, v1) = quad.min(axis=0), quad.max(axis=0)
+        scale = np.array([(u1 - u0) / max(x1 - x0, 1e-6), (v1 - v0) / max(y1 - y0, 1e-6)])
+        offset = np.array([u0, v0]) - scale * np.array([x0, y0])
+        words = tuple(TextBox(w.text, w.score, _quad(np.asarray(w.quad) * scale + offset)) for w in self.words)
+        return replace(self, quad=_quad(quad), words=words)
+
+
+def line_words(lines: Sequence[ReadLine]) -> list[TextBox]:
+    """The words of ``lines``, in order."""
+    return [box for line in lines for box in line.words]
+
+
+CARRY_IOU = 0.5  # a detected line and a carried one this much overlapping (bounding boxes) are one line
+CARRY_GROWTH = 1.25  # ... unless it grew past this since it was read: nearer, it may read better
+
+
+def carried_line(quad: np.ndarray, carried: Sequence[ReadLine]) -> ReadLine | None:
+    """The carried line that a detected ``quad`` (4, 2) shows again, moved to it, or None: the one its
+    bounding box overlaps most, with IoU at least :data:`CARRY_IOU`, no more than :data:`CARRY_GROWTH`
+    times as tall as when it was read."""
+    best, best_iou = None, CARRY_IOU
+    for line in carried:
+        iou = _box_iou(quad, np.asarray(line.quad))
+        if iou >= best_iou and _height(quad) <= CARRY_GROWTH * line.read_height:
+            best, best_iou = line, iou
+    return None if best is None else best.moved(np.asarray(quad, np.float32))
+
+
+def _box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of the axis-aligned bounding boxes of two quadrilaterals (4, 2)."""
+    (ax0, ay0), (ax1, ay1) = a.min(axis=0), a.max(axis=0)
+    (bx0, by0), (bx1, by1) = b.min(axis=0), b.max(axis=0)
+    inter = max(0.0, min(ax1, bx1) - max(ax0, bx0)) * max(0.0, min(ay1, by1) - max(ay0, by0))
+    union = (ax1 - ax0) * (ay1 - ay0) + (bx1 - bx0) * (by1 - by0) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def _height(quad: np.ndarray) -> float:
+    """A quadrilateral's (4, 2) height: the mean length of its left and right sides."""
+    quad = np.asarray(quad, np.float32)
+    return float((np.linalg.norm(quad[3] - quad[0]) + np.linalg.norm(quad[2] - quad[1])) / 2)
 
 
 @cache
@@ -323,6 +381,21 @@ class TextSpotter:
     ) -> list[TextBox]:
         """Read the texts of an RGB uint8 (H, W, 3) image; ``stages``: its detector-backbone maps if known;
         ``coarse_side``: read coarse to fine from a first pass at this side (0: as the detector is set)."""
+        return line_words(self.read_lines(image, probability, stages, coarse_side))
+
+    def read_lines(
+        self,
+        image: np.ndarray,
+        probability: np.ndarray | None = None,
+        stages: list[np.ndarray] | None = None,
+        coarse_side: int = 0,
+        carried: Sequence[ReadLine] = (),
+    ) -> list[ReadLine]:
+        """Every detected line with the words :meth:`spot` keeps of it (none for a line read with less
+        confidence than ``min_score``: carried all the same, so it is not read again while it stays as
+        small). ``carried``: lines read in an earlier frame and moved into this one
+        (:func:`textinplace.text.carry.follow`); a detected line that one of them covers
+        (:func:`carried_line`) takes its words without being read again."""
         needs_stages = self.branch is not None and self.branch.bridge is not None
         if probability is None and (coarse_side or self.detector.coarse_side) and not needs_stages:
             probability = self.detector.regional_probability(image, coarse_side)
@@ -331,26 +404,27 @@ class TextSpotter:
             probability = self.detector.probability(stages)
         elif probability is None:
             probability = self.detector.whole_probability(self.detector.prepare(image))
-        quads, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
+        detected, _ = self.detector.boxes(probability, (image.shape[1], image.shape[0]))
+        known = [carried_line(quad, carried) for quad in detected]
+        quads = detected[[i for i, line in enumerate(known) if line is None]]
+        lines = [line for line in known if line is not None]
+        if not len(quads):
+            return lines
         bgr = np.ascontiguousarray(image[:, :, ::-1])
         crops = [crop_quad(bgr, q) for q in quads]
-        if not crops:
-            return []
         if self.direction:
             quads, crops = upright_lines(bgr, quads, crops)
         if self.branch is None:
             probabilities = shipped_probabilities
         else:
             probabilities = self._branch_probabilities(quads, stages, (image.shape[1], image.shape[0]))
-        lines = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
         clean = trim_edge_punctuation if self.trim_punctuation else str.strip
-        return [
-            TextBox(text, box.score, box.quad)
-            for line_score, words in lines
-            if line_score >= self.min_score
-            for box in words
-            if (text := clean(box.text))
-        ]
+        read = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
+        for quad, (line_score, words) in zip(quads, read):  # a line read below min_score is kept without words
+            kept = [TextBox(text, box.score, box.quad) for box in words if (text := clean(box.text))]
+            words = tuple(kept) if line_score >= self.min_score else ()
+            lines.append(ReadLine(_quad(quad), float(line_score), words, _height(quad)))
+        return lines
 
     def _branch_probabilities(self, quads, stages, image_size) -> ProbabilityFn:
         """The recogniser's probabilities through the adapter (and the bridge, on the detector's ``stages``)."""
