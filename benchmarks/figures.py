@@ -42,7 +42,8 @@ SOURCES = {
     "demo_walks_eval.json": "textinplace synth runs/synth/demo-traj --preset demo --seed 0 --trajectories && "
     "textinplace eval runs/synth/demo-traj --stream --json benchmarks/results/demo_walks_eval.json",
     "latency.json": "python benchmarks/latency.py --images 40 --det-sides 640,960",
-    "stream_cost.json": "python benchmarks/stream_cost.py --synthetic runs/synth/demo-traj --coarse 480,320",
+    "stream_cost.json": "python benchmarks/stream_cost.py --synthetic runs/synth/demo-traj runs/synth/demo-traj-dense "
+    "--coarse 480,320 --whole-walks",
     "scale.json": "python benchmarks/scale.py --size N --index flat|ivfpq|hnsw --json RUN.json (N = 10000, 100000,"
     " 1000000), then python benchmarks/scale.py --collect RUN.json ...",
 }
@@ -118,9 +119,18 @@ def floor_belief(evaluation: dict, query: str = WALK_QUERY):
 
 def stream_cost(results: dict):
     """Stream R@1 against the CPU per frame of each read policy (results/stream_cost.json): IE Tower dev in
-    both protocols and the rendered demo walks; reading every frame and the default marked."""
-    panels = [(DEV, "split"), (DEV, "+-5 window"), ("rendered walks demo-traj", "trajectories")]
-    figure, axes = plt.subplots(1, 3, figsize=(10, 3.4))
+    both protocols and the rendered demo walks at 1.33 and at 4 frames a second (those measured); reading
+    every frame and the default marked."""
+    titles = {
+        (DEV, "split"): "IE Tower dev, split",
+        (DEV, "+-5 window"): "IE Tower dev, +-5 window",
+        ("rendered walks demo-traj", "trajectories"): "rendered walks, 1.33 frames/s",
+        ("rendered walks demo-traj-dense", "trajectories"): "rendered walks, 4 frames/s",
+    }
+    measured = {(r["set"], r["protocol"]) for r in results["runs"]}
+    panels = [panel for panel in titles if panel in measured]
+    figure, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.4), squeeze=False)
+    axes = axes[0]
     for axis, (name, protocol) in zip(axes, panels):
         rows = [r for r in results["runs"] if r["set"] == name and r["protocol"] == protocol]
         half = next(r["cpu_ms_mean"] for r in rows if r["policy"].startswith("always, in full")) / 2
@@ -150,10 +160,10 @@ def stream_cost(results: dict):
                     color=colour,
                 )
         axis.set_xlim(0.4 * half, 2.15 * half)
-        axis.set_title(f"{'IE Tower dev' if name == DEV else 'rendered demo walks'}, {protocol}", fontsize=9)
+        axis.set_title(titles[name, protocol], fontsize=9)
         axis.set_xlabel("CPU ms per frame (one thread)", fontsize=8)
         axis.tick_params(labelsize=7)
-    axes[0].set_ylabel("stream R@1 (4 frames)", fontsize=8)
+    axes[0].set_ylabel("stream R@1 (the 3 s before a query)", fontsize=8)
     figure.suptitle("Read policies: answers against cost (grey: the other policies of the table)", fontsize=9)
     figure.tight_layout()
     return figure

@@ -1,6 +1,7 @@
 """Stream cost (issue 26): the CPU a stream spends per frame by read policy, beside its answers.
 
-    python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj] [--coarse 480,320] [--whole-walks]
+    python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj [runs/synth/demo-traj-dense]]
+        [--coarse 480,320] [--whole-walks]
 
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
@@ -11,7 +12,10 @@ query through ``evaluate(stream=True)`` with leave-out evidence, in the split an
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
 the IE Tower tune floors' walks too (their frames are dev's), where the ``map`` gate's settings were
 chosen; with --whole-walks also every query's walk so far (a robot's stream: IE Tower's 17 frames on
-average), where a stream's first frame, always read in full, weighs less. Per policy: stream R@1, the
+average), where a stream's first frame, always read in full, weighs less. Every frame read with carried
+lines (``StreamConfig.read_carry``: a plate seen in the last read frame is taken over, not read again)
+depends on the frames before it in its stream, so that policy reads each stream in order (cached per
+query; 4-frame streams and rendered walks, not whole walks). Per policy: stream R@1, the
 share of frames read, the frames whose full read keeps a digit text that the policy skipped or read
 without one, and the CPU per frame: the VPR branch plus the read it ran (and the fusion), mean and p95
 over the streams' frames, against reading every frame in full (round 9's default, the first row). A
@@ -32,15 +36,17 @@ import numpy as np
 from common import WORK, arguments, command, markdown_table, write
 from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
-from textinplace.api import Extractor, normalised_texts
+from textinplace.api import Extraction, Extractor, normalised_texts
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import read_streams
 from textinplace.evaluation.run import evaluate
 from textinplace.images import load_image
+from textinplace.stream import read_carrying
 from textinplace.text.filters import digit_filter
 from textinplace.text.spotter import TextBox
 
 FULL = 0  # the read side meaning "in full"
+CARRY = "carried lines"  # every frame read, a stream's earlier lines carried (read per stream, in order)
 
 
 def policies(coarse_sides: list[int]) -> dict[str, tuple[StreamConfig, int]]:
@@ -55,6 +61,10 @@ def policies(coarse_sides: list[int]) -> dict[str, tuple[StreamConfig, int]]:
         out[f"map gate (top {neighbours}, every {every})"] = (gate, FULL)
     for side in coarse_sides:
         out[f"always, coarse {side} after the first"] = (replace(always, read_coarse_side=side), side)
+    out[f"always, {CARRY}"] = (replace(always, read_carry=True), FULL)
+    for interval in (0.7, 1.0):
+        out[f"map gate, one read per {interval} s"] = (replace(base, read_interval_s=interval), FULL)
+    out["always, one read per 0.7 s"] = (replace(always, read_interval_s=0.7), FULL)
     out["belief (read_every 4), in full"] = (replace(base, read_policy="belief", read_every=4), FULL)
     out["every 2nd frame, in full"] = (replace(base, read_policy="every", read_every=2), FULL)
     for side in coarse_sides[:1]:
@@ -97,13 +107,38 @@ def measure(frames: dict[str, Path], sides: list[int], cache: Path, extractor: E
     return {k: stages[k] for k in frames}
 
 
+def measure_carried(dataset: Path, queries: list[str], cache: Path, extractor: Extractor) -> dict[str, list]:
+    """Query -> [CPU s, texts] of each frame of its stream and the query as a stream that reads every frame
+    with carried lines reads them (:func:`~textinplace.stream.read_carrying`, the first frame in full),
+    resumed from ``cache``."""
+    done = json.loads(cache.read_text()) if cache.is_file() else {}
+    streams = read_streams(dataset)
+    todo = [q for q in queries if q not in done]
+    for count, query in enumerate(todo, start=1):
+        paths = [dataset / side / key for side, key in streams[query].frames] if query in streams else []
+        last_read, reads = None, []
+        for path in [*paths, dataset / "queries" / query]:
+            image = load_image(path)
+            blank = Extraction(np.empty(0), [], {"sts": 0.0})
+            (read, last_read), read_s = cpu(read_carrying, extractor, image, blank, 0, last_read)
+            reads.append([read_s, [t.to_dict() for t in read.texts]])
+        done[query] = reads
+        if count % 25 == 0 or count == len(todo):
+            cache.write_text(json.dumps(done))
+            print(f"{cache.name}: {count}/{len(todo)} streams read with carried lines", flush=True)
+    return {q: done[q] for q in queries}
+
+
 def has_digit(texts: list[TextBox]) -> bool:
     return bool(digit_filter(normalised_texts(texts, RerankConfig())))
 
 
-def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float, digit: dict[int, dict]) -> dict:
+def cost(
+    result: dict, stages: dict[str, dict], side: int, fusion_ms: float, digit: dict[int, dict], carried: dict | None
+) -> dict:
     """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run;
-    ``digit``: side -> key -> whether that read of the frame keeps a digit text."""
+    ``digit``: side -> key -> whether that read of the frame keeps a digit text; ``carried``: with carried
+    lines, query -> [CPU s, texts] per frame of its stream (:func:`measure_carried`)."""
     per_frame, read, lost, digits = [], 0, 0, 0
     for entry in result["per_query"]:
         keys = [*entry["stream_frames"], entry["query"]]
@@ -111,12 +146,17 @@ def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float, dig
             stage = stages[key]
             used = FULL if position == 0 else side  # a stream's first frame is read in full
             ms = 1000 * stage["vpr"] + fusion_ms
-            if was_read:
+            kept = digit[used][key]
+            if was_read and carried is not None and position > 0:  # this stream's own carried reading
+                read_s, texts = carried[entry["query"]][position]
+                ms += 1000 * read_s
+                kept = has_digit([TextBox.from_dict(t) for t in texts])
+            elif was_read:
                 ms += 1000 * stage["read"][str(used)][0]
             per_frame.append(ms)
             read += was_read
             digits += digit[FULL][key]
-            lost += digit[FULL][key] and not (was_read and digit[used][key])
+            lost += digit[FULL][key] and not (was_read and kept)
     return {
         "cpu_ms_mean": round(float(np.mean(per_frame)), 1),
         "cpu_ms_p95": round(float(np.percentile(per_frame, 95)), 1),
@@ -127,16 +167,27 @@ def cost(result: dict, stages: dict[str, dict], side: int, fusion_ms: float, dig
     }
 
 
-def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> list[dict]:
-    """Every policy on one set, each protocol: R@1 and cost."""
+def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carried=None) -> list[dict]:
+    """Every policy on one set, each protocol: R@1 and cost; the carrying policies only with ``carried``
+    (:func:`measure_carried`)."""
     runs = []
+    streams = read_streams(dataset)
+    carried_texts = {
+        (q, key): [TextBox.from_dict(t) for t in reads[position][1]]
+        for q, reads in (carried or {}).items()
+        for position, key in enumerate([*(k for _, k in streams[q].frames), q] if q in streams else [q])
+        if position > 0
+    }
     sides = {FULL} | {side for _, side in labelled.values()}
     texts = {
         side: {k: [TextBox.from_dict(t) for t in s["read"][str(side)][1]] for k, s in stages.items()} for side in sides
     }
     digit = {side: {k: has_digit(t) for k, t in texts[side].items()} for side in sides}
     for label, (stream, side) in labelled.items():
+        if stream.read_carry and carried is None:
+            continue
         for protocol, exclude in protocols:
+            reread = carried_texts if stream.read_carry else texts[side] if side != FULL else None
             result = evaluate(
                 dataset,
                 Config(stream=stream),
@@ -144,7 +195,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> l
                 cache_dir=cache_dir,
                 progress=False,
                 stream=True,
-                stream_texts=texts[side] if side != FULL else None,  # in full: the map's own reading
+                stream_texts=reread,  # None, in full: the map's own reading
             )
             if queries:
                 kept = set(queries)
@@ -158,7 +209,14 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> l
                     "queries": len(correct),
                     "stream_R@1": round(100 * float(np.mean(correct)), 2),
                     "stream_correct": int(sum(correct)),
-                    **cost(result, stages, side, result["latency_ms"]["fusion"], digit),
+                    **cost(
+                        result,
+                        stages,
+                        side,
+                        result["latency_ms"]["fusion"],
+                        digit,
+                        carried if stream.read_carry else None,
+                    ),
                 }
             )
             print(runs[-1], flush=True)
@@ -167,7 +225,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries) -> l
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--synthetic", type=Path, default=None, help="a building rendered with --trajectories")
+    parser.add_argument("--synthetic", type=Path, nargs="*", default=[], help="buildings rendered with --trajectories")
     parser.add_argument("--coarse", default="480,320", help="coarse to fine first-pass sides to compare")
     parser.add_argument("--queries", type=int, default=0, help="a seeded sample of IE Tower queries (0: all)")
     parser.add_argument("--whole-walks", action="store_true", help="also every walk so far (IE Tower, --synthetic)")
@@ -185,14 +243,18 @@ def main() -> None:
     if args.queries:
         queries = sorted(random.Random(0).sample(queries, min(args.queries, len(queries))))
     stages = measure(stream_frames(dataset, queries), [FULL, *sides], out / f"{dataset.name}.json", extractor)
+    carried = measure_carried(dataset, queries, out / f"{dataset.name}-carried.json", extractor)
     protocols = [("split", None), (f"+-{WINDOW} window", dataset / f"exclude_window{WINDOW}.csv")]
     cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py and streams.py
     if not args.queries:  # the gate's settings are chosen on the tune floors (their frames are dev's)
         tune = ie_tower_sets(4)[IE_SETS["tune"]]
         tune_protocols = [("split", None), (f"+-{WINDOW} window", tune / f"exclude_window{WINDOW}.csv")]
-        runs += run_set(f"IE Tower {IE_SETS['tune']}", tune, tune_protocols, cache, stages, labelled, None)
+        tune_carried = {q: carried[q] for q in sorted(p.name for p in (tune / "queries").iterdir())}
+        runs += run_set(
+            f"IE Tower {IE_SETS['tune']}", tune, tune_protocols, cache, stages, labelled, None, tune_carried
+        )
     runs += run_set(
-        "IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, args.queries and queries
+        "IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, args.queries and queries, carried
     )
     if args.whole_walks:  # a robot's stream: every earlier frame of the walk (17 on average)
         whole = ie_tower_sets(None)[IE_SETS["dev"]]
@@ -201,17 +263,20 @@ def main() -> None:
         window = (f"+-{WINDOW} window", whole / f"exclude_window{WINDOW}.csv")
         name = "IE Tower dev, all 11 floors, whole walks"
         runs += run_set(name, whole, [("split", None), window], cache, stages, labelled, args.queries and queries)
-    if args.synthetic:
-        walks = sorted(p.name for p in (args.synthetic / "queries").iterdir())
-        sets = [(f"rendered walks {args.synthetic.name}", args.synthetic)]
+    for building in args.synthetic:
+        walks = sorted(p.name for p in (building / "queries").iterdir())
+        sets = [(f"rendered walks {building.name}", building)]
         if args.whole_walks:
-            sets.append((f"rendered walks {args.synthetic.name}, whole walks", walk_set(args.synthetic, None)))
+            sets.append((f"rendered walks {building.name}, whole walks", walk_set(building, None)))
         for name, walked in sets:
-            stages = measure(
-                stream_frames(walked, walks), [FULL, *sides], out / f"{args.synthetic.name}.json", extractor
+            stages = measure(stream_frames(walked, walks), [FULL, *sides], out / f"{building.name}.json", extractor)
+            carried = (
+                None
+                if walked != building
+                else measure_carried(walked, walks, out / f"{building.name}-carried.json", extractor)
             )
             trajectories = [("trajectories", None)]
-            runs += run_set(name, walked, trajectories, args.synthetic / ".textinplace", stages, labelled, None)
+            runs += run_set(name, walked, trajectories, building / ".textinplace", stages, labelled, None, carried)
     always = {(r["set"], r["protocol"]): r for r in runs if r["policy"] == next(iter(labelled))}
     rows = []
     for r in runs:
