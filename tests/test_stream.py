@@ -495,5 +495,14 @@ def test_localize_stream_from_a_folder_and_a_video(localizer, tmp_path):
         assert [a["t"] for a in answers] == times
         assert [a["floor"] for a in answers] == [2, 2, 2]
         assert answers[-1]["floor_posterior"]["2"] > 0.9
+    carrying = runner.invoke(
+        app,
+        ["localize", str(localizer.store.root), str(video), "--stream", "--step", "0.5", "--json"]
+        + ["--read-carry", "--read-interval", "0.75"],
+    )
+    assert carrying.exit_code == 0, carrying.output  # the second frame comes 0.5 s after the first: not read
+    assert [a["floor"] for a in json.loads(carrying.stdout[carrying.stdout.index("[") :])] == [2, 2, 2]
+    bad = runner.invoke(app, ["localize", str(localizer.store.root), str(video), "--stream", "--read-interval", "-1"])
+    assert bad.exit_code == 2 and "read_interval_s" in bad.output
     missing = runner.invoke(app, ["localize", str(localizer.store.root), str(tmp_path / "nothing.mp4"), "--stream"])
     assert missing.exit_code == 2 and "expected a folder of images or a video file" in missing.output
