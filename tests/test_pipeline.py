@@ -60,7 +60,7 @@ def test_another_vpr_head_takes_the_texts_over(dataset, effnet_result, monkeypat
     def fail(*args):
         raise AssertionError("the text pass ran again")
 
-    monkeypatch.setattr(TextSpotter, "spot", fail)
+    monkeypatch.setattr(TextSpotter, "read_lines", fail)
     other_head = evaluate(dataset, Config(ModelConfig(backbone="effnet", vpr_side=320)), progress=False)
     assert other_head["per_query"][0]["query_texts"] == effnet_result["per_query"][0]["query_texts"]
     assert other_head["queries_with_text"] == effnet_result["queries_with_text"]

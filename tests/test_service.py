@@ -208,7 +208,9 @@ def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path, monkeypa
     monkeypatch.setattr(
         StreamFusion,
         "wants_text",
-        lambda self, r: gated.append(len(self.reranker.database_texts) > max(r.indices)) or wants_text(self, r),
+        lambda self, r, *rest: (
+            gated.append(len(self.reranker.database_texts) > max(r.indices)) or wants_text(self, r, *rest)
+        ),
     )
     before = stream.push(draw_place(0, 1, jitter=6), 0.0, "t0")
     assert before.floor == 1 and set(before.floor_posterior) == {1, 2}
