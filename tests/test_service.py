@@ -183,6 +183,18 @@ def test_a_stream_carries_its_floor_belief_until_it_is_dropped(client):
     assert client.post("/v1/localize", params={"stream": "../x"}, files={"image": query_jpeg(0, 1)}).status_code == 422
 
 
+def test_a_served_stream_with_carried_lines_answers_from_the_plate_it_read(built, tmp_path):
+    answers = []
+    with running_service(built[1], tmp_path / "log.txt", "--read-policy", "always", "--read-carry") as service:
+        with service.client() as client:
+            for timestamp in (0.0, 1.0, 2.0):  # a robot standing at the door: the same view three times
+                params = {"stream": "robot-3", "timestamp": timestamp}
+                answers.append(client.post("/v1/localize", params=params, files={"image": query_jpeg(0, 2)}).json())
+    assert [a["floor"] for a in answers] == [2, 2, 2]
+    assert all("201" in a["query_texts"] for a in answers)  # read once, then carried (tests/test_stream.py
+    # counts the detector and recogniser calls)
+
+
 def test_a_served_stream_reads_its_frames_as_its_read_policy_says(built, tmp_path):
     reads, floors = [], []
     with running_service(built[1], tmp_path / "log.txt", "--read-policy", "every") as service:
