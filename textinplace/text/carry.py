@@ -77,20 +77,18 @@ def follow(view: CarriedView, gray: np.ndarray) -> tuple[list[ReadLine], bool]:
     Each line moves with the median motion of the tracked points of a grid over it (at least 3 of 9),
     and scales with their spread about it."""
     height, width = gray.shape
-    view_points = _grid(0, 0, width, height, *VIEW_GRID)
-    moved, tracked = track(view.gray, gray, view_points)
-    shift = np.linalg.norm(moved - view_points, axis=1)[tracked]
-    still = tracked.mean() >= STILL_SHARE and float(np.percentile(shift, 90)) < STILL_PX
+    quads = [np.asarray(line.quad, np.float32) * view.scale for line in view.lines]
+    grids = [_grid(0, 0, width, height, *VIEW_GRID)] + [_line_grid(quad) for quad in quads]
+    moved, tracked = track(view.gray, gray, np.concatenate(grids))  # one pyramid pair for every point
+    ends = np.cumsum([len(g) for g in grids])[:-1]
+    moved, tracked = np.split(moved, ends), np.split(tracked, ends)
+    shift = np.linalg.norm(moved[0] - grids[0], axis=1)[tracked[0]]
+    still = tracked[0].mean() >= STILL_SHARE and float(np.percentile(shift, 90)) < STILL_PX
     lines = []
-    for line in view.lines:
-        quad = np.asarray(line.quad, np.float32) * view.scale
-        (x0, y0), (x1, y1) = quad.min(axis=0), quad.max(axis=0)
-        pad = max(0.0, 4.0 - min(x1 - x0, y1 - y0) / 2)  # a few pixels of texture around a tiny plate
-        points = _grid(x0 - pad, y0 - pad, x1 + pad, y1 + pad, LINE_GRID, LINE_GRID)
-        moved, tracked = track(view.gray, gray, points)
-        if tracked.sum() < 3:
+    for line, quad, points, after, ok in zip(view.lines, quads, grids[1:], moved[1:], tracked[1:]):
+        if ok.sum() < 3:
             continue
-        before, after = points[tracked], moved[tracked]
+        before, after = points[ok], after[ok]
         centre, new_centre = np.median(before, axis=0), np.median(after, axis=0)
         spread = np.median(np.linalg.norm(before - centre, axis=1))
         scale = np.median(np.linalg.norm(after - new_centre, axis=1)) / spread if spread > 0 else 1.0
@@ -99,3 +97,11 @@ def follow(view: CarriedView, gray: np.ndarray) -> tuple[list[ReadLine], bool]:
         if inside and (placed[:, 1] <= height / view.scale).all():
             lines.append(line.moved(placed.astype(np.float32)))
     return lines, bool(still)
+
+
+def _line_grid(quad: np.ndarray) -> np.ndarray:
+    """(LINE_GRID ** 2, 2) thumbnail points over a line's (4, 2) thumbnail quad, padded to a few pixels of
+    texture around a tiny plate."""
+    (x0, y0), (x1, y1) = quad.min(axis=0), quad.max(axis=0)
+    pad = max(0.0, 4.0 - min(x1 - x0, y1 - y0) / 2)
+    return _grid(x0 - pad, y0 - pad, x1 + pad, y1 + pad, LINE_GRID, LINE_GRID)
