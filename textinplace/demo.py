@@ -21,8 +21,11 @@ def ensure_building(
     (None: the walks' default; :meth:`~textinplace.synth.config.TrajectoryConfig.at_spacing`).
 
     Raises:
-        ValueError: ``out`` holds a building with walks where none are asked for, or the other way round.
+        ValueError: ``out`` holds a building with walks where none are asked for, or the other way round;
+            a frame spacing without walks.
     """
+    if frame_spacing_m is not None and not trajectories:
+        raise ValueError("a frame spacing is for walked query runs: ask for trajectories too")
     if (out / "meta.json").is_file():
         if trajectories != (out / "streams.csv").is_file():
             kind = "without" if trajectories else "with"
@@ -33,8 +36,6 @@ def ensure_building(
     from textinplace.text.spotter import PPOCRDetector, finds_text
 
     detector = PPOCRDetector(Config().model.det_side)
-    if frame_spacing_m is not None and not trajectories:
-        raise ValueError("a frame spacing is for walked query runs: ask for trajectories too")
     walks = TrajectoryConfig() if frame_spacing_m is None else TrajectoryConfig().at_spacing(frame_spacing_m)
     config = with_trajectories(preset, **asdict(walks)) if trajectories else preset
     generate(out, preset=config, seed=seed, has_text=lambda image: finds_text(detector, image))
