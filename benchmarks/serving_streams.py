@@ -1,8 +1,10 @@
 """The service with streams (issue 26): answers per second for one client that posts IE Tower dev walks
 frame by frame (``POST /v1/localize?stream=ID``), reading every frame against the map gate (the default),
-each on a quiet machine and beside one busy process, side by side in one run.
+with the detector on onnxruntime and on OpenVINO (``ModelConfig.det_runtime``, a map each), each on a
+quiet machine and beside one busy process, side by side in one run.
 
     TEXTINPLACE_WORK=runs/benchmarks python benchmarks/serving_streams.py [--walks 24] [--policies always,map]
+        [--runtimes onnxruntime,openvino]
 
 The walks are IE Tower dev's 4-frame streams and their queries, one per video (a seeded sample). The
 served map is the dev gallery without every image those walks' frames may not retrieve (each frame's
@@ -18,12 +20,14 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import os
 import random
 import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import httpx
@@ -33,7 +37,7 @@ from serving import load_average, start_service
 from streams import IE_SETS, WINDOW, ie_tower_sets
 
 from textinplace.api import build_map
-from textinplace.config import ModelConfig, StreamConfig
+from textinplace.config import DETECTOR_RUNTIMES, ModelConfig, StreamConfig
 from textinplace.datasets.layout import parse_pose, read_streams
 from textinplace.mapstore import MapStore
 
@@ -56,10 +60,9 @@ def sample_walks(dataset: Path, count: int) -> list[tuple[str, list[tuple[str, f
     return walks
 
 
-def served_map(dataset: Path, walks, out: Path) -> tuple[Path, int]:
-    """A copy of the dataset's cached map (built when absent) without the images the walks' frames may not
-    retrieve; (its folder, the images it holds)."""
-    model = ModelConfig()
+def served_map(dataset: Path, walks, out: Path, model: ModelConfig) -> tuple[Path, int]:
+    """A copy of the dataset's cached map of ``model`` (built when absent) without the images the walks'
+    frames may not retrieve; (its folder, the images it holds)."""
     target = out / f"map-{model.fingerprint()}-{len(walks)}"
     if not target.is_dir():
         cached = WORK / "ie-tower" / ".textinplace" / f"database-{model.fingerprint()}"
@@ -127,6 +130,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--walks", type=int, default=24, help="walks posted (one per video)")
     parser.add_argument("--policies", default=f"always,{StreamConfig().read_policy}", help="read policies compared")
+    parser.add_argument(
+        "--runtimes", default=",".join(DETECTOR_RUNTIMES), help="detector runtimes compared (each its own map)"
+    )
     parser.add_argument("--name", default="serving_streams")
     args = arguments(parser, walks=2)
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
@@ -134,32 +140,38 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     dataset = ie_tower_sets(4)[IE_SETS["dev"]]
     walks = sample_walks(dataset, args.walks)
-    map_dir, images = served_map(dataset, walks, out)
+    maps = {
+        runtime: served_map(dataset, walks, out, replace(ModelConfig(), det_runtime=runtime))
+        for runtime in args.runtimes.split(",")
+    }
+    images = next(iter(maps.values()))[1]  # the same images in each
     truth = {query: parse_pose(query).floor for query, _ in walks}
     phases = []
-    for busy in (False, True):
-        for policy in args.policies.split(","):
-            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
-            process, url = start_service(map_dir, 1, out / "service.log", ("--read-policy", policy))
-            try:
-                load = load_average()
-                result = post_walks(url, dataset, walks, process.pid)
-            finally:
-                process.terminate()
-                process.wait(60)
-                if spinner is not None:
-                    spinner.kill()
-            phases.append({"policy": policy, "busy": busy, "load_average": load, **result})
-            print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
+    for busy, runtime, policy in itertools.product((False, True), maps, args.policies.split(",")):
+        spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+        process, url = start_service(maps[runtime][0], 1, out / "service.log", ("--read-policy", policy))
+        try:
+            load = load_average()
+            result = post_walks(url, dataset, walks, process.pid)
+        finally:
+            process.terminate()
+            process.wait(60)
+            if spinner is not None:
+                spinner.kill()
+        phases.append({"policy": policy, "runtime": runtime, "busy": busy, "load_average": load, **result})
+        print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
     base = phases[0]
     rows = []
     for phase in phases:
-        idle = next(p for p in phases if p["policy"] == phase["policy"] and not p["busy"])
+        idle = next(
+            p for p in phases if (p["policy"], p["runtime"], p["busy"]) == (phase["policy"], phase["runtime"], False)
+        )
         correct = sum(phase["answers"][q] == truth[q] for q in truth)
         differ = sum(phase["answers"][q] != base["answers"][q] for q in truth)
         rows.append(
             [
                 phase["policy"],
+                phase["runtime"],
                 "one busy process" if phase["busy"] else "quiet",
                 phase["frames"],
                 phase["answers_per_s"],
@@ -173,7 +185,16 @@ def main() -> None:
                 differ,
             ]
         )
-    header = ["read policy", "machine", "frames", "answers/s", "x always, quiet", "p50 ms", "p95 ms"]
+    header = [
+        "read policy",
+        "detector runtime",
+        "machine",
+        "frames",
+        "answers/s",
+        "x always, quiet",
+        "p50 ms",
+        "p95 ms",
+    ]
     header += ["p50 x quiet", "service CPU ms/frame", "frames read", "query floor R@1", "answers differing"]
     note = (
         f"\n\n{len(walks)} walks of 5 frames, one client, one worker, one thread; the served map holds {images} "

@@ -6,7 +6,8 @@
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
 VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine
-read from a pass at each --coarse side (``StreamConfig.read_coarse_side``). Stages are cached per frame
+read from a pass at each --coarse side (``StreamConfig.read_coarse_side``), and the full read with the
+detector on OpenVINO (``ModelConfig.det_runtime``, whose policies read the map with it too). Stages are cached per frame
 under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read, and how) then answers every
 query through ``evaluate(stream=True)`` with leave-out evidence, in the split and the +-5 window
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
@@ -31,13 +32,14 @@ import random
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from common import WORK, arguments, command, markdown_table, write
 from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
 from textinplace.api import Extraction, Extractor, normalised_texts
-from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
+from textinplace.config import DETECTOR_RUNTIMES, Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import read_streams
 from textinplace.evaluation.run import evaluate
 from textinplace.images import load_image
@@ -47,29 +49,42 @@ from textinplace.text.spotter import TextBox
 
 FULL = 0  # the read side meaning "in full"
 CARRY = "carried lines"  # every frame read, a stream's earlier lines carried (read per stream, in order)
+OPENVINO = "OpenVINO detector"  # the detector on OpenVINO at its own precision (bfloat16 on AMX / AVX-512 BF16)
 
 
-def policies(coarse_sides: list[int]) -> dict[str, tuple[StreamConfig, int]]:
-    """Label -> (stream settings, read side): reading every frame in full (round 9's default) first,
-    the ``map`` gate (the default) next, then the gate's settings around it and the other policies."""
+class Policy(NamedTuple):
+    """When a stream reads a frame (``stream``), at which side (:data:`FULL` or a coarse side) and with which
+    detector runtime (``ModelConfig.det_runtime``: the map is then read with it too)."""
+
+    stream: StreamConfig
+    side: int = 0
+    runtime: str = "onnxruntime"
+
+
+def policies(coarse_sides: list[int]) -> dict[str, Policy]:
+    """Label -> policy: reading every frame in full (round 9's default) first, the ``map`` gate (the
+    default) next, then the gate's settings around it and the other policies."""
     base = StreamConfig()
     always = replace(base, read_policy="always")
-    out = {"always, in full (round 9)": (always, FULL)}
-    out[f"map gate (top {base.read_neighbours}, every {base.read_every}; the default)"] = (base, FULL)
+    out = {"always, in full (round 9)": Policy(always)}
+    out[f"map gate (top {base.read_neighbours}, every {base.read_every}; the default)"] = Policy(base)
     for neighbours, every in ((1, 8), (2, 8), (3, 8), (5, 4), (10, 8)):
         gate = replace(base, read_policy="map", read_neighbours=neighbours, read_every=every)
-        out[f"map gate (top {neighbours}, every {every})"] = (gate, FULL)
+        out[f"map gate (top {neighbours}, every {every})"] = Policy(gate)
     for side in coarse_sides:
-        out[f"always, coarse {side} after the first"] = (replace(always, read_coarse_side=side), side)
-    out[f"always, {CARRY}"] = (replace(always, read_carry=True), FULL)
+        out[f"always, coarse {side} after the first"] = Policy(replace(always, read_coarse_side=side), side)
+    out[f"always, {CARRY}"] = Policy(replace(always, read_carry=True))
     for interval in (0.7, 1.0):
-        out[f"map gate, one read per {interval} s"] = (replace(base, read_interval_s=interval), FULL)
-    out["always, one read per 0.7 s"] = (replace(always, read_interval_s=0.7), FULL)
-    out["belief (read_every 4), in full"] = (replace(base, read_policy="belief", read_every=4), FULL)
-    out["every 2nd frame, in full"] = (replace(base, read_policy="every", read_every=2), FULL)
+        out[f"map gate, one read per {interval} s"] = Policy(replace(base, read_interval_s=interval))
+    out["always, one read per 0.7 s"] = Policy(replace(always, read_interval_s=0.7))
+    out["belief (read_every 4), in full"] = Policy(replace(base, read_policy="belief", read_every=4))
+    out["every 2nd frame, in full"] = Policy(replace(base, read_policy="every", read_every=2))
     for side in coarse_sides[:1]:
-        out[f"belief, coarse {side}"] = (replace(base, read_policy="belief", read_every=4, read_coarse_side=side), side)
-        out[f"map gate, coarse {side}"] = (replace(base, read_coarse_side=side), side)
+        belief = replace(base, read_policy="belief", read_every=4, read_coarse_side=side)
+        out[f"belief, coarse {side}"] = Policy(belief, side)
+        out[f"map gate, coarse {side}"] = Policy(replace(base, read_coarse_side=side), side)
+    out[f"always, {OPENVINO}"] = Policy(always, runtime="openvino")
+    out[f"map gate, {OPENVINO}"] = Policy(base, runtime="openvino")
     return out
 
 
@@ -107,6 +122,14 @@ def measure(frames: dict[str, Path], sides: list[int], cache: Path, extractor: E
     return {k: stages[k] for k in frames}
 
 
+def measure_runtimes(frames: dict[str, Path], sides: list[int], cache: Path, extractors: dict) -> dict[str, dict]:
+    """Runtime -> :func:`measure`'s stages: onnxruntime's at every side in ``cache``, OpenVINO's in full in
+    ``cache``'s ``-openvino`` sibling."""
+    out = {"onnxruntime": measure(frames, sides, cache, extractors["onnxruntime"])}
+    openvino = cache.with_name(f"{cache.stem}-openvino.json")
+    return out | {"openvino": measure(frames, [FULL], openvino, extractors["openvino"])}
+
+
 def measure_carried(dataset: Path, queries: list[str], cache: Path, extractor: Extractor) -> dict[str, list]:
     """Query -> [CPU s, texts] of each frame of its stream and the query as a stream that reads every frame
     with carried lines reads them (:func:`~textinplace.stream.read_carrying`, the first frame in full),
@@ -134,11 +157,13 @@ def has_digit(texts: list[TextBox]) -> bool:
 
 
 def cost(
-    result: dict, stages: dict[str, dict], side: int, fusion_ms: float, digit: dict[int, dict], carried: dict | None
+    result: dict, stages: dict[str, dict], side: int, fusion_ms: float, digit: dict, found: dict, carried: dict | None
 ) -> dict:
     """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run;
-    ``digit``: side -> key -> whether that read of the frame keeps a digit text; ``carried``: with carried
-    lines, query -> [CPU s, texts] per frame of its stream (:func:`measure_carried`)."""
+    ``stages``: the policy's runtime's per-frame stages (:func:`measure`); ``digit``: key -> whether the
+    full onnxruntime read of the frame keeps a digit text; ``found``: side -> key -> whether that read
+    (of the policy's runtime) does; ``carried``: with carried lines, query -> [CPU s, texts] per frame of
+    its stream (:func:`measure_carried`)."""
     per_frame, read, lost, digits = [], 0, 0, 0
     for entry in result["per_query"]:
         keys = [*entry["stream_frames"], entry["query"]]
@@ -146,7 +171,7 @@ def cost(
             stage = stages[key]
             used = FULL if position == 0 else side  # a stream's first frame is read in full
             ms = 1000 * stage["vpr"] + fusion_ms
-            kept = digit[used][key]
+            kept = found[used][key]
             if was_read and carried is not None and position > 0:  # this stream's own carried reading
                 read_s, texts = carried[entry["query"]][position]
                 ms += 1000 * read_s
@@ -155,8 +180,8 @@ def cost(
                 ms += 1000 * stage["read"][str(used)][0]
             per_frame.append(ms)
             read += was_read
-            digits += digit[FULL][key]
-            lost += digit[FULL][key] and not (was_read and kept)
+            digits += digit[key]
+            lost += digit[key] and not (was_read and kept)
     return {
         "cpu_ms_mean": round(float(np.mean(per_frame)), 1),
         "cpu_ms_p95": round(float(np.percentile(per_frame, 95)), 1),
@@ -168,8 +193,9 @@ def cost(
 
 
 def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carried=None) -> list[dict]:
-    """Every policy on one set, each protocol: R@1 and cost; the carrying policies only with ``carried``
-    (:func:`measure_carried`)."""
+    """Every policy on one set, each protocol: R@1 and cost; ``stages``: runtime -> :func:`measure`'s
+    stages (the policies of a runtime not measured are left out); the carrying policies only with
+    ``carried`` (:func:`measure_carried`)."""
     runs = []
     streams = read_streams(dataset)
     carried_texts = {
@@ -178,19 +204,23 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
         for position, key in enumerate([*(k for _, k in streams[q].frames), q] if q in streams else [q])
         if position > 0
     }
-    sides = {FULL} | {side for _, side in labelled.values()}
-    texts = {
-        side: {k: [TextBox.from_dict(t) for t in s["read"][str(side)][1]] for k, s in stages.items()} for side in sides
-    }
-    digit = {side: {k: has_digit(t) for k, t in texts[side].items()} for side in sides}
-    for label, (stream, side) in labelled.items():
-        if stream.read_carry and carried is None:
+    texts, found = {}, {}  # (runtime, side) -> key -> texts; runtime -> side -> key -> keeps a digit text
+    for runtime, measured in stages.items():
+        sides = {FULL} | {p.side for p in labelled.values() if p.runtime == runtime}
+        for side in sides:
+            texts[runtime, side] = {
+                key: [TextBox.from_dict(t) for t in stage["read"][str(side)][1]] for key, stage in measured.items()
+            }
+        found[runtime] = {side: {k: has_digit(t) for k, t in texts[runtime, side].items()} for side in sides}
+    digit = found["onnxruntime"][FULL]
+    for label, (stream, side, runtime) in labelled.items():
+        if (stream.read_carry and carried is None) or runtime not in stages:
             continue
         for protocol, exclude in protocols:
-            reread = carried_texts if stream.read_carry else texts[side] if side != FULL else None
+            reread = carried_texts if stream.read_carry else texts[runtime, side] if side != FULL else None
             result = evaluate(
                 dataset,
-                Config(stream=stream),
+                Config(model=replace(ModelConfig(), det_runtime=runtime), stream=stream),
                 exclude=exclude,
                 cache_dir=cache_dir,
                 progress=False,
@@ -206,15 +236,17 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
                     "set": name,
                     "protocol": protocol,
                     "policy": label,
+                    "runtime": runtime,
                     "queries": len(correct),
                     "stream_R@1": round(100 * float(np.mean(correct)), 2),
                     "stream_correct": int(sum(correct)),
                     **cost(
                         result,
-                        stages,
+                        stages[runtime],
                         side,
                         result["latency_ms"]["fusion"],
                         digit,
+                        found[runtime],
                         carried if stream.read_carry else None,
                     ),
                 }
@@ -234,7 +266,11 @@ def main() -> None:
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
     sides = [int(s) for s in args.coarse.split(",") if s.strip()]
     labelled = policies(sides)
-    extractor = Extractor(ModelConfig(), side_by_side=False)  # one thread: CPU time per stage
+    extractors = {  # one thread: CPU time per stage
+        runtime: Extractor(replace(ModelConfig(), det_runtime=runtime), side_by_side=False)
+        for runtime in DETECTOR_RUNTIMES
+    }
+    extractor = extractors["onnxruntime"]
     out = WORK / "stream_cost"
     out.mkdir(parents=True, exist_ok=True)
     runs = []
@@ -242,7 +278,7 @@ def main() -> None:
     queries = sorted(p.name for p in (dataset / "queries").iterdir())
     if args.queries:
         queries = sorted(random.Random(0).sample(queries, min(args.queries, len(queries))))
-    stages = measure(stream_frames(dataset, queries), [FULL, *sides], out / f"{dataset.name}.json", extractor)
+    stages = measure_runtimes(stream_frames(dataset, queries), [FULL, *sides], out / f"{dataset.name}.json", extractors)
     carried = measure_carried(dataset, queries, out / f"{dataset.name}-carried.json", extractor)
     protocols = [("split", None), (f"+-{WINDOW} window", dataset / f"exclude_window{WINDOW}.csv")]
     cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py and streams.py
@@ -259,7 +295,7 @@ def main() -> None:
     if args.whole_walks:  # a robot's stream: every earlier frame of the walk (17 on average)
         whole = ie_tower_sets(None)[IE_SETS["dev"]]
         frames = stream_frames(whole, queries)
-        stages = measure(frames, [FULL, *sides], out / f"{dataset.name}.json", extractor)  # one cache for both
+        stages = measure_runtimes(frames, [FULL, *sides], out / f"{dataset.name}.json", extractors)  # 4 frames' cache
         window = (f"+-{WINDOW} window", whole / f"exclude_window{WINDOW}.csv")
         name = "IE Tower dev, all 11 floors, whole walks"
         runs += run_set(name, whole, [("split", None), window], cache, stages, labelled, args.queries and queries)
@@ -269,7 +305,8 @@ def main() -> None:
         if args.whole_walks:
             sets.append((f"rendered walks {building.name}, whole walks", walk_set(building, None)))
         for name, walked in sets:
-            stages = measure(stream_frames(walked, walks), [FULL, *sides], out / f"{building.name}.json", extractor)
+            frames = stream_frames(walked, walks)
+            stages = measure_runtimes(frames, [FULL, *sides], out / f"{building.name}.json", extractors)
             carried = (
                 None
                 if walked != building

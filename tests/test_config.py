@@ -43,6 +43,6 @@ def test_maps_made_before_the_detector_settings_keep_their_fingerprint_and_setti
     payload = {k: v for k, v in saved.items() if k not in ("text_branch", "text_weights")}
     assert legacy.fingerprint() == hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
     assert ModelConfig.from_dict(saved) == legacy
-    changed = replace(legacy, det_dilation=False)
-    assert changed.fingerprint() != legacy.fingerprint()
-    assert ModelConfig.from_dict(asdict(changed)) == changed
+    for changed in (replace(legacy, det_dilation=False), replace(legacy, det_runtime="openvino")):
+        assert changed.fingerprint() != legacy.fingerprint()
+        assert ModelConfig.from_dict(asdict(changed)) == changed

@@ -139,3 +139,25 @@ def test_the_direction_classifier_turns_an_upside_down_plate():
     room, number = (np.asarray(t.quad)[:, 0].mean() for t in turned)
     assert room > number  # upside down, "Room" is on the right: the words' boxes follow the turn
     assert [t.text for t in TextSpotter(detector, direction=True).spot(plate)] == ["Room", "402"]
+
+
+def test_openvino_runs_the_detector_with_onnxruntimes_calls_and_reads_the_same_plate(corridor_wall):
+    onnx_side, openvino_side = PPOCRDetector(960), PPOCRDetector(960, runtime="openvino")
+    network_input = onnx_side.prepare(corridor_wall)
+    whole = onnx_side.whole_probability(network_input)
+    ov_whole = openvino_side.whole_probability(network_input)
+    ov_cut = openvino_side.probability(openvino_side.backbone(network_input))
+    assert ov_whole.shape == ov_cut.shape == whole.shape
+    assert np.abs(ov_whole - whole).max() < 0.2  # bfloat16 on a CPU with AMX / AVX-512 BF16, else float32
+    text, ov_text = whole[0, 0] > 0.3, ov_whole[0, 0] > 0.3
+    assert (text & ov_text).sum() / (text | ov_text).sum() > 0.9
+    words = [t.text for t in TextSpotter(openvino_side).spot(corridor_wall)]
+    assert words == [t.text for t in TextSpotter(onnx_side).spot(corridor_wall)] and "402" in words
+    other_shape = openvino_side.prepare(corridor_wall[:400])  # shapes stay dynamic
+    assert openvino_side.whole_probability(other_shape).shape == (1, 1, *other_shape.shape[2:])
+    ov_session = session(shipped_model(DETECTOR_FILE), "openvino")
+    assert ov_session.precision in {"bf16", "f32"} and ov_session.get_inputs()[0].name == "x"
+    with pytest.raises(ValueError, match="detector runtime 'tensorrt'"):
+        PPOCRDetector(960, runtime="tensorrt")
+    with pytest.raises(ValueError, match="runtime 'tensorrt'"):
+        session(shipped_model(DETECTOR_FILE), "tensorrt")

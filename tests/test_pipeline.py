@@ -225,6 +225,22 @@ def test_parallel_indexing_makes_the_serial_map(dataset, tmp_path):
     np.testing.assert_allclose(stores[2].descriptors(), stores[1].descriptors(), atol=1e-5)
 
 
+def test_a_map_read_with_the_detector_on_openvino_answers_as_onnxruntimes(dataset, tmp_path):
+    map_dir = tmp_path / "map"
+    result = runner.invoke(app, ["index", str(dataset / "database"), str(map_dir), "--det-runtime", "openvino"])
+    assert result.exit_code == 0, result.output
+    store = MapStore.open(map_dir)
+    assert store.model.det_runtime == "openvino"
+    assert store.fingerprint != ModelConfig(det_runtime="onnxruntime").fingerprint()  # texts read otherwise
+    store.close()
+    query = next((dataset / "queries").glob("@30.00@0.00@2@*"))
+    answer = json.loads(runner.invoke(app, ["localize", str(map_dir), str(query), "--json", "--top", "3"]).output)[0]
+    assert answer["query_texts"] == ["202"]  # the query is read with the map's runtime
+    assert (answer["candidates"][0]["floor"], answer["candidates"][0]["x"]) == (2, 30.0)
+    bad = runner.invoke(app, ["index", str(dataset / "database"), str(tmp_path / "m2"), "--det-runtime", "tensorrt"])
+    assert bad.exit_code == 2 and "--det-runtime" in bad.output and "openvino" in bad.output
+
+
 def test_bad_folders_and_names_get_clear_messages(dataset, tmp_path):
     (tmp_path / "empty").mkdir()
     result = runner.invoke(app, ["index", str(tmp_path / "empty"), str(tmp_path / "map")])

@@ -14,7 +14,15 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from textinplace.config import Config, IndexConfig, ModelConfig, RerankConfig, ServiceConfig, StreamConfig
+from textinplace.config import (
+    DETECTOR_RUNTIMES,
+    Config,
+    IndexConfig,
+    ModelConfig,
+    RerankConfig,
+    ServiceConfig,
+    StreamConfig,
+)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets into the evaluation layout.")
@@ -29,6 +37,9 @@ Aggregator = Annotated[str, typer.Option(help="gem (training-free) or boq (needs
 Checkpoint = Annotated[str | None, typer.Option(help="VPR-branch checkpoint: a file or a shipped name")]
 DetSide = Annotated[int, typer.Option(help="longer image side the text detector sees (px)")]
 VprSide = Annotated[int, typer.Option(help="longer image side the VPR branch sees (effnet, resnet50)")]
+DetRuntime = Annotated[
+    str, typer.Option(help="what runs the text detector: openvino (bfloat16 where the CPU has it) or onnxruntime")
+]
 TopK = Annotated[int, typer.Option("--k", help="VPR candidates re-ranked by text")]
 Filters = Annotated[str, typer.Option(help="comma-separated text filters, in order: digits, idf, llm")]
 ScoreOpt = Annotated[str, typer.Option(help="text score: paper, chars or fuzzy")]
@@ -77,9 +88,20 @@ def main(
         os.environ["TEXTINPLACE_WORKERS"] = str(workers)
 
 
-def _model(backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int) -> ModelConfig:
+def _model(
+    backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int, det_runtime: str
+) -> ModelConfig:
+    if det_runtime not in DETECTOR_RUNTIMES:
+        raise typer.BadParameter(
+            f"'{det_runtime}': expected one of {', '.join(DETECTOR_RUNTIMES)}", param_hint="--det-runtime"
+        )
     return ModelConfig(
-        backbone=backbone, aggregator=aggregator, checkpoint=checkpoint, det_side=det_side, vpr_side=vpr_side
+        backbone=backbone,
+        aggregator=aggregator,
+        checkpoint=checkpoint,
+        det_side=det_side,
+        vpr_side=vpr_side,
+        det_runtime=det_runtime,
     )
 
 
@@ -132,6 +154,7 @@ def index(
     checkpoint: Checkpoint = None,
     det_side: DetSide = DEFAULTS.det_side,
     vpr_side: VprSide = DEFAULTS.vpr_side,
+    det_runtime: DetRuntime = DEFAULTS.det_runtime,
     skip_bad: Annotated[bool, typer.Option(help="skip unreadable images with a warning")] = False,
     index_kind: IndexKind = None,
     code_bytes: CodeBytes = INDEX.code_bytes,
@@ -145,7 +168,7 @@ def index(
     ] = None,
 ) -> None:
     """Index IMAGES_DIR (files named @x@y@floor@heading@name@.jpg) into the map MAP_DIR; resumes."""
-    model = _model(backbone, aggregator, checkpoint, det_side, vpr_side)
+    model = _model(backbone, aggregator, checkpoint, det_side, vpr_side, det_runtime)
     index_config = _index(index_kind, code_bytes)
     if not ray and ray_address is None:
         from textinplace.api import build_map
@@ -481,6 +504,7 @@ def evaluate_command(
     checkpoint: Checkpoint = None,
     det_side: DetSide = DEFAULTS.det_side,
     vpr_side: VprSide = DEFAULTS.vpr_side,
+    det_runtime: DetRuntime = DEFAULTS.det_runtime,
     k: TopK = RERANK.top_k,
     filters: Filters = DEFAULT_FILTERS,
     score: ScoreOpt = RERANK.score,
@@ -504,7 +528,7 @@ def evaluate_command(
     from textinplace.evaluation.run import evaluate
 
     config = Config(
-        _model(backbone, aggregator, checkpoint, det_side, vpr_side),
+        _model(backbone, aggregator, checkpoint, det_side, vpr_side, det_runtime),
         _rerank(k, filters, score, fix_confusions),
         index=_index(index_kind, code_bytes) or IndexConfig(),
     )

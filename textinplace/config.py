@@ -7,7 +7,7 @@ import json
 import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 BackboneName = Literal["ppocr", "effnet", "resnet50"]
 AggregatorName = Literal["gem", "boq", "linear", "conv"]
@@ -15,6 +15,8 @@ FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
 NormalisationName = Literal["half", "imagenet"]
+DetectorRuntimeName = Literal["onnxruntime", "openvino"]
+DETECTOR_RUNTIMES: tuple[str, ...] = get_args(DetectorRuntimeName)
 AlternativesName = Literal["frame", "fused"]
 ReadPolicyName = Literal["always", "every", "belief", "map"]
 
@@ -55,6 +57,9 @@ class ModelConfig:
         rec_direction: turn the line crops that rapidocr's direction classifier (PP-OCR mobile v2.0, 0 or
             180 degrees) finds upside down before reading them. Off: on ICDAR 2015 dev it reads less
             with the default's boxes (end-to-end h-mean 53.4 -> 52.9; RESULTS.md, "Round 6").
+        det_runtime: what runs the text detector: ``onnxruntime`` (float32) or ``openvino`` (OpenVINO's CPU
+            plugin at its own precision: bfloat16 on a CPU with AMX or AVX-512 BF16, float32 elsewhere,
+            where it is no faster; :class:`textinplace.text.onnx_models.OpenVINOSession`).
     """
 
     backbone: BackboneName = "effnet"
@@ -74,6 +79,7 @@ class ModelConfig:
     det_coarse_side: int = 0
     trim_punctuation: bool = True
     rec_direction: bool = False
+    det_runtime: DetectorRuntimeName = "onnxruntime"
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -119,6 +125,7 @@ TEXT_FIELDS = (
     "det_coarse_side",
     "trim_punctuation",
     "rec_direction",
+    "det_runtime",
 )
 BEFORE_READING_SETTINGS = {
     "det_dilation": True,
@@ -126,6 +133,7 @@ BEFORE_READING_SETTINGS = {
     "det_coarse_side": 0,
     "trim_punctuation": False,
     "rec_direction": False,
+    "det_runtime": "onnxruntime",
 }  # what maps without them used
 
 

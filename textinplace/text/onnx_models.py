@@ -14,13 +14,14 @@ from __future__ import annotations
 
 from functools import cache
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
 
-from textinplace.config import num_threads
+from textinplace.config import DETECTOR_RUNTIMES, num_threads
 
 DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
 RECOGNIZER_FILE = "PP-OCRv6_rec_small.onnx"
@@ -57,8 +58,13 @@ def shipped_model(file_name: str) -> onnx.ModelProto:
     return model
 
 
-def session(model: onnx.ModelProto | str | bytes) -> ort.InferenceSession:
-    """A CPU onnxruntime session of a model (a file's path, or its bytes) with the project's thread settings."""
+def session(model: onnx.ModelProto | str | bytes, runtime: str = "onnxruntime") -> ort.InferenceSession:
+    """A CPU session of a model (a file's path, or its bytes) with the project's thread settings:
+    onnxruntime's, or with ``runtime="openvino"`` an :class:`OpenVINOSession` (the same two calls)."""
+    if runtime == "openvino":
+        return OpenVINOSession(model)
+    if runtime != "onnxruntime":
+        raise ValueError(f"runtime {runtime!r}: expected one of {list(DETECTOR_RUNTIMES)}")
     options = ort.SessionOptions()
     options.intra_op_num_threads = num_threads()
     options.inter_op_num_threads = 1
@@ -66,3 +72,45 @@ def session(model: onnx.ModelProto | str | bytes) -> ort.InferenceSession:
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-waiting beside other work
     payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
     return ort.InferenceSession(payload, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+class OpenVINOSession:
+    """A model on OpenVINO's CPU plugin at the plugin's own inference precision (bfloat16 on a CPU with
+    AMX or AVX-512 BF16, float32 elsewhere), behind the two calls the project makes of an onnxruntime
+    session: ``get_inputs()[0].name`` and ``run(None, feeds)``. Input shapes stay dynamic (one compiled
+    model; a new shape costs one slower first call). Threads as :func:`session`'s.
+    """
+
+    def __init__(self, model: onnx.ModelProto | str | bytes):
+        import openvino as ov
+
+        core = ov.Core()
+        if isinstance(model, str):
+            read = core.read_model(model)
+        else:
+            read = core.read_model(model.SerializeToString() if isinstance(model, onnx.ModelProto) else model, b"")
+        self._compiled = core.compile_model(
+            read, "CPU", {"INFERENCE_NUM_THREADS": num_threads(), "ENABLE_CPU_PINNING": False}
+        )
+        self._inputs = [SessionInput(port.get_any_name()) for port in self._compiled.inputs]
+
+    @property
+    def precision(self) -> str:
+        """The precision the plugin runs the model in (``bf16`` or ``f32``)."""
+        return self._compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
+
+    def get_inputs(self) -> list[SessionInput]:
+        return self._inputs
+
+    def run(self, output_names: None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Every output of the model for ``feeds`` (input name -> array), in the model's order."""
+        if output_names is not None:
+            raise ValueError("OpenVINOSession.run returns every output: pass None as output_names")
+        results = self._compiled(feeds)
+        return [results[port] for port in self._compiled.outputs]
+
+
+class SessionInput(NamedTuple):
+    """An input of an :class:`OpenVINOSession`, as onnxruntime's ``NodeArg`` names it."""
+
+    name: str

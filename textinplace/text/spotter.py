@@ -19,7 +19,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from textinplace.config import ModelConfig
+from textinplace.config import DETECTOR_RUNTIMES, ModelConfig
 from textinplace.images import resize_long_side
 from textinplace.text.normalize import trim_edge_punctuation
 from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, session, shipped_model
@@ -108,21 +108,22 @@ def _height(quad: np.ndarray) -> float:
 
 
 @cache
-def _detector_parts() -> tuple[ort.InferenceSession, ort.InferenceSession]:
-    """The detector (subnormal weights flushed) cut in two, in memory: (backbone session, head session)."""
+def _detector_parts(runtime: str = "onnxruntime") -> tuple[ort.InferenceSession, ort.InferenceSession]:
+    """The detector (subnormal weights flushed) cut in two, in memory: (backbone session, head session)
+    on ``runtime`` (:func:`textinplace.text.onnx_models.session`)."""
     model = shipped_model(DETECTOR_FILE)
     extractor = onnx.utils.Extractor(model)
     input_name = model.graph.input[0].name
     output_name = model.graph.output[0].name
     backbone = extractor.extract_model([input_name], list(STAGE_OUTPUTS))
     head = extractor.extract_model(list(STAGE_OUTPUTS), [output_name])
-    return session(backbone), session(head)
+    return session(backbone, runtime), session(head, runtime)
 
 
 @cache
-def _whole_detector() -> ort.InferenceSession:
-    """The detector (subnormal weights flushed) as one session: input -> text probability map."""
-    return session(shipped_model(DETECTOR_FILE))
+def _whole_detector(runtime: str = "onnxruntime") -> ort.InferenceSession:
+    """The detector (subnormal weights flushed) as one session on ``runtime``: input -> text probability map."""
+    return session(shipped_model(DETECTOR_FILE), runtime)
 
 
 class PPOCRDetector:
@@ -139,6 +140,7 @@ class PPOCRDetector:
         coarse_side: 0, or the longer side of a first pass over the whole frame: :meth:`regional_probability`
             then runs the ``long_side`` pass only on the regions where that pass's probability exceeds
             ``coarse_thresh`` (plates are small in a corridor frame).
+        runtime: ``onnxruntime`` or ``openvino`` (:class:`textinplace.config.ModelConfig`'s ``det_runtime``).
     """
 
     def __init__(
@@ -151,6 +153,7 @@ class PPOCRDetector:
         normalisation: str = "half",
         coarse_side: int = 0,
         coarse_thresh: float = 0.1,
+        runtime: str = "onnxruntime",
     ):
         from rapidocr.ch_ppocr_det.utils import DBPostProcess
 
@@ -158,7 +161,9 @@ class PPOCRDetector:
             raise ValueError(f"detector normalisation {normalisation!r}: expected one of {sorted(NORMALISATIONS)}")
         if coarse_side < 0 or (coarse_side and coarse_side >= long_side):
             raise ValueError(f"coarse detector side {coarse_side}: expected 0 (off) or under the side {long_side}")
-        self.long_side = long_side
+        if runtime not in DETECTOR_RUNTIMES:
+            raise ValueError(f"detector runtime {runtime!r}: expected one of {list(DETECTOR_RUNTIMES)}")
+        self.long_side, self.runtime = long_side, runtime
         self.coarse_side, self.coarse_thresh = coarse_side, coarse_thresh
         self._mean, self._std = NORMALISATIONS[normalisation]
         self._post = DBPostProcess(
@@ -181,6 +186,7 @@ class PPOCRDetector:
             model.det_dilation,
             model.det_normalisation,
             model.det_coarse_side,
+            runtime=model.det_runtime,
         )
 
     def prepare(self, image: np.ndarray, long_side: int | None = None) -> np.ndarray:
@@ -236,18 +242,18 @@ class PPOCRDetector:
 
     def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
         """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
-        backbone, _ = _detector_parts()  # built at first use: a process that never reads builds none
+        backbone, _ = _detector_parts(self.runtime)  # built at first use: a process that never reads builds none
         return backbone.run(None, {backbone.get_inputs()[0].name: network_input})
 
     def probability(self, stages: list[np.ndarray]) -> np.ndarray:
         """Four stage maps -> the text probability map (1, 1, H, W) at the network input's size."""
-        _, head = _detector_parts()
+        _, head = _detector_parts(self.runtime)
         return head.run(None, dict(zip(STAGE_OUTPUTS, stages)))[0]
 
     def whole_probability(self, network_input: np.ndarray) -> np.ndarray:
         """(1, 3, H, W) -> the text probability map (1, 1, H, W), the whole detector in one session: equal to
         ``probability(backbone(network_input))`` when the stage maps are not needed."""
-        whole = _whole_detector()
+        whole = _whole_detector(self.runtime)
         return whole.run(None, {whole.get_inputs()[0].name: network_input})[0]
 
     def boxes(self, probability: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, list[float]]:
