@@ -149,7 +149,7 @@ def stream_cost(results: dict):
             colour = "#08519c" if default else "#d94801" if always else "#999999"
             axis.scatter(row["cpu_ms_mean"], row["stream_R@1"], s=40 if always or default else 18, color=colour)
             if always or default:
-                label = "every frame in full" if always else "map gate (default)"
+                label = "every frame in full" if always else "map gate, OpenVINO (default)"
                 axis.annotate(
                     label,
                     (row["cpu_ms_mean"], row["stream_R@1"]),
@@ -174,9 +174,9 @@ def latency(results: dict):
     (results/latency.json; an effnet query's two branches run side by side, so its total is about the
     slower one)."""
     runs = results["runs"]
-    figure, axis = plt.subplots(figsize=(7, 3.6))
+    figure, axis = plt.subplots(figsize=(7, 1.2 + 0.3 * len(runs)))
     stages = [("extraction", "VPR branch (extraction)", "#6baed6"), ("sts", "text spotting", "#fd8d3c")]
-    labels = [f"{r['images']}, {r['backbone']} {r['det_side']} px" for r in runs]
+    labels = [f"{r['images']}, {r['backbone']} {r['det_side']} px, {r.get('runtime', 'onnxruntime')}" for r in runs]
     height = 0.27
     for i, (stage, label, colour) in enumerate(stages):
         axis.barh(

@@ -37,7 +37,7 @@ from serving import load_average, start_service
 from streams import IE_SETS, WINDOW, ie_tower_sets
 
 from textinplace.api import build_map
-from textinplace.config import DETECTOR_RUNTIMES, ModelConfig, StreamConfig
+from textinplace.config import RUNTIMES, ModelConfig, StreamConfig
 from textinplace.datasets.layout import parse_pose, read_streams
 from textinplace.mapstore import MapStore
 
@@ -130,9 +130,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--walks", type=int, default=24, help="walks posted (one per video)")
     parser.add_argument("--policies", default=f"always,{StreamConfig().read_policy}", help="read policies compared")
-    parser.add_argument(
-        "--runtimes", default=",".join(DETECTOR_RUNTIMES), help="detector runtimes compared (each its own map)"
-    )
+    parser.add_argument("--runtimes", default=",".join(RUNTIMES), help="detector runtimes compared (each its own map)")
     parser.add_argument("--name", default="serving_streams")
     args = arguments(parser, walks=2)
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")

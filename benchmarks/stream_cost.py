@@ -39,7 +39,7 @@ from common import WORK, arguments, command, markdown_table, write
 from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
 from textinplace.api import Extraction, Extractor, normalised_texts
-from textinplace.config import DETECTOR_RUNTIMES, Config, ModelConfig, RerankConfig, StreamConfig
+from textinplace.config import RUNTIMES, Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import read_streams
 from textinplace.evaluation.run import evaluate
 from textinplace.images import load_image
@@ -62,12 +62,13 @@ class Policy(NamedTuple):
 
 
 def policies(coarse_sides: list[int]) -> dict[str, Policy]:
-    """Label -> policy: reading every frame in full (round 9's default) first, the ``map`` gate (the
-    default) next, then the gate's settings around it and the other policies."""
+    """Label -> policy: reading every frame in full (round 9's default) first, the ``map`` gate (round 10's
+    default) next, then the gate's settings around it and the other policies, each with the detector on
+    onnxruntime; last reading every frame and the gate (the default) with the detector on OpenVINO."""
     base = StreamConfig()
     always = replace(base, read_policy="always")
-    out = {"always, in full (round 9)": Policy(always)}
-    out[f"map gate (top {base.read_neighbours}, every {base.read_every}; the default)"] = Policy(base)
+    out = {"always, in full (round 9)": Policy(always, runtime="onnxruntime")}
+    out[f"map gate (top {base.read_neighbours}, every {base.read_every}; round 10's default)"] = Policy(base)
     for neighbours, every in ((1, 8), (2, 8), (3, 8), (5, 4), (10, 8)):
         gate = replace(base, read_policy="map", read_neighbours=neighbours, read_every=every)
         out[f"map gate (top {neighbours}, every {every})"] = Policy(gate)
@@ -84,7 +85,10 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
         out[f"belief, coarse {side}"] = Policy(belief, side)
         out[f"map gate, coarse {side}"] = Policy(replace(base, read_coarse_side=side), side)
     out[f"always, {OPENVINO}"] = Policy(always, runtime="openvino")
-    out[f"map gate, {OPENVINO}"] = Policy(base, runtime="openvino")
+    out[f"map gate, {OPENVINO} (the default)"] = Policy(base, runtime="openvino")
+    out[f"map gate and belief, {OPENVINO}"] = Policy(replace(base, read_policy="map-belief"), runtime="openvino")
+    belief = replace(base, read_policy="belief", read_every=4)
+    out[f"belief (read_every 4), {OPENVINO}"] = Policy(belief, runtime="openvino")
     return out
 
 
@@ -267,8 +271,7 @@ def main() -> None:
     sides = [int(s) for s in args.coarse.split(",") if s.strip()]
     labelled = policies(sides)
     extractors = {  # one thread: CPU time per stage
-        runtime: Extractor(replace(ModelConfig(), det_runtime=runtime), side_by_side=False)
-        for runtime in DETECTOR_RUNTIMES
+        runtime: Extractor(replace(ModelConfig(), det_runtime=runtime), side_by_side=False) for runtime in RUNTIMES
     }
     extractor = extractors["onnxruntime"]
     out = WORK / "stream_cost"

@@ -236,6 +236,7 @@ def main() -> None:
     parser.add_argument("--det-coarse-side", type=int, default=0, help="coarse to fine reading (0: off)")
     parser.add_argument("--vpr-side", type=int, default=ModelConfig().vpr_side, help="the VPR branch's input side")
     parser.add_argument("--det-runtime", default=ModelConfig().det_runtime, help="ModelConfig.det_runtime")
+    parser.add_argument("--vpr-runtime", default=ModelConfig().vpr_runtime, help="ModelConfig.vpr_runtime")
     parser.add_argument("--grid-points", type=int, default=0, help="--tune: the first N grid points (0: all)")
     parser.add_argument("--sweep-values", type=int, default=0, help="--sweep: the first N values each (0: all)")
     parser.add_argument("--floor-vote", action="store_true", help="the floor-vote settings (common.floor_vote)")
@@ -255,6 +256,7 @@ def main() -> None:
         det_coarse_side=args.det_coarse_side,
         vpr_side=args.vpr_side,
         det_runtime=args.det_runtime,
+        vpr_runtime=args.vpr_runtime,
     )
     lengths = [None if v.strip() == "all" else int(v) for v in args.lengths.split(",")]
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")

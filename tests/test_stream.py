@@ -221,6 +221,24 @@ def test_the_map_read_policy_reads_where_the_nearest_map_images_show_a_number():
         StreamConfig(read_policy="map", read_neighbours=0)
 
 
+def test_the_map_belief_read_policy_reads_only_where_both_gates_would():
+    reranker, view = twin_map()  # place 0 shows its floor's door plate, places 1 and 2 none
+    config = StreamConfig(read_policy="map-belief", read_neighbours=2, read_every=8, vpr_floor_floor=0.5)
+    fusion = StreamFusion(reranker, view, config)
+    for t in range(6):  # floor 4 at place 0: the belief grows sure of floor 4
+        frame = retrieval(0, favour_floor=4, margin=0.1)
+        fusion.observe(f"f4-{t}", float(t), frame, [], read=fusion.wants_text(frame))
+    assert fusion.belief[view.floors.index(4)] >= config.read_confidence
+    assert not fusion.wants_text(retrieval(0, favour_floor=4, margin=0.1))  # a plate near, but the belief agrees
+    assert fusion.wants_text(retrieval(0, favour_floor=5, margin=0.1))  # a plate near and VPR says floor 5
+    assert not fusion.wants_text(retrieval(1, favour_floor=5, margin=0.1))  # VPR says floor 5, no plate near
+    unsure = StreamFusion(reranker, view, config)
+    unsure.observe("f4-0", 0.0, retrieval(0, favour_floor=4), [])
+    assert unsure.wants_text(retrieval(0, favour_floor=4))  # one frame seen: the belief is unsure, a plate near
+    with pytest.raises(ValueError, match="map-belief"):
+        StreamConfig(read_policy="map+belief")
+
+
 def test_a_read_interval_reads_by_the_time_walked_not_the_frame_rate():
     reranker, view = twin_map()
     fusion = StreamFusion(reranker, view, StreamConfig(read_policy="always", read_interval_s=0.7))

@@ -47,6 +47,21 @@ def test_effnet_features_in_onnxruntime_equal_torchs(size):
     assert backbone.describe([fast]).shape == (CHANNELS,)
 
 
+def test_effnet_on_openvino_describes_a_place_as_onnxruntime_does():
+    from scenes import draw_place
+
+    images = [draw_place(place, 1) for place in range(3)]
+    onnx_side, openvino_side = EffNetBackbone(long_side=320), EffNetBackbone(long_side=320, runtime="openvino")
+    ours = np.stack([onnx_side.describe(onnx_side.shared(image)) for image in images])
+    theirs = np.stack([openvino_side.describe(openvino_side.shared(image)) for image in images])
+    assert ours.shape == theirs.shape == (3, CHANNELS)
+    assert np.all((ours * theirs).sum(axis=1) > 0.98)  # bfloat16 on AMX / AVX-512 BF16, else float32
+    assert np.array_equal(np.argmax(theirs @ ours.T, axis=1), np.arange(3))  # each place its own nearest
+    with pytest.raises(ValueError, match="VPR runtime 'tensorrt'"):
+        EffNetBackbone(runtime="tensorrt")
+    assert ModelConfig(vpr_runtime="openvino").fingerprint() != ModelConfig().fingerprint()
+
+
 def test_the_effnet_export_is_kept_in_the_cache_and_used_from_there(tmp_path, monkeypatch):
     monkeypatch.setenv("TEXTINPLACE_CACHE", str(tmp_path))
     image = np.random.default_rng(1).integers(0, 255, (96, 128, 3), dtype=np.uint8)

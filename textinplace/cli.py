@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from textinplace.config import (
-    DETECTOR_RUNTIMES,
+    RUNTIMES,
     Config,
     IndexConfig,
     ModelConfig,
@@ -51,7 +51,10 @@ IndexKind = Annotated[
 CodeBytes = Annotated[int, typer.Option(help="ivfpq/hnsw: bytes of PQ code per image")]
 ReadPolicy = Annotated[
     str,
-    typer.Option(help="streams: when a frame is read: map (where the map shows a number near), always, every, belief"),
+    typer.Option(
+        help="streams: when a frame is read: map (where the map shows a number near), always, every, belief, "
+        "map-belief (where the map shows a number and the belief is unsure)"
+    ),
 ]
 ReadInterval = Annotated[
     float, typer.Option(help="streams: seconds a read frame's texts stand before another frame is read (0: none)")
@@ -91,10 +94,8 @@ def main(
 def _model(
     backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int, det_runtime: str
 ) -> ModelConfig:
-    if det_runtime not in DETECTOR_RUNTIMES:
-        raise typer.BadParameter(
-            f"'{det_runtime}': expected one of {', '.join(DETECTOR_RUNTIMES)}", param_hint="--det-runtime"
-        )
+    if det_runtime not in RUNTIMES:
+        raise typer.BadParameter(f"'{det_runtime}': expected one of {', '.join(RUNTIMES)}", param_hint="--det-runtime")
     return ModelConfig(
         backbone=backbone,
         aggregator=aggregator,

@@ -15,10 +15,10 @@ FilterName = Literal["digits", "idf", "llm"]
 ScoreName = Literal["paper", "chars", "fuzzy"]
 TextBranchName = Literal["off", "adapter", "bridge"]
 NormalisationName = Literal["half", "imagenet"]
-DetectorRuntimeName = Literal["onnxruntime", "openvino"]
-DETECTOR_RUNTIMES: tuple[str, ...] = get_args(DetectorRuntimeName)
+RuntimeName = Literal["onnxruntime", "openvino"]
+RUNTIMES: tuple[str, ...] = get_args(RuntimeName)
 AlternativesName = Literal["frame", "fused"]
-ReadPolicyName = Literal["always", "every", "belief", "map"]
+ReadPolicyName = Literal["always", "every", "belief", "map", "map-belief"]
 
 
 @dataclass(frozen=True)
@@ -57,9 +57,13 @@ class ModelConfig:
         rec_direction: turn the line crops that rapidocr's direction classifier (PP-OCR mobile v2.0, 0 or
             180 degrees) finds upside down before reading them. Off: on ICDAR 2015 dev it reads less
             with the default's boxes (end-to-end h-mean 53.4 -> 52.9; RESULTS.md, "Round 6").
-        det_runtime: what runs the text detector: ``onnxruntime`` (float32) or ``openvino`` (OpenVINO's CPU
-            plugin at its own precision: bfloat16 on a CPU with AMX or AVX-512 BF16, float32 elsewhere,
-            where it is no faster; :class:`textinplace.text.onnx_models.OpenVINOSession`).
+        det_runtime: what runs the text detector (and so the shared ``ppocr`` backbone): ``openvino``
+            (OpenVINO's CPU plugin at its own precision: bfloat16 on a CPU with AMX or AVX-512 BF16, where
+            it reads a frame in 0.65x the time at the same ICDAR 2015 h-mean and localises as well on IE
+            Tower; float32 elsewhere, where it is no faster; :class:`textinplace.text.onnx_models.OpenVINOSession`)
+            or ``onnxruntime`` (float32; maps made before round 12).
+        vpr_runtime: the same choice for the ``effnet`` VPR network; ``onnxruntime``: in bfloat16 the network
+            is 2.3x faster but the text-free corridor loses 2 of 111 queries (RESULTS.md, round 12).
     """
 
     backbone: BackboneName = "effnet"
@@ -79,7 +83,8 @@ class ModelConfig:
     det_coarse_side: int = 0
     trim_punctuation: bool = True
     rec_direction: bool = False
-    det_runtime: DetectorRuntimeName = "onnxruntime"
+    det_runtime: RuntimeName = "openvino"
+    vpr_runtime: RuntimeName = "onnxruntime"
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -134,6 +139,7 @@ BEFORE_READING_SETTINGS = {
     "trim_punctuation": False,
     "rec_direction": False,
     "det_runtime": "onnxruntime",
+    "vpr_runtime": "onnxruntime",
 }  # what maps without them used
 
 
@@ -291,7 +297,9 @@ class StreamConfig:
             first frame, and any frame after an uncertain or changing belief, are read), or ``map``: only
             when one of the frame's ``read_neighbours`` nearest map images shows a text the re-ranking
             uses (with the digits filter: a number), but at least every ``read_every``-th frame: where
-            the map shows no door plate, the frame is unlikely to show one (a stream's first is read).
+            the map shows no door plate, the frame is unlikely to show one (a stream's first is read), or
+            ``map-belief``: only when both would read it (the map shows a number near and the belief is
+            unsure or disagrees with the frame's VPR top-1), at least every ``read_every``-th frame.
         read_confidence: with ``belief``, the belief at or above which a frame may go unread.
         read_coarse_side: 0, or a stream reads its frames after the first coarse to fine: a detector pass
             at this side finds the text regions and the model's detector side reads only them (the map
@@ -334,8 +342,9 @@ class StreamConfig:
     def __post_init__(self):
         if self.alternatives not in ("frame", "fused"):
             raise ValueError(f"stream alternatives {self.alternatives!r}: choose frame or fused")
-        if self.read_policy not in ("always", "every", "belief", "map"):
-            raise ValueError(f"stream read_policy {self.read_policy!r}: choose always, every, belief or map")
+        if self.read_policy not in get_args(ReadPolicyName):
+            choices = ", ".join(get_args(ReadPolicyName))
+            raise ValueError(f"stream read_policy {self.read_policy!r}: choose one of {choices}")
         if self.read_neighbours < 1:
             raise ValueError(f"stream read_neighbours must be at least 1, got {self.read_neighbours}")
         if self.read_interval_s < 0:

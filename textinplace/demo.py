@@ -35,7 +35,7 @@ def ensure_building(
     from textinplace.synth.config import TrajectoryConfig
     from textinplace.text.spotter import PPOCRDetector, finds_text
 
-    detector = PPOCRDetector.for_model(Config().model)
+    detector = PPOCRDetector(Config().model.det_side)  # onnxruntime: the same building on every CPU
     walks = TrajectoryConfig() if frame_spacing_m is None else TrajectoryConfig().at_spacing(frame_spacing_m)
     config = with_trajectories(preset, **asdict(walks)) if trajectories else preset
     generate(out, preset=config, seed=seed, has_text=lambda image: finds_text(detector, image))

@@ -133,7 +133,8 @@ class StreamFusion:
         frame; with ``belief``, unless the belief so far is at least ``read_confidence``, the frame's VPR
         top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread; with
         ``map``, when one of its ``read_neighbours`` nearest map images shows a text the re-ranking uses
-        (or ``read_every`` - 1 frames went unread)."""
+        (or ``read_every`` - 1 frames went unread); with ``map-belief``, when both ``map`` and ``belief``
+        would read it."""
         config = self.config
         if not self.memory:
             return True
@@ -144,9 +145,11 @@ class StreamFusion:
             return True
         if config.read_policy == "every":
             return False
-        if config.read_policy == "map":
+        if config.read_policy in ("map", "map-belief"):
             nearest = retrieval.indices[: config.read_neighbours]
-            return any(self.reranker.database_texts[i] for i in nearest)
+            shows_text = any(self.reranker.database_texts[i] for i in nearest)
+            if config.read_policy == "map" or not shows_text:
+                return shows_text
         believed = int(np.argmax(self.belief))
         if self.belief[believed] < config.read_confidence or not len(retrieval.indices):
             return True

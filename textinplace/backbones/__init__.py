@@ -24,7 +24,7 @@ def build_backbone(config: ModelConfig, detector: PPOCRDetector, untrained: bool
     elif config.backbone == "effnet":
         from textinplace.backbones.effnet import EffNetBackbone
 
-        backbone = EffNetBackbone(native, config.vpr_side)
+        backbone = EffNetBackbone(native, config.vpr_side, config.vpr_runtime)
     elif config.backbone == "resnet50":
         from textinplace.backbones.resnet50 import ResNet50Backbone
 

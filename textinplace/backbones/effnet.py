@@ -25,7 +25,7 @@ from torch import nn
 
 from textinplace.atomic import write_atomically
 from textinplace.backbones.base import Backbone
-from textinplace.config import cache_dir
+from textinplace.config import RUNTIMES, cache_dir
 from textinplace.images import resize_long_side
 from textinplace.text.onnx_models import session
 from textinplace.vpr.branch import VPRBranch, make_aggregator
@@ -86,30 +86,34 @@ def exported_lite0_file() -> Path:
 
 
 @cache
-def _lite0_session() -> ort.InferenceSession:
-    """Lite0's feature extractor run by onnxruntime: from the cached export, or exported now (and cached
-    when the cache folder is writable; a process that cannot write it exports in memory every time)."""
+def _lite0_session(runtime: str = "onnxruntime") -> ort.InferenceSession:
+    """Lite0's feature extractor on ``runtime`` (:func:`textinplace.text.onnx_models.session`): from the
+    cached export, or exported now (and cached when the cache folder is writable; a process that cannot
+    write it exports in memory every time)."""
     path = exported_lite0_file()
     if path.is_file():
         try:
-            return session(str(path))
+            return session(str(path), runtime)
         except Exception:  # noqa: BLE001 - an unreadable cached export is made again below
             pass
     payload = _export_lite0()
     with contextlib.suppress(OSError):
         write_atomically(path, lambda tmp: Path(tmp).write_bytes(payload))
-    return session(payload)
+    return session(payload, runtime)
 
 
 class EffNetBackbone(Backbone):
-    """EfficientNet-Lite0 features of the image resized to ``long_side``; input (x*255 - 127)/128."""
+    """EfficientNet-Lite0 features of the image resized to ``long_side``; input (x*255 - 127)/128; the network
+    on ``runtime`` (``onnxruntime`` or ``openvino``, ``ModelConfig.vpr_runtime``)."""
 
     name = "effnet"
 
-    def __init__(self, aggregator: str = "gem", long_side: int = 640):
+    def __init__(self, aggregator: str = "gem", long_side: int = 640, runtime: str = "onnxruntime"):
+        if runtime not in RUNTIMES:
+            raise ValueError(f"VPR runtime {runtime!r}: expected one of {list(RUNTIMES)}")
         agg, dim = make_aggregator(aggregator, CHANNELS, proj_channels=512, row_dim=8)
         self.vpr_branch = VPRBranch(agg, dim)
-        self.long_side = long_side
+        self.long_side, self.runtime = long_side, runtime
 
     def network_input(self, image: np.ndarray) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> M1's input (1, 3, H', W'), resized to ``long_side``, (v - 127) / 128."""
@@ -117,5 +121,5 @@ class EffNetBackbone(Backbone):
         return np.ascontiguousarray(((x - 127.0) / 128.0).transpose(2, 0, 1)[None])
 
     def shared(self, image: np.ndarray) -> list[torch.Tensor]:
-        m1 = _lite0_session()  # exported at first use: a process that never extracts exports nothing
+        m1 = _lite0_session(self.runtime)  # exported at first use: a process that never extracts exports nothing
         return [torch.from_numpy(m1.run(None, {"x": self.network_input(image)})[0])]

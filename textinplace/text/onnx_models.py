@@ -21,7 +21,7 @@ import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
 
-from textinplace.config import DETECTOR_RUNTIMES, num_threads
+from textinplace.config import RUNTIMES, num_threads
 
 DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
 RECOGNIZER_FILE = "PP-OCRv6_rec_small.onnx"
@@ -64,7 +64,7 @@ def session(model: onnx.ModelProto | str | bytes, runtime: str = "onnxruntime") 
     if runtime == "openvino":
         return OpenVINOSession(model)
     if runtime != "onnxruntime":
-        raise ValueError(f"runtime {runtime!r}: expected one of {list(DETECTOR_RUNTIMES)}")
+        raise ValueError(f"runtime {runtime!r}: expected one of {list(RUNTIMES)}")
     options = ort.SessionOptions()
     options.intra_op_num_threads = num_threads()
     options.inter_op_num_threads = 1
