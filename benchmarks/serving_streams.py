@@ -129,7 +129,11 @@ def post_walks(url: str, dataset: Path, walks, pid: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--walks", type=int, default=24, help="walks posted (one per video)")
-    parser.add_argument("--policies", default=f"always,{StreamConfig().read_policy}", help="read policies compared")
+    parser.add_argument(
+        "--policies",
+        default=f"always,{StreamConfig().read_policy},{StreamConfig().read_policy}+ahead",
+        help="read policies compared (+ahead: with --read-ahead)",
+    )
     parser.add_argument("--runtimes", default=",".join(RUNTIMES), help="detector runtimes compared (each its own map)")
     parser.add_argument("--name", default="serving_streams")
     args = arguments(parser, walks=2)
@@ -147,7 +151,9 @@ def main() -> None:
     phases = []
     for busy, runtime, policy in itertools.product((False, True), maps, args.policies.split(",")):
         spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
-        process, url = start_service(maps[runtime][0], 1, out / "service.log", ("--read-policy", policy))
+        name, *flags = policy.split("+")
+        options = ("--read-policy", name, *(f"--read-{flag}" for flag in flags))
+        process, url = start_service(maps[runtime][0], 1, out / "service.log", options)
         try:
             load = load_average()
             result = post_walks(url, dataset, walks, process.pid)

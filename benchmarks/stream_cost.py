@@ -86,6 +86,7 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
         out[f"map gate, coarse {side}"] = Policy(replace(base, read_coarse_side=side), side)
     out[f"always, {OPENVINO}"] = Policy(always, runtime="openvino")
     out[f"map gate, {OPENVINO} (the default)"] = Policy(base, runtime="openvino")
+    out[f"map gate, decided ahead, {OPENVINO}"] = Policy(replace(base, read_ahead=True), runtime="openvino")
     out[f"map gate and belief, {OPENVINO}"] = Policy(replace(base, read_policy="map-belief"), runtime="openvino")
     belief = replace(base, read_policy="belief", read_every=4)
     out[f"belief (read_every 4), {OPENVINO}"] = Policy(belief, runtime="openvino")

@@ -115,7 +115,7 @@ def main() -> None:
     if not args.tree:
         parser.error("give at least one --tree NAME=PATH[:THREADS]")
     root = ie_tower_dataset()
-    queries = sorted((root / "queries").iterdir())[: args.queries]
+    queries = sorted((root / "queries").resolve().iterdir())[: args.queries]  # absolute: workers run elsewhere
     trees = []
     for spec in args.tree:
         name, _, rest = spec.partition("=")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -237,6 +238,32 @@ def test_the_map_belief_read_policy_reads_only_where_both_gates_would():
     assert unsure.wants_text(retrieval(0, favour_floor=4))  # one frame seen: the belief is unsure, a plate near
     with pytest.raises(ValueError, match="map-belief"):
         StreamConfig(read_policy="map+belief")
+
+
+def test_a_read_decided_ahead_follows_the_last_frames_nearest_map_images():
+    reranker, view = twin_map()  # place 0 shows its floor's door plate, places 1 and 2 none
+    config = StreamConfig(read_policy="map", read_neighbours=2, read_every=8, read_ahead=True)
+    ahead, own = StreamFusion(reranker, view, config), StreamFusion(reranker, view, replace(config, read_ahead=False))
+    for fusion in (ahead, own):
+        fusion.observe("f4-0", 0.0, retrieval(0, favour_floor=4), [])  # at the plate
+    assert ahead.wants_text(retrieval(1, favour_floor=4)) and ahead.wants_text(None)  # the last frame saw "401"
+    assert not own.wants_text(retrieval(1, favour_floor=4))  # its own nearest images show none
+    ahead.observe("f4-1", 1.0, retrieval(1, favour_floor=4), [])
+    assert not ahead.wants_text(retrieval(0, favour_floor=4))  # back at the plate: known one frame late
+
+
+def test_a_stream_deciding_ahead_reads_beside_the_vpr_branch(localizer, monkeypatch):
+    from textinplace.api import Extractor
+
+    deferred, calls = [], []
+    read, call = Extractor.read, Extractor.__call__
+    monkeypatch.setattr(Extractor, "read", lambda self, *args: deferred.append(1) or read(self, *args))
+    monkeypatch.setattr(Extractor, "__call__", lambda self, image, **kw: calls.append(kw) or call(self, image, **kw))
+    stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead=True))
+    answers = [stream.push(draw_place(0, 2, jitter=2 * t), float(t)) for t in range(3)]
+    assert all(a.floor == 2 and "201" in a.query_texts for a in answers)
+    assert len(deferred) == 1 and [kw["read"] for kw in calls] == [False, True, True]  # the first waits for its gate
+    assert all(a.seconds["sts"] > 0 for a in answers)
 
 
 def test_a_read_interval_reads_by_the_time_walked_not_the_frame_rate():

@@ -62,6 +62,10 @@ ReadInterval = Annotated[
 ReadCarry = Annotated[
     bool, typer.Option(help="streams: take over the last read frame's lines where seen again (optical flow)")
 ]
+ReadAhead = Annotated[
+    bool,
+    typer.Option(help="streams: decide a frame's read from the last frame's retrieval: both branches side by side"),
+]
 StreamLength = Annotated[
     str, typer.Option(help="frames before each query in streams.csv: a number (0: no streams) or all (the walk so far)")
 ]
@@ -118,9 +122,12 @@ def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankCon
     return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
 
 
-def _stream(read_policy: str, read_interval: float, read_carry: bool) -> StreamConfig:
-    """``--read-policy``, ``--read-interval``, ``--read-carry``: the stream settings (bad values: a clear error)."""
-    return StreamConfig(read_policy=read_policy, read_interval_s=read_interval, read_carry=read_carry)
+def _stream(read_policy: str, read_interval: float, read_carry: bool, read_ahead: bool) -> StreamConfig:
+    """``--read-policy``, ``--read-interval``, ``--read-carry``, ``--read-ahead``: the stream settings (bad
+    values: a clear error)."""
+    return StreamConfig(
+        read_policy=read_policy, read_interval_s=read_interval, read_carry=read_carry, read_ahead=read_ahead
+    )
 
 
 def _stream_length(value: str) -> int | None:
@@ -338,6 +345,7 @@ def localize(
     read_policy: ReadPolicy = STREAM.read_policy,
     read_interval: ReadInterval = STREAM.read_interval_s,
     read_carry: ReadCarry = STREAM.read_carry,
+    read_ahead: ReadAhead = STREAM.read_ahead,
 ) -> None:
     """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts.
 
@@ -351,7 +359,7 @@ def localize(
         Localizer,
         map_dir,
         _rerank(k, filters, score, fix_confusions),
-        _run(_stream, read_policy, read_interval, read_carry),
+        _run(_stream, read_policy, read_interval, read_carry, read_ahead),
     )
     if stream and len(images) == 1 and is_bag(images[0]):
         truth = pose_topic or tf
@@ -936,6 +944,7 @@ def serve(
     read_policy: ReadPolicy = STREAM.read_policy,
     read_interval: ReadInterval = STREAM.read_interval_s,
     read_carry: ReadCarry = STREAM.read_carry,
+    read_ahead: ReadAhead = STREAM.read_ahead,
 ) -> None:
     """Serve MAPS over HTTP: POST /v1/localize, POST and DELETE /v1/images, GET /v1/map, /metrics, a page at /;
     with several maps, GET /v1/maps and /v1/maps/{name}/... (the plain routes use the first)."""
@@ -949,7 +958,7 @@ def serve(
         queue=queue,
         max_upload_mb=max_upload_mb,
         floor_height_m=floor_height,
-        stream=_run(_stream, read_policy, read_interval, read_carry),
+        stream=_run(_stream, read_policy, read_interval, read_carry, read_ahead),
     )
     _run(check_binding, config.host, token)  # before the networks are imported
 

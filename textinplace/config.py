@@ -310,6 +310,9 @@ class StreamConfig:
         read_interval_s: under any policy, no frame within this many seconds of the stream's last read
             frame is read (its texts carried from that frame fill the gap): what a stream reads then depends
             on the time walked, not on the camera's frame rate. 0: no such limit.
+        read_ahead: a frame's read is decided from the last frame's retrieval (its nearest map images
+            and VPR top-1) instead of its own, so a read frame's text branch runs beside its VPR branch
+            rather than after it: a gated stream's latency, not its CPU (the service's answers per second).
         read_neighbours: with ``map``, how many of the frame's retrieved map images (best first) decide.
         read_every: with ``every``, ``belief`` and ``map``, the longest run of frames between two read ones (1: read
             every frame).
@@ -336,6 +339,7 @@ class StreamConfig:
     read_coarse_side: int = 0
     read_carry: bool = False
     read_interval_s: float = 0.0
+    read_ahead: bool = False
     frame_interval_s: float = 1.0
     max_frames: int = 16
 

@@ -126,7 +126,7 @@ class StreamFusion:
         """The time of a frame pushed without one: one ``frame_interval_s`` after the last."""
         return 0.0 if self.last_timestamp is None else self.last_timestamp + self.config.frame_interval_s
 
-    def wants_text(self, retrieval: Retrieval, timestamp: float | None = None) -> bool:
+    def wants_text(self, retrieval: Retrieval | None, timestamp: float | None = None) -> bool:
         """Whether the next frame, with this (K,) ``retrieval``, taken at ``timestamp`` (None: unknown),
         should be read (``config.read_policy``): a stream's first frame always; no frame within
         ``read_interval_s`` of the last one read; then always; with ``every``, every ``read_every``-th
@@ -134,7 +134,8 @@ class StreamFusion:
         top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread; with
         ``map``, when one of its ``read_neighbours`` nearest map images shows a text the re-ranking uses
         (or ``read_every`` - 1 frames went unread); with ``map-belief``, when both ``map`` and ``belief``
-        would read it."""
+        would read it. With ``read_ahead`` (or ``retrieval`` None: not known yet) the last frame's
+        retrieval stands in for the frame's own."""
         config = self.config
         if not self.memory:
             return True
@@ -145,15 +146,15 @@ class StreamFusion:
             return True
         if config.read_policy == "every":
             return False
+        indices = self.memory[-1].indices if retrieval is None or config.read_ahead else retrieval.indices
         if config.read_policy in ("map", "map-belief"):
-            nearest = retrieval.indices[: config.read_neighbours]
-            shows_text = any(self.reranker.database_texts[i] for i in nearest)
+            shows_text = any(self.reranker.database_texts[i] for i in indices[: config.read_neighbours])
             if config.read_policy == "map" or not shows_text:
                 return shows_text
         believed = int(np.argmax(self.belief))
-        if self.belief[believed] < config.read_confidence or not len(retrieval.indices):
+        if self.belief[believed] < config.read_confidence or not len(indices):
             return True
-        return int(self.view.image_floors[retrieval.indices[0]]) != self.view.floors[believed]
+        return int(self.view.image_floors[indices[0]]) != self.view.floors[believed]
 
     def observe(
         self,
@@ -291,16 +292,21 @@ class Stream:
             return None
         config = self.fusion.config
         deferred = not isinstance(frame, Extraction) and (config.read_policy != "always" or config.read_carry)
+        read = True
+        if deferred and config.read_ahead and not config.read_carry and self.fusion.memory:
+            read, deferred = self.fusion.wants_text(None, timestamp), False  # decided: both branches side by side
         coarse = config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
             extraction = (
-                frame if image is None else self.localizer.extractor(image, read=not deferred, coarse_side=coarse)
+                frame
+                if image is None
+                else self.localizer.extractor(image, read=read and not deferred, coarse_side=coarse)
             )
         except (ImageLoadError, ValueError) as error:
             warnings.warn(f"{name}: skipped ({error}); the stream goes on", stacklevel=2)
             return None
-        read, searched = True, None
+        searched = None
         if deferred:  # the VPR branch first: its retrieval decides whether the frame is read
             searched = self._search(extraction.descriptor, exclude)
             read = self.fusion.wants_text(searched[1], timestamp)
