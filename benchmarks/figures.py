@@ -149,13 +149,13 @@ def stream_cost(results: dict):
             colour = "#08519c" if default else "#d94801" if always else "#999999"
             axis.scatter(row["cpu_ms_mean"], row["stream_R@1"], s=40 if always or default else 18, color=colour)
             if always or default:
-                label = "every frame in full" if always else "map gate, OpenVINO (default)"
+                label = "every frame in full" if always else "default: map gate, OpenVINO"
                 axis.annotate(
                     label,
                     (row["cpu_ms_mean"], row["stream_R@1"]),
                     fontsize=7,
-                    ha="right",
-                    xytext=(-4, 6 if always else -10),
+                    ha="right" if always else "left",
+                    xytext=(-4, 6) if always else (6, -10),
                     textcoords="offset points",
                     color=colour,
                 )
