@@ -15,13 +15,13 @@ from rich.console import Console
 from rich.table import Table
 
 from textinplace.config import (
-    RUNTIMES,
     Config,
     IndexConfig,
     ModelConfig,
     RerankConfig,
     ServiceConfig,
     StreamConfig,
+    checked_runtime,
 )
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Indoor place recognition that reads scene text.")
@@ -98,8 +98,10 @@ def main(
 def _model(
     backbone: str, aggregator: str, checkpoint: str | None, det_side: int, vpr_side: int, det_runtime: str
 ) -> ModelConfig:
-    if det_runtime not in RUNTIMES:
-        raise typer.BadParameter(f"'{det_runtime}': expected one of {', '.join(RUNTIMES)}", param_hint="--det-runtime")
+    try:
+        checked_runtime(det_runtime, "detector runtime")
+    except ValueError as error:
+        raise typer.BadParameter(str(error), param_hint="--det-runtime") from None
     return ModelConfig(
         backbone=backbone,
         aggregator=aggregator,

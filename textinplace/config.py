@@ -375,6 +375,17 @@ class Config:
         return asdict(self)
 
 
+def checked_runtime(runtime: str, what: str = "runtime") -> str:
+    """``runtime`` when it is one of :data:`RUNTIMES`.
+
+    Raises:
+        ValueError: any other name, named as ``what`` (e.g. "detector runtime").
+    """
+    if runtime not in RUNTIMES:
+        raise ValueError(f"{what} {runtime!r}: expected one of {list(RUNTIMES)}")
+    return runtime
+
+
 def num_threads() -> int:
     """Threads for torch (its OpenMP pool) and for each onnxruntime session's intra-op pool (inter-op is
     always one): ``TEXTINPLACE_THREADS`` when set (``textinplace --threads``), else one.

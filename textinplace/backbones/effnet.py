@@ -25,7 +25,7 @@ from torch import nn
 
 from textinplace.atomic import write_atomically
 from textinplace.backbones.base import Backbone
-from textinplace.config import RUNTIMES, cache_dir
+from textinplace.config import cache_dir, checked_runtime
 from textinplace.images import resize_long_side
 from textinplace.text.onnx_models import session
 from textinplace.vpr.branch import VPRBranch, make_aggregator
@@ -109,11 +109,9 @@ class EffNetBackbone(Backbone):
     name = "effnet"
 
     def __init__(self, aggregator: str = "gem", long_side: int = 640, runtime: str = "onnxruntime"):
-        if runtime not in RUNTIMES:
-            raise ValueError(f"VPR runtime {runtime!r}: expected one of {list(RUNTIMES)}")
         agg, dim = make_aggregator(aggregator, CHANNELS, proj_channels=512, row_dim=8)
         self.vpr_branch = VPRBranch(agg, dim)
-        self.long_side, self.runtime = long_side, runtime
+        self.long_side, self.runtime = long_side, checked_runtime(runtime, "VPR runtime")
 
     def network_input(self, image: np.ndarray) -> np.ndarray:
         """RGB uint8 (H, W, 3) -> M1's input (1, 3, H', W'), resized to ``long_side``, (v - 127) / 128."""

@@ -21,7 +21,7 @@ import onnx
 import onnxruntime as ort
 from onnx import numpy_helper
 
-from textinplace.config import RUNTIMES, num_threads
+from textinplace.config import checked_runtime, num_threads
 
 DETECTOR_FILE = "PP-OCRv6_det_small.onnx"
 RECOGNIZER_FILE = "PP-OCRv6_rec_small.onnx"
@@ -61,16 +61,14 @@ def shipped_model(file_name: str) -> onnx.ModelProto:
 def session(model: onnx.ModelProto | str | bytes, runtime: str = "onnxruntime") -> ort.InferenceSession:
     """A CPU session of a model (a file's path, or its bytes) with the project's thread settings:
     onnxruntime's, or with ``runtime="openvino"`` an :class:`OpenVINOSession` (the same two calls)."""
-    if runtime == "openvino":
-        return OpenVINOSession(model)
-    if runtime != "onnxruntime":
-        raise ValueError(f"runtime {runtime!r}: expected one of {list(RUNTIMES)}")
+    payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
+    if checked_runtime(runtime) == "openvino":
+        return OpenVINOSession(payload)
     options = ort.SessionOptions()
     options.intra_op_num_threads = num_threads()
     options.inter_op_num_threads = 1
     options.log_severity_level = 3
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # no busy-waiting beside other work
-    payload = model.SerializeToString() if isinstance(model, onnx.ModelProto) else model
     return ort.InferenceSession(payload, sess_options=options, providers=["CPUExecutionProvider"])
 
 
@@ -81,14 +79,12 @@ class OpenVINOSession:
     model; a new shape costs one slower first call). Threads as :func:`session`'s.
     """
 
-    def __init__(self, model: onnx.ModelProto | str | bytes):
+    def __init__(self, model: str | bytes):
+        """``model``: an ONNX file's path, or its bytes."""
         import openvino as ov
 
         core = ov.Core()
-        if isinstance(model, str):
-            read = core.read_model(model)
-        else:
-            read = core.read_model(model.SerializeToString() if isinstance(model, onnx.ModelProto) else model, b"")
+        read = core.read_model(model) if isinstance(model, str) else core.read_model(model, b"")
         self._compiled = core.compile_model(
             read, "CPU", {"INFERENCE_NUM_THREADS": num_threads(), "ENABLE_CPU_PINNING": False}
         )

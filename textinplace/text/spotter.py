@@ -19,7 +19,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-from textinplace.config import RUNTIMES, ModelConfig
+from textinplace.config import ModelConfig, checked_runtime
 from textinplace.images import resize_long_side
 from textinplace.text.normalize import trim_edge_punctuation
 from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, session, shipped_model
@@ -161,9 +161,7 @@ class PPOCRDetector:
             raise ValueError(f"detector normalisation {normalisation!r}: expected one of {sorted(NORMALISATIONS)}")
         if coarse_side < 0 or (coarse_side and coarse_side >= long_side):
             raise ValueError(f"coarse detector side {coarse_side}: expected 0 (off) or under the side {long_side}")
-        if runtime not in RUNTIMES:
-            raise ValueError(f"detector runtime {runtime!r}: expected one of {list(RUNTIMES)}")
-        self.long_side, self.runtime = long_side, runtime
+        self.long_side, self.runtime = long_side, checked_runtime(runtime, "detector runtime")
         self.coarse_side, self.coarse_thresh = coarse_side, coarse_thresh
         self._mean, self._std = NORMALISATIONS[normalisation]
         self._post = DBPostProcess(
