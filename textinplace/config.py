@@ -59,11 +59,11 @@ class ModelConfig:
             with the default's boxes (end-to-end h-mean 53.4 -> 52.9; RESULTS.md, "Round 6").
         det_runtime: what runs the text detector (and so the shared ``ppocr`` backbone): ``openvino``
             (OpenVINO's CPU plugin at its own precision: bfloat16 on a CPU with AMX or AVX-512 BF16, where
-            it reads a frame in 0.65x the time at the same ICDAR 2015 h-mean and localises as well on IE
+            it reads a frame in 0.66x the time at the same ICDAR 2015 h-mean and localises as well on IE
             Tower; float32 elsewhere, where it is no faster; :class:`textinplace.text.onnx_models.OpenVINOSession`)
             or ``onnxruntime`` (float32; maps made before round 12).
-        vpr_runtime: the same choice for the ``effnet`` VPR network; ``onnxruntime``: in bfloat16 the network
-            is 2.3x faster but the text-free corridor loses 2 of 111 queries (RESULTS.md, round 12).
+        vpr_runtime: the same choice for the ``effnet`` VPR network; ``onnxruntime``: in bfloat16 the
+            text-free corridor loses 2 of 111 queries (RESULTS.md, round 12).
     """
 
     backbone: BackboneName = "effnet"
