@@ -3,7 +3,7 @@ frame by frame (``POST /v1/localize?stream=ID``), reading every frame against th
 with the detector on onnxruntime and on OpenVINO (``ModelConfig.det_runtime``, a map each), each on a
 quiet machine and beside one busy process, side by side in one run.
 
-    TEXTINPLACE_WORK=runs/benchmarks python benchmarks/serving_streams.py [--walks 24] [--policies always,map]
+    TEXTINPLACE_WORK=runs/benchmarks python benchmarks/serving_streams.py [--walks 24] [--policies always,map,map+start]
         [--runtimes onnxruntime,openvino]
 
 The walks are IE Tower dev's 4-frame streams and their queries, one per video (a seeded sample). The
@@ -131,8 +131,8 @@ def main() -> None:
     parser.add_argument("--walks", type=int, default=24, help="walks posted (one per video)")
     parser.add_argument(
         "--policies",
-        default=f"always,{StreamConfig().read_policy},{StreamConfig().read_policy}+ahead",
-        help="read policies compared (+ahead: with --read-ahead)",
+        default="always,{0},{0}+decide,{0}+start".format(StreamConfig().read_policy),
+        help="read policies compared (policy+decide, policy+start: with --read-ahead decide or start)",
     )
     parser.add_argument("--runtimes", default=",".join(RUNTIMES), help="detector runtimes compared (each its own map)")
     parser.add_argument("--name", default="serving_streams")
@@ -151,8 +151,8 @@ def main() -> None:
     phases = []
     for busy, runtime, policy in itertools.product((False, True), maps, args.policies.split(",")):
         spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
-        name, *flags = policy.split("+")
-        options = ("--read-policy", name, *(f"--read-{flag}" for flag in flags))
+        name, _, ahead = policy.partition("+")
+        options = ("--read-policy", name, "--read-ahead", ahead or "off")
         process, url = start_service(maps[runtime][0], 1, out / "service.log", options)
         try:
             load = load_average()

@@ -86,7 +86,8 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
         out[f"map gate, coarse {side}"] = Policy(replace(base, read_coarse_side=side), side)
     out[f"always, {OPENVINO}"] = Policy(always, runtime="openvino")
     out[f"map gate, {OPENVINO} (the default)"] = Policy(base, runtime="openvino")
-    out[f"map gate, decided ahead, {OPENVINO}"] = Policy(replace(base, read_ahead=True), runtime="openvino")
+    out[f"map gate, decided ahead, {OPENVINO}"] = Policy(replace(base, read_ahead="decide"), runtime="openvino")
+    out[f"map gate, started ahead, {OPENVINO}"] = Policy(replace(base, read_ahead="start"), runtime="openvino")
     out[f"map gate and belief, {OPENVINO}"] = Policy(replace(base, read_policy="map-belief"), runtime="openvino")
     belief = replace(base, read_policy="belief", read_every=4)
     out[f"belief (read_every 4), {OPENVINO}"] = Policy(belief, runtime="openvino")
@@ -172,7 +173,8 @@ def cost(
     per_frame, read, lost, digits = [], 0, 0, 0
     for entry in result["per_query"]:
         keys = [*entry["stream_frames"], entry["query"]]
-        for position, (key, was_read) in enumerate(zip(keys, entry["stream_reads"])):
+        starts = entry["stream_starts"]
+        for position, (key, was_read, started) in enumerate(zip(keys, entry["stream_reads"], starts)):
             stage = stages[key]
             used = FULL if position == 0 else side  # a stream's first frame is read in full
             ms = 1000 * stage["vpr"] + fusion_ms
@@ -181,7 +183,7 @@ def cost(
                 read_s, texts = carried[entry["query"]][position]
                 ms += 1000 * read_s
                 kept = has_digit([TextBox.from_dict(t) for t in texts])
-            elif was_read:
+            elif was_read or started:  # a read started ahead costs its CPU, wanted or not
                 ms += 1000 * stage["read"][str(used)][0]
             per_frame.append(ms)
             read += was_read

@@ -242,9 +242,7 @@ def main() -> None:
     parser.add_argument("--floor-vote", action="store_true", help="the floor-vote settings (common.floor_vote)")
     parser.add_argument("--read-policy", default=StreamConfig().read_policy, help="StreamConfig.read_policy")
     parser.add_argument("--floor-numbering", action="store_true", help="RerankConfig.floor_numbering on")
-    parser.add_argument(
-        "--read-ahead", type=int, default=int(StreamConfig().read_ahead), help="StreamConfig.read_ahead: 0 off, 1 on"
-    )
+    parser.add_argument("--read-ahead", default=StreamConfig().read_ahead, help="StreamConfig.read_ahead")
     parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
     parser.add_argument(
         "--floor-signs-mirrored", type=int, default=int(RerankConfig().floor_signs_mirrored), help="0: off, 1: on"
@@ -267,7 +265,7 @@ def main() -> None:
     base = replace(
         floor_vote() if args.floor_vote else StreamConfig(),
         read_policy=args.read_policy,
-        read_ahead=bool(args.read_ahead),
+        read_ahead=args.read_ahead,
     )
     rerank = RerankConfig(
         floor_numbering=args.floor_numbering,

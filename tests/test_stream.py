@@ -242,12 +242,13 @@ def test_the_map_belief_read_policy_reads_only_where_both_gates_would():
 
 def test_a_read_decided_ahead_follows_the_last_frames_nearest_map_images():
     reranker, view = twin_map()  # place 0 shows its floor's door plate, places 1 and 2 none
-    config = StreamConfig(read_policy="map", read_neighbours=2, read_every=8, read_ahead=True)
-    ahead, own = StreamFusion(reranker, view, config), StreamFusion(reranker, view, replace(config, read_ahead=False))
+    config = StreamConfig(read_policy="map", read_neighbours=2, read_every=8, read_ahead="decide")
+    ahead, own = StreamFusion(reranker, view, config), StreamFusion(reranker, view, replace(config, read_ahead="start"))
     for fusion in (ahead, own):
         fusion.observe("f4-0", 0.0, retrieval(0, favour_floor=4), [])  # at the plate
     assert ahead.wants_text(retrieval(1, favour_floor=4)) and ahead.wants_text(None)  # the last frame saw "401"
     assert not own.wants_text(retrieval(1, favour_floor=4))  # its own nearest images show none
+    assert own.wants_text(None)  # "start": the last frame's retrieval only says whether to start reading
     ahead.observe("f4-1", 1.0, retrieval(1, favour_floor=4), [])
     assert not ahead.wants_text(retrieval(0, favour_floor=4))  # back at the plate: known one frame late
 
@@ -257,13 +258,34 @@ def test_a_stream_deciding_ahead_reads_beside_the_vpr_branch(localizer, monkeypa
 
     deferred, calls = [], []
     read, call = Extractor.read, Extractor.__call__
-    monkeypatch.setattr(Extractor, "read", lambda self, *args: deferred.append(1) or read(self, *args))
+    monkeypatch.setattr(Extractor, "read", lambda self, *args, **kw: deferred.append(1) or read(self, *args, **kw))
     monkeypatch.setattr(Extractor, "__call__", lambda self, image, **kw: calls.append(kw) or call(self, image, **kw))
-    stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead=True))
+    stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead="decide"))
     answers = [stream.push(draw_place(0, 2, jitter=2 * t), float(t)) for t in range(3)]
     assert all(a.floor == 2 and "201" in a.query_texts for a in answers)
     assert len(deferred) == 1 and [kw["read"] for kw in calls] == [False, True, True]  # the first waits for its gate
     assert all(a.seconds["sts"] > 0 for a in answers)
+    with pytest.raises(ValueError, match="read_ahead"):
+        StreamConfig(read_ahead="yes")
+
+
+def test_a_read_started_ahead_is_taken_when_its_gate_wants_it_and_dropped_when_not(localizer, monkeypatch):
+    from textinplace.api import Extractor
+
+    reads, own_gates = [], iter([False, True])  # the 2nd and 3rd frames' own gates
+    read_branch, wants_text = Extractor._read, StreamFusion.wants_text
+    monkeypatch.setattr(Extractor, "_read", lambda self, *args: reads.append(1) or read_branch(self, *args))
+    monkeypatch.setattr(
+        StreamFusion,
+        "wants_text",
+        lambda self, found, t=None: (found is None or next(own_gates)) if self.memory else wants_text(self, found, t),
+    )
+    stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead="start"))
+    answers = [stream.push(draw_place(0, 2, jitter=2 * t), float(t)) for t in range(3)]
+    assert len(reads) == 3  # the first frame after its gate, then one read started beside VPR per frame
+    assert answers[1].seconds["sts"] == 0.0 and not answers[1].query_texts  # its own gate said no: dropped
+    assert answers[2].seconds["sts"] > 0 and "201" in answers[2].query_texts  # the started read, taken over
+    assert all(a.floor == 2 for a in answers)
 
 
 def test_a_read_interval_reads_by_the_time_walked_not_the_frame_rate():
@@ -285,7 +307,7 @@ def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localize
 
     reads = []
     read = Extractor.read
-    monkeypatch.setattr(Extractor, "read", lambda self, *args: reads.append(1) or read(self, *args))
+    monkeypatch.setattr(Extractor, "read", lambda self, *args, **kw: reads.append(1) or read(self, *args, **kw))
     stream = Stream(localizer, StreamConfig(read_policy="belief", read_confidence=0.5, read_every=4))
     first = stream.push(draw_place(0, 2, jitter=6), 0.0)  # the plate "201": read, the belief is floor 2
     answers = [stream.push(without_plate(1 + t % 2, 2), 1.0 + t) for t in range(7)]

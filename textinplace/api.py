@@ -15,7 +15,7 @@ import threading
 import time
 import warnings
 from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
@@ -100,13 +100,24 @@ class Extractor:
         lines, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared, coarse_side)
         return Extraction(descriptor, line_words(lines), seconds, tuple(lines))
 
+    def start_read(self, image: np.ndarray, coarse_side: int = 0) -> Future | None:
+        """``image``'s text branch started in the side-by-side thread (None without one): :meth:`read`
+        with ``started`` takes its result; a read nobody takes is dropped (it still runs to its end)."""
+        return self._text_threads.submit(self._read, image, None, coarse_side) if self._text_threads else None
+
     def read(
-        self, image: np.ndarray, extraction: Extraction, coarse_side: int = 0, carried: Sequence[ReadLine] = ()
+        self,
+        image: np.ndarray,
+        extraction: Extraction,
+        coarse_side: int = 0,
+        carried: Sequence[ReadLine] = (),
+        started: Future | None = None,
     ) -> Extraction:
         """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read; with
         ``coarse_side``, coarse to fine (a pass at that side finds the regions the detector's side reads);
-        ``carried``: lines of an earlier frame moved into this one, taken over where detected again."""
-        lines, seconds = self._read(image, None, coarse_side, carried)
+        ``carried``: lines of an earlier frame moved into this one, taken over where detected again;
+        ``started``: :meth:`start_read`'s read of ``image`` at ``coarse_side``, whose result is taken."""
+        lines, seconds = started.result() if started is not None else self._read(image, None, coarse_side, carried)
         return Extraction(
             extraction.descriptor, line_words(lines), {**extraction.seconds, "sts": seconds}, tuple(lines)
         )

@@ -63,8 +63,11 @@ ReadCarry = Annotated[
     bool, typer.Option(help="streams: take over the last read frame's lines where seen again (optical flow)")
 ]
 ReadAhead = Annotated[
-    bool,
-    typer.Option(help="streams: decide a frame's read from the last frame's retrieval: both branches side by side"),
+    str,
+    typer.Option(
+        help="streams: a read frame's text branch beside its VPR branch: off, decide (from the last frame's "
+        "retrieval: the answers change), start (when the last frame's would read; its own decides: CPU for latency)"
+    ),
 ]
 StreamLength = Annotated[
     str, typer.Option(help="frames before each query in streams.csv: a number (0: no streams) or all (the walk so far)")
@@ -124,7 +127,7 @@ def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankCon
     return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
 
 
-def _stream(read_policy: str, read_interval: float, read_carry: bool, read_ahead: bool) -> StreamConfig:
+def _stream(read_policy: str, read_interval: float, read_carry: bool, read_ahead: str) -> StreamConfig:
     """``--read-policy``, ``--read-interval``, ``--read-carry``, ``--read-ahead``: the stream settings (bad
     values: a clear error)."""
     return StreamConfig(

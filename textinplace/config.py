@@ -19,6 +19,7 @@ RuntimeName = Literal["onnxruntime", "openvino"]
 RUNTIMES: tuple[str, ...] = get_args(RuntimeName)
 AlternativesName = Literal["frame", "fused"]
 ReadPolicyName = Literal["always", "every", "belief", "map", "map-belief"]
+ReadAheadName = Literal["off", "decide", "start"]
 
 
 @dataclass(frozen=True)
@@ -310,9 +311,13 @@ class StreamConfig:
         read_interval_s: under any policy, no frame within this many seconds of the stream's last read
             frame is read (its texts carried from that frame fill the gap): what a stream reads then depends
             on the time walked, not on the camera's frame rate. 0: no such limit.
-        read_ahead: a frame's read is decided from the last frame's retrieval (its nearest map images
-            and VPR top-1) instead of its own, so a read frame's text branch runs beside its VPR branch
-            rather than after it: a gated stream's latency, not its CPU (the service's answers per second).
+        read_ahead: how a gated stream's read frame gets its text branch beside its VPR branch instead
+            of after it (latency, the service's answers per second): ``off``, after; ``decide``, the read
+            is decided from the last frame's retrieval (its nearest map images and VPR top-1) instead of
+            its own (the answers change: a plate is known one frame late); ``start``, the text branch
+            starts beside the VPR branch when the last frame's retrieval would read, and the frame's own
+            retrieval still decides (the answers of ``off``; a started read it does not want is dropped,
+            which costs CPU).
         read_neighbours: with ``map``, how many of the frame's retrieved map images (best first) decide.
         read_every: with ``every``, ``belief`` and ``map``, the longest run of frames between two read ones (1: read
             every frame).
@@ -339,7 +344,7 @@ class StreamConfig:
     read_coarse_side: int = 0
     read_carry: bool = False
     read_interval_s: float = 0.0
-    read_ahead: bool = False
+    read_ahead: ReadAheadName = "off"
     frame_interval_s: float = 1.0
     max_frames: int = 16
 
@@ -349,6 +354,9 @@ class StreamConfig:
         if self.read_policy not in get_args(ReadPolicyName):
             choices = ", ".join(get_args(ReadPolicyName))
             raise ValueError(f"stream read_policy {self.read_policy!r}: choose one of {choices}")
+        if self.read_ahead not in get_args(ReadAheadName):
+            choices = ", ".join(get_args(ReadAheadName))
+            raise ValueError(f"stream read_ahead {self.read_ahead!r}: choose one of {choices}")
         if self.read_neighbours < 1:
             raise ValueError(f"stream read_neighbours must be at least 1, got {self.read_neighbours}")
         if self.read_interval_s < 0:

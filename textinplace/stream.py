@@ -36,6 +36,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Collection, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -134,8 +135,8 @@ class StreamFusion:
         top-1 lies on the believed floor and fewer than ``read_every`` - 1 frames went unread; with
         ``map``, when one of its ``read_neighbours`` nearest map images shows a text the re-ranking uses
         (or ``read_every`` - 1 frames went unread); with ``map-belief``, when both ``map`` and ``belief``
-        would read it. With ``read_ahead`` (or ``retrieval`` None: not known yet) the last frame's
-        retrieval stands in for the frame's own."""
+        would read it. With ``read_ahead="decide"`` (or ``retrieval`` None: not known yet) the last
+        frame's retrieval stands in for the frame's own."""
         config = self.config
         if not self.memory:
             return True
@@ -146,7 +147,8 @@ class StreamFusion:
             return True
         if config.read_policy == "every":
             return False
-        indices = self.memory[-1].indices if retrieval is None or config.read_ahead else retrieval.indices
+        ahead = retrieval is None or config.read_ahead == "decide"
+        indices = self.memory[-1].indices if ahead else retrieval.indices
         if config.read_policy in ("map", "map-belief"):
             shows_text = any(self.reranker.database_texts[i] for i in indices[: config.read_neighbours])
             if config.read_policy == "map" or not shows_text:
@@ -292,12 +294,15 @@ class Stream:
             return None
         config = self.fusion.config
         deferred = not isinstance(frame, Extraction) and (config.read_policy != "always" or config.read_carry)
-        read = True
-        if deferred and config.read_ahead and not config.read_carry and self.fusion.memory:
+        read, started = True, None
+        ahead = deferred and config.read_ahead != "off" and not config.read_carry and self.fusion.memory
+        if ahead and config.read_ahead == "decide":
             read, deferred = self.fusion.wants_text(None, timestamp), False  # decided: both branches side by side
         coarse = config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
+            if ahead and config.read_ahead == "start" and self.fusion.wants_text(None, timestamp):
+                started = self.localizer.extractor.start_read(image, coarse)  # beside the VPR branch
             extraction = (
                 frame
                 if image is None
@@ -311,7 +316,7 @@ class Stream:
             searched = self._search(extraction.descriptor, exclude)
             read = self.fusion.wants_text(searched[1], timestamp)
             if read:
-                extraction = self._read(image, extraction, coarse)
+                extraction = self._read(image, extraction, coarse, started)
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
             if searched is None or searched[0] is not self.localizer.reranker:  # none yet, or the map changed
                 searched = self._search(extraction.descriptor, exclude)
@@ -332,10 +337,13 @@ class Stream:
                 fused.support,
             )
 
-    def _read(self, image: np.ndarray, extraction: Extraction, coarse_side: int) -> Extraction:
-        """``extraction`` with ``image``'s texts read; with ``read_carry``, as :func:`read_carrying` reads."""
+    def _read(
+        self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: Future | None = None
+    ) -> Extraction:
+        """``extraction`` with ``image``'s texts read (``started``: a read already under way, taken over);
+        with ``read_carry``, as :func:`read_carrying` reads."""
         if not self.fusion.config.read_carry:
-            return self.localizer.extractor.read(image, extraction, coarse_side)
+            return self.localizer.extractor.read(image, extraction, coarse_side, started=started)
         extraction, self.last_read = read_carrying(
             self.localizer.extractor, image, extraction, coarse_side, self.last_read
         )

@@ -279,7 +279,8 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     exclusions, the per-query fields: ``stream_frames`` (keys), ``stream_posteriors`` (the floor
     posterior after each frame and the query), ``stream_confidence``, ``stream_support`` (the frames
     that supported the answer), ``stream_reads`` (whether the read policy read each frame and the
-    query), ``stream_telling_frames`` (how many of them read a text that tells a floor of the map,
+    query), ``stream_starts`` (with ``read_ahead="start"``, whether its read started beside the VPR
+    branch, wanted or not), ``stream_telling_frames`` (how many of them read a text that tells a floor of the map,
     learned without the left-out images) and ``fusion_s`` (the fusion's seconds per frame))."""
     fusion = StreamFusion(reranker, view, config.stream)
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
@@ -288,9 +289,11 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     streamed = [texts[0], *(reread.get((key, k), reread.get(k, t)) for (_, k, _), t in zip(items[1:], texts[1:]))]
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
-    reads, telling = [], 0  # what the read policy reads (a frame it leaves unread gives no text)
+    ahead = config.stream.read_ahead == "start" and not config.stream.read_carry
+    reads, starts, telling = [], [], 0  # what the read policy reads (a frame it leaves unread gives no text)
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
         tick = time.perf_counter()
+        starts.append(ahead and bool(fusion.memory) and fusion.wants_text(None, timestamp))  # as Stream.push
         reads.append(fusion.wants_text(retrieval, timestamp))
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
@@ -307,6 +310,7 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
             "stream_confidence": view.confidence(retrievals[-1], int(ranking[0]), fused.posterior, config.stream),
             "stream_support": fused.support,
             "stream_reads": reads,
+            "stream_starts": starts,
             "stream_telling_frames": telling,
             "fusion_s": seconds / len(items),
         },
