@@ -12,6 +12,7 @@ every load rather than cached. The recogniser's 241 subnormal weights are flushe
 
 from __future__ import annotations
 
+import queue
 from functools import cache
 from pathlib import Path
 from typing import NamedTuple
@@ -75,8 +76,11 @@ def session(model: onnx.ModelProto | str | bytes, runtime: str = "onnxruntime") 
 class OpenVINOSession:
     """A model on OpenVINO's CPU plugin at the plugin's own inference precision (bfloat16 on a CPU with
     AMX or AVX-512 BF16, float32 elsewhere), behind the two calls the project makes of an onnxruntime
-    session: ``get_inputs()[0].name`` and ``run(None, feeds)``. Input shapes stay dynamic (one compiled
-    model; a new shape costs one slower first call). Threads as :func:`session`'s.
+    session: ``get_inputs()[0].name`` and ``run(None, feeds)``. Input shapes stay dynamic (a new shape
+    costs one slower first call). Threads as :func:`session`'s. A compiled model runs one call at a time
+    (one stream: the call runs in the caller's thread), so calls from several threads at once each take
+    a compiled copy from a pool that grows to the most calls made at once (~0.2 s and ~15 MB a copy);
+    one thread's calls always find the first.
     """
 
     def __init__(self, model: str | bytes):
@@ -84,16 +88,21 @@ class OpenVINOSession:
         import openvino as ov
 
         core = ov.Core()
-        read = core.read_model(model) if isinstance(model, str) else core.read_model(model, b"")
-        self._compiled = core.compile_model(
-            read, "CPU", {"INFERENCE_NUM_THREADS": num_threads(), "ENABLE_CPU_PINNING": False}
+        self._model = core.read_model(model) if isinstance(model, str) else core.read_model(model, b"")
+        self._compile = lambda: core.compile_model(
+            self._model, "CPU", {"INFERENCE_NUM_THREADS": num_threads(), "ENABLE_CPU_PINNING": False}
         )
-        self._inputs = [SessionInput(port.get_any_name()) for port in self._compiled.inputs]
+        first = self._compile()
+        self._outputs = first.outputs
+        self._inputs = [SessionInput(port.get_any_name()) for port in first.inputs]
+        self._precision = first.get_property("INFERENCE_PRECISION_HINT").get_type_name()
+        self._free = queue.LifoQueue()  # the compiled copies no call holds now, the most used on top
+        self._free.put(first)
 
     @property
     def precision(self) -> str:
         """The precision the plugin runs the model in (``bf16`` or ``f32``)."""
-        return self._compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
+        return self._precision
 
     def get_inputs(self) -> list[SessionInput]:
         return self._inputs
@@ -102,8 +111,15 @@ class OpenVINOSession:
         """Every output of the model for ``feeds`` (input name -> array), in the model's order."""
         if output_names is not None:
             raise ValueError("OpenVINOSession.run returns every output: pass None as output_names")
-        results = self._compiled(feeds)
-        return [results[port] for port in self._compiled.outputs]
+        try:
+            compiled = self._free.get_nowait()
+        except queue.Empty:  # every copy is running a call of another thread
+            compiled = self._compile()
+        try:
+            results = compiled(feeds)  # outputs copied out of the request
+            return [results[port.get_any_name()] for port in self._outputs]
+        finally:
+            self._free.put(compiled)
 
 
 class SessionInput(NamedTuple):
