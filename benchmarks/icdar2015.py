@@ -2,10 +2,11 @@
 resolutions, with time per image, lines against words.
 
     python benchmarks/icdar2015.py [--det-sides 960,1280,1600] [--direction] [--runtimes onnxruntime]
-                                   [--name icdar2015]
+                                   [--rec-runtimes onnxruntime,openvino] [--name icdar2015]
 
 ``--direction`` turns the line crops the direction classifier finds upside down (``rec_direction``);
-``--runtimes`` runs the detector on each runtime named (``det_runtime``: onnxruntime, openvino).
+``--runtimes`` runs the detector on each runtime named (``det_runtime``: onnxruntime, openvino),
+``--rec-runtimes`` the recogniser (``rec_runtime``), each with each.
 """
 
 from __future__ import annotations
@@ -24,19 +25,25 @@ def main() -> None:
     parser.add_argument("--det-sides", default="960,1280,1600")
     parser.add_argument("--direction", action="store_true", help="with the direction classifier")
     parser.add_argument("--runtimes", default=ModelConfig().det_runtime, help="detector runtimes (comma-separated)")
+    parser.add_argument("--rec-runtimes", default=ModelConfig().rec_runtime, help="recogniser runtimes")
     parser.add_argument("--name", default="icdar2015")
     args = arguments(parser, det_sides="320")
     root = require(DATA / "icdar2015-dev")
     rows, runs = [], []
     sides = [int(v) for v in args.det_sides.split(",")]
-    for split_words, runtime, det_side in itertools.product((False, True), args.runtimes.split(","), sides):
+    runtimes = itertools.product(args.runtimes.split(","), args.rec_runtimes.split(","))
+    for split_words, (runtime, rec_runtime), det_side in itertools.product((False, True), runtimes, sides):
         model = ModelConfig(
-            det_side=det_side, split_words=split_words, rec_direction=args.direction, det_runtime=runtime
+            det_side=det_side,
+            split_words=split_words,
+            rec_direction=args.direction,
+            det_runtime=runtime,
+            rec_runtime=rec_runtime,
         )
         result = evaluate_spotter(root, model, progress=False)
-        runs.append({"split_words": split_words, "runtime": runtime, **result})
+        runs.append({"split_words": split_words, "runtime": runtime, "rec_runtime": rec_runtime, **result})
         rows.append(
-            ["words" if split_words else "lines", runtime, det_side]
+            ["words" if split_words else "lines", runtime, rec_runtime, det_side]
             + [
                 round(100 * result[k], 1)
                 for k in ("det_precision", "det_recall", "det_hmean", "e2e_precision", "e2e_recall", "e2e_hmean")
@@ -44,7 +51,19 @@ def main() -> None:
             + [result["ms_per_image"]]
         )
         print(rows[-1], flush=True)
-    header = ["boxes", "detector runtime", "det side", "det P", "det R", "det H", "e2e P", "e2e R", "e2e H", "ms/img"]
+    header = [
+        "boxes",
+        "detector runtime",
+        "recogniser runtime",
+        "det side",
+        "det P",
+        "det R",
+        "det H",
+        "e2e P",
+        "e2e R",
+        "e2e H",
+        "ms/img",
+    ]
     write(args.name, {"runs": runs}, markdown_table(header, rows))
 
 

@@ -7,7 +7,8 @@ Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rende
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
 VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine
 read from a pass at each --coarse side (``StreamConfig.read_coarse_side``), and the full read with the
-detector on OpenVINO (``ModelConfig.det_runtime``, whose policies read the map with it too). Stages are cached per frame
+detector on OpenVINO (``ModelConfig.det_runtime``), and the recogniser too (``rec_runtime``), whose policies read
+the map with them too. Stages are cached per frame
 under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read, and how) then answers every
 query through ``evaluate(stream=True)`` with leave-out evidence, in the split and the +-5 window
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
@@ -39,7 +40,7 @@ from common import WORK, arguments, command, markdown_table, write
 from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
 from textinplace.api import Extraction, Extractor, normalised_texts
-from textinplace.config import RUNTIMES, Config, ModelConfig, RerankConfig, StreamConfig
+from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import read_streams
 from textinplace.evaluation.run import evaluate
 from textinplace.images import load_image
@@ -50,11 +51,17 @@ from textinplace.text.spotter import TextBox
 FULL = 0  # the read side meaning "in full"
 CARRY = "carried lines"  # every frame read, a stream's earlier lines carried (read per stream, in order)
 OPENVINO = "OpenVINO detector"  # the detector on OpenVINO at its own precision (bfloat16 on AMX / AVX-512 BF16)
+OPENVINO_REC = "OpenVINO detector and recogniser"
+RUNTIME_MODELS = {  # what a policy's ``runtime`` names: the networks a frame (and the map) is read with
+    "onnxruntime": replace(ModelConfig(), det_runtime="onnxruntime", rec_runtime="onnxruntime"),
+    "openvino": replace(ModelConfig(), det_runtime="openvino", rec_runtime="onnxruntime"),
+    "openvino+rec": replace(ModelConfig(), det_runtime="openvino", rec_runtime="openvino"),
+}
 
 
 class Policy(NamedTuple):
     """When a stream reads a frame (``stream``), at which side (:data:`FULL` or a coarse side) and with which
-    detector runtime (``ModelConfig.det_runtime``: the map is then read with it too)."""
+    detector and recogniser runtimes (a key of :data:`RUNTIME_MODELS`: the map is then read with them too)."""
 
     stream: StreamConfig
     side: int = 0
@@ -91,6 +98,9 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
     out[f"map gate and belief, {OPENVINO}"] = Policy(replace(base, read_policy="map-belief"), runtime="openvino")
     belief = replace(base, read_policy="belief", read_every=4)
     out[f"belief (read_every 4), {OPENVINO}"] = Policy(belief, runtime="openvino")
+    out[f"always, {OPENVINO_REC}"] = Policy(always, runtime="openvino+rec")
+    out[f"map gate, {OPENVINO_REC}"] = Policy(base, runtime="openvino+rec")
+    out[f"map gate, started ahead, {OPENVINO_REC}"] = Policy(replace(base, read_ahead="start"), runtime="openvino+rec")
     return out
 
 
@@ -129,11 +139,13 @@ def measure(frames: dict[str, Path], sides: list[int], cache: Path, extractor: E
 
 
 def measure_runtimes(frames: dict[str, Path], sides: list[int], cache: Path, extractors: dict) -> dict[str, dict]:
-    """Runtime -> :func:`measure`'s stages: onnxruntime's at every side in ``cache``, OpenVINO's in full in
-    ``cache``'s ``-openvino`` sibling."""
+    """Runtime (:data:`RUNTIME_MODELS`) -> :func:`measure`'s stages: onnxruntime's at every side in ``cache``,
+    each other's in full in ``cache``'s ``-RUNTIME`` sibling."""
     out = {"onnxruntime": measure(frames, sides, cache, extractors["onnxruntime"])}
-    openvino = cache.with_name(f"{cache.stem}-openvino.json")
-    return out | {"openvino": measure(frames, [FULL], openvino, extractors["openvino"])}
+    for runtime, extractor in extractors.items():
+        if runtime != "onnxruntime":
+            out[runtime] = measure(frames, [FULL], cache.with_name(f"{cache.stem}-{runtime}.json"), extractor)
+    return out
 
 
 def measure_carried(dataset: Path, queries: list[str], cache: Path, extractor: Extractor) -> dict[str, list]:
@@ -227,7 +239,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
             reread = carried_texts if stream.read_carry else texts[runtime, side] if side != FULL else None
             result = evaluate(
                 dataset,
-                Config(model=replace(ModelConfig(), det_runtime=runtime), stream=stream),
+                Config(model=RUNTIME_MODELS[runtime], stream=stream),
                 exclude=exclude,
                 cache_dir=cache_dir,
                 progress=False,
@@ -274,7 +286,7 @@ def main() -> None:
     sides = [int(s) for s in args.coarse.split(",") if s.strip()]
     labelled = policies(sides)
     extractors = {  # one thread: CPU time per stage
-        runtime: Extractor(replace(ModelConfig(), det_runtime=runtime), side_by_side=False) for runtime in RUNTIMES
+        runtime: Extractor(model, side_by_side=False) for runtime, model in RUNTIME_MODELS.items()
     }
     extractor = extractors["onnxruntime"]
     out = WORK / "stream_cost"

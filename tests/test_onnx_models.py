@@ -3,6 +3,8 @@ detector read coarse to fine."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import onnx
 import pytest
@@ -157,7 +159,21 @@ def test_openvino_runs_the_detector_with_onnxruntimes_calls_and_reads_the_same_p
     assert openvino_side.whole_probability(other_shape).shape == (1, 1, *other_shape.shape[2:])
     ov_session = session(shipped_model(DETECTOR_FILE), "openvino")
     assert ov_session.precision in {"bf16", "f32"} and ov_session.get_inputs()[0].name == "x"
+    inputs = [network_input, other_shape, network_input[:, :, :256], other_shape]
+    alone = [ov_session.run(None, {"x": x})[0] for x in inputs]
+    with ThreadPoolExecutor(2) as threads:  # calls at once from two threads: each on its own compiled copy
+        together = list(threads.map(lambda x: ov_session.run(None, {"x": x})[0], inputs))
+    assert all(np.array_equal(a, b) for a, b in zip(alone, together))
     with pytest.raises(ValueError, match="detector runtime 'tensorrt'"):
         PPOCRDetector(960, runtime="tensorrt")
     with pytest.raises(ValueError, match="runtime 'tensorrt'"):
         session(shipped_model(DETECTOR_FILE), "tensorrt")
+
+
+def test_the_recogniser_on_openvino_reads_the_same_words(corridor_wall):
+    detector = PPOCRDetector(960)
+    words = [t.text for t in TextSpotter(detector).spot(corridor_wall)]
+    assert [t.text for t in TextSpotter(detector, rec_runtime="openvino").spot(corridor_wall)] == words
+    assert "402" in words
+    with pytest.raises(ValueError, match="recogniser runtime 'tensorrt'"):
+        TextSpotter(detector, rec_runtime="tensorrt")

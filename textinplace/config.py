@@ -65,6 +65,7 @@ class ModelConfig:
             or ``onnxruntime`` (float32; maps made before round 12).
         vpr_runtime: the same choice for the ``effnet`` VPR network; ``onnxruntime``: in bfloat16 the
             text-free corridor loses 2 of 111 queries (RESULTS.md, round 12).
+        rec_runtime: the same choice for the recogniser (the text lines a detector found -> strings).
     """
 
     backbone: BackboneName = "effnet"
@@ -86,6 +87,7 @@ class ModelConfig:
     rec_direction: bool = False
     det_runtime: RuntimeName = "openvino"
     vpr_runtime: RuntimeName = "onnxruntime"
+    rec_runtime: RuntimeName = "onnxruntime"
 
     def text_settings(self) -> dict[str, Any]:
         """The fields the texts of an image depend on: two configurations that agree here (and differ only
@@ -132,6 +134,7 @@ TEXT_FIELDS = (
     "trim_punctuation",
     "rec_direction",
     "det_runtime",
+    "rec_runtime",
 )
 BEFORE_READING_SETTINGS = {
     "det_dilation": True,
@@ -141,6 +144,7 @@ BEFORE_READING_SETTINGS = {
     "rec_direction": False,
     "det_runtime": "onnxruntime",
     "vpr_runtime": "onnxruntime",
+    "rec_runtime": "onnxruntime",
 }  # what maps without them used
 
 

@@ -182,14 +182,17 @@ def frozen_features(batch: np.ndarray) -> np.ndarray:
 
 
 @cache
-def recognizer_session() -> ort.InferenceSession:
-    """onnxruntime session of the whole recogniser: input ``x`` (N, 3, 48, W) -> probabilities (N, W/8, V)."""
-    return session(recognizer_model())
+def recognizer_session(runtime: str = "onnxruntime") -> ort.InferenceSession:
+    """A session of the whole recogniser on ``runtime`` (:func:`~textinplace.text.onnx_models.session`):
+    input ``x`` (N, 3, 48, W) -> probabilities (N, W/8, V)."""
+    return session(recognizer_model(), runtime)
 
 
-def shipped_probabilities(batch: np.ndarray, indices: list[int], widths: list[int]) -> np.ndarray:
-    """The :data:`ProbabilityFn` of the recogniser as shipped (the default, no text branch)."""
-    return recognizer_session().run(None, {"x": batch})[0]
+def shipped_probabilities(
+    batch: np.ndarray, indices: list[int], widths: list[int], runtime: str = "onnxruntime"
+) -> np.ndarray:
+    """The :data:`ProbabilityFn` of the recogniser as shipped (the default, no text branch), on ``runtime``."""
+    return recognizer_session(runtime).run(None, {"x": batch})[0]
 
 
 @cache

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from functools import cache
+from functools import cache, partial
 
 import numpy as np
 import onnx
@@ -347,7 +347,7 @@ class TextSpotter:
     A line is kept when the recogniser's confidence reaches ``min_score``; with ``trim_punctuation`` its
     texts lose the punctuation at their ends (:func:`textinplace.text.normalize.trim_edge_punctuation`);
     with ``direction`` the lines the direction classifier finds upside down are turned first
-    (:func:`upright_lines`).
+    (:func:`upright_lines`); ``rec_runtime``: what runs the shipped recogniser (``ModelConfig.rec_runtime``).
     """
 
     def __init__(
@@ -358,6 +358,7 @@ class TextSpotter:
         branch=None,
         trim_punctuation: bool = True,
         direction: bool = False,
+        rec_runtime: str = "onnxruntime",
     ):
         self.detector = detector
         self.min_score = min_score
@@ -365,6 +366,7 @@ class TextSpotter:
         self.branch = branch  # a trained textinplace.text.bridge.TextBranch, or None for the recogniser as is
         self.trim_punctuation = trim_punctuation
         self.direction = direction
+        self.rec_runtime = checked_runtime(rec_runtime, "recogniser runtime")
 
     @classmethod
     def from_config(cls, model, detector: PPOCRDetector) -> TextSpotter:
@@ -373,7 +375,13 @@ class TextSpotter:
 
         branch = load_text_branch(model.text_branch, model.text_weights)
         return cls(
-            detector, model.rec_min_score, model.split_words, branch, model.trim_punctuation, model.rec_direction
+            detector,
+            model.rec_min_score,
+            model.split_words,
+            branch,
+            model.trim_punctuation,
+            model.rec_direction,
+            model.rec_runtime,
         )
 
     def spot(
@@ -419,7 +427,7 @@ class TextSpotter:
         if self.direction:
             quads, crops = upright_lines(bgr, quads, crops)
         if self.branch is None:
-            probabilities = shipped_probabilities
+            probabilities = partial(shipped_probabilities, runtime=self.rec_runtime)
         else:
             probabilities = self._branch_probabilities(quads, stages, (image.shape[1], image.shape[0]))
         clean = trim_edge_punctuation if self.trim_punctuation else str.strip
