@@ -263,7 +263,7 @@ def test_a_stream_deciding_ahead_reads_beside_the_vpr_branch(localizer, monkeypa
     stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead="decide"))
     answers = [stream.push(draw_place(0, 2, jitter=2 * t), float(t)) for t in range(3)]
     assert all(a.floor == 2 and "201" in a.query_texts for a in answers)
-    assert len(deferred) == 1 and [kw["read"] for kw in calls] == [False, True, True]  # the first waits for its gate
+    assert not deferred and [kw["read"] for kw in calls] == [True, True, True]  # a first frame is always read
     assert all(a.seconds["sts"] > 0 for a in answers)
     with pytest.raises(ValueError, match="read_ahead"):
         StreamConfig(read_ahead="yes")
@@ -302,12 +302,24 @@ def test_a_read_interval_reads_by_the_time_walked_not_the_frame_rate():
         StreamConfig(read_interval_s=-1.0)
 
 
+def test_a_read_its_retrieval_cannot_change_is_known_before_the_retrieval():
+    reranker, view = twin_map()
+    fusion = StreamFusion(reranker, view, StreamConfig(read_policy="map", read_every=3, read_interval_s=0.5))
+    assert fusion.read_known(0.0) is True  # a stream's first frame
+    fusion.observe("f4-0", 0.0, retrieval(0, favour_floor=4), [text("401")])
+    assert fusion.read_known(0.25) is False  # within the read interval
+    assert fusion.read_known(1.0) is None  # the map gate needs the frame's nearest map images
+    for t in (1.0, 2.0):
+        fusion.observe(f"f4-{t}", t, retrieval(1, favour_floor=4), [], read=False)
+    assert fusion.read_known(3.0) is True and fusion.wants_text(retrieval(1, favour_floor=4), 3.0)  # read_every
+
+
 def test_a_stream_with_the_belief_policy_reads_only_the_frames_it_needs(localizer, monkeypatch):
     from textinplace.api import Extractor
 
-    reads = []
-    read = Extractor.read
-    monkeypatch.setattr(Extractor, "read", lambda self, *args, **kw: reads.append(1) or read(self, *args, **kw))
+    reads = []  # the text branch, beside the VPR branch (a read known without the retrieval) or after it
+    read_branch = Extractor._read
+    monkeypatch.setattr(Extractor, "_read", lambda self, *args: reads.append(1) or read_branch(self, *args))
     stream = Stream(localizer, StreamConfig(read_policy="belief", read_confidence=0.5, read_every=4))
     first = stream.push(draw_place(0, 2, jitter=6), 0.0)  # the plate "201": read, the belief is floor 2
     answers = [stream.push(without_plate(1 + t % 2, 2), 1.0 + t) for t in range(7)]

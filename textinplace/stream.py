@@ -127,6 +127,20 @@ class StreamFusion:
         """The time of a frame pushed without one: one ``frame_interval_s`` after the last."""
         return 0.0 if self.last_timestamp is None else self.last_timestamp + self.config.frame_interval_s
 
+    def read_known(self, timestamp: float | None = None) -> bool | None:
+        """Whether the next frame, taken at ``timestamp``, is read where its retrieval cannot change that
+        (:meth:`wants_text`'s first rules: a stream's first frame, the read interval, ``always``,
+        ``every``, ``read_every``), None where it depends on the retrieval."""
+        config = self.config
+        if not self.memory:
+            return True
+        last = self.last_read_timestamp
+        if timestamp is not None and last is not None and timestamp - last < config.read_interval_s:
+            return False
+        if config.read_policy == "always" or self.unread + 1 >= config.read_every:
+            return True
+        return False if config.read_policy == "every" else None
+
     def wants_text(self, retrieval: Retrieval | None, timestamp: float | None = None) -> bool:
         """Whether the next frame, with this (K,) ``retrieval``, taken at ``timestamp`` (None: unknown),
         should be read (``config.read_policy``): a stream's first frame always; no frame within
@@ -138,15 +152,9 @@ class StreamFusion:
         would read it. With ``read_ahead="decide"`` (or ``retrieval`` None: not known yet) the last
         frame's retrieval stands in for the frame's own."""
         config = self.config
-        if not self.memory:
-            return True
-        last = self.last_read_timestamp
-        if timestamp is not None and last is not None and timestamp - last < config.read_interval_s:
-            return False
-        if config.read_policy == "always" or self.unread + 1 >= config.read_every:
-            return True
-        if config.read_policy == "every":
-            return False
+        known = self.read_known(timestamp)
+        if known is not None:
+            return known
         ahead = retrieval is None or config.read_ahead == "decide"
         indices = self.memory[-1].indices if ahead else retrieval.indices
         if config.read_policy in ("map", "map-belief"):
@@ -295,7 +303,10 @@ class Stream:
         config = self.fusion.config
         deferred = not isinstance(frame, Extraction) and (config.read_policy != "always" or config.read_carry)
         read, started = True, None
-        ahead = deferred and config.read_ahead != "off" and not config.read_carry and self.fusion.memory
+        known = None if config.read_carry else self.fusion.read_known(timestamp)
+        if deferred and known is not None:  # decided without the retrieval: both branches side by side
+            read, deferred = known, False
+        ahead = deferred and config.read_ahead != "off" and not config.read_carry
         if ahead and config.read_ahead == "decide":
             read, deferred = self.fusion.wants_text(None, timestamp), False  # decided: both branches side by side
         coarse = config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
