@@ -93,7 +93,6 @@ class OpenVINOSession:
             self._model, "CPU", {"INFERENCE_NUM_THREADS": num_threads(), "ENABLE_CPU_PINNING": False}
         )
         first = self._compile()
-        self._outputs = first.outputs
         self._inputs = [SessionInput(port.get_any_name()) for port in first.inputs]
         self._precision = first.get_property("INFERENCE_PRECISION_HINT").get_type_name()
         self._free = queue.LifoQueue()  # the compiled copies no call holds now, the most used on top
@@ -116,8 +115,7 @@ class OpenVINOSession:
         except queue.Empty:  # every copy is running a call of another thread
             compiled = self._compile()
         try:
-            results = compiled(feeds)  # outputs copied out of the request
-            return [results[port.get_any_name()] for port in self._outputs]
+            return list(compiled(feeds).to_tuple())  # in the model's output order, copied out of the request
         finally:
             self._free.put(compiled)
 
