@@ -10,9 +10,13 @@ leaves out its frames and its video's frames within +-5 of each. In both, everyt
 map (floor evidence, idf, carried texts) is learned without the images the query may not retrieve
 (leave-out evidence, ``Reranker.without``). Query sets, each with the gallery it searches: "tune" (3, 4,
 5, 7, 9, B2, B3: the training section's train and validation floors, where --tune and --sweep choose
-the fusion's settings; gallery: those floors), "test" (6, 8, B0, B4: never tuned on; gallery: those four
-floors only, an easier search than a real building's), "test, all-floor gallery" (the same queries
-against all eleven floors) and "dev" (all queries, all floors). The VPR-Bench corridor (stream: the N
+the fusion's settings; gallery: those floors), "tune, all-floor gallery" (the same queries against all
+eleven floors: where a setting that matters only across floors, such as the floor evidence, is chosen),
+"test" (6, 8, B0, B4: never tuned on; gallery: those four floors only, an easier search than a real
+building's), "test, all-floor gallery" (the same queries against all eleven floors) and "dev" (all
+queries, all floors). Per row also the walks whose floor texts (a frame's texts that tell a floor)
+voted most for another floor than the query's, their R@1, and in the JSON the texts that did so most
+often in wrong streams. The VPR-Bench corridor (stream: the N
 preceding query frames) checks the fusion does no harm; a synthetic building rendered with
 --trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set, its streams
 written again from its walks.csv at each length (``all``: the walk so far, lift and stair rides included).
@@ -35,6 +39,7 @@ import csv
 import itertools
 import json
 import os
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -50,6 +55,7 @@ from textinplace.synth.dataset import write_walk_streams
 TUNE_FLOORS, TEST_FLOORS = {3, 4, 5, 7, 9, -2, -3}, {6, 8, 0, -4}
 IE_SETS = {  # --ie-sets name -> the query set's name, with the gallery it searches
     "tune": "tune floors (gallery: tune floors)",
+    "tune-all": "tune floors (gallery: all 11 floors)",
     "test": "test floors (gallery: test floors only)",
     "test-all": "test floors (gallery: all 11 floors)",
     "dev": "dev, all 11 floors",
@@ -130,6 +136,15 @@ def summary(result: dict) -> dict:
     pooled = sum(bool(q["query_texts"]) or bool(q["stream_support"]) for q in result["per_query"])
     told = [q["stream_correct"] for q in result["per_query"] if q["stream_telling_frames"]]
     untold = [q["stream_correct"] for q in result["per_query"] if not q["stream_telling_frames"]]
+    misled, misleading = [], Counter()  # walks whose texts voted for another floor than the query's
+    for q in result["per_query"]:
+        truth = parse_pose(q["query"]).floor
+        others = [
+            (text, voted) for texts, voted in q["stream_floor_texts"] if voted not in (None, truth) for text in texts
+        ]
+        if others:
+            misled.append(q["stream_correct"])
+            misleading.update((text, voted, truth) for text, voted in others if not q["stream_correct"])
     return {
         "queries": result["num_queries"],
         "vpr": overall["vpr"],
@@ -145,6 +160,9 @@ def summary(result: dict) -> dict:
         "streams_reading_a_floor_text": len(told),  # a frame or the query reads a text telling a floor
         "stream_R@1_reading_a_floor_text": round(100 * sum(told) / len(told), 2) if told else None,
         "stream_R@1_reading_none": round(100 * sum(untold) / len(untold), 2) if untold else None,
+        "streams_told_another_floor": len(misled),  # a frame's floor texts vote for another floor most
+        "stream_R@1_told_another_floor": round(100 * sum(misled) / len(misled), 2) if misled else None,
+        "texts_telling_another_floor_in_wrong_streams": [[*k, n] for k, n in misleading.most_common(8)],
     }
 
 
@@ -203,6 +221,7 @@ def ie_tower_sets(length: int | None) -> dict[str, Path]:
     every = TUNE_FLOORS | TEST_FLOORS
     return {
         IE_SETS["tune"]: floor_subset(full, WORK / f"{full.name}-tune", TUNE_FLOORS),
+        IE_SETS["tune-all"]: floor_subset(full, WORK / f"{full.name}-tune-all", TUNE_FLOORS, every),
         IE_SETS["test"]: floor_subset(full, WORK / f"{full.name}-test", TEST_FLOORS),
         IE_SETS["test-all"]: floor_subset(full, WORK / f"{full.name}-test-all", TEST_FLOORS, every),
         IE_SETS["dev"]: full,
@@ -247,7 +266,7 @@ def main() -> None:
     parser.add_argument(
         "--floor-signs-mirrored", type=int, default=int(RerankConfig().floor_signs_mirrored), help="0: off, 1: on"
     )
-    parser.add_argument("--ie-sets", default="tune,test,test-all,dev", help="which IE Tower query sets")
+    parser.add_argument("--ie-sets", default="tune,tune-all,test,test-all,dev", help="which IE Tower query sets")
     parser.add_argument("--name", default="streams")
     args = arguments(
         parser, sets="ie_tower,corridor", lengths="4,all", tune=True, sweep=True, grid_points=2, sweep_values=1
@@ -298,6 +317,7 @@ def main() -> None:
                     result["stream_answers_supported_by_earlier_texts"],
                     result["streams_reading_a_floor_text"],
                     f"{result['stream_R@1_reading_a_floor_text']} / {result['stream_R@1_reading_none']}",
+                    f"{result['streams_told_another_floor']} ({result['stream_R@1_told_another_floor']})",
                     at95.get("rerank"),
                     at95.get("stream"),
                     result["fusion_ms"],
@@ -355,6 +375,7 @@ def main() -> None:
         "answers with earlier texts",
         "streams reading a floor text",
         "stream R@1: those / the others",
+        "streams told another floor (their R@1)",
         "answered at 95 % precision (single)",
         "answered at 95 % precision (stream)",
         "fusion ms/frame",

@@ -480,6 +480,9 @@ def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
     assert overall["stream"]["R@1"] == 100.0 >= overall["rerank"]["R@1"]
     assert all(q["stream_frames"] for q in result["per_query"])
     assert all(q["stream_telling_frames"] >= 1 for q in result["per_query"])  # the plate frame tells its floor
+    for q in result["per_query"]:  # and it votes for the query's own floor
+        plate_texts, voted = q["stream_floor_texts"][0]
+        assert plate_texts and voted == parse_pose(q["query"]).floor
     assert all(q["stream_support"] for q in result["per_query"] if not q["query_texts"])
     assert set(result["calibration"]) == {"rerank", "stream"}
     assert "fusion" in result["latency_ms"]

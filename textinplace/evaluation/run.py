@@ -281,7 +281,8 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     that supported the answer), ``stream_reads`` (whether the read policy read each frame and the
     query), ``stream_starts`` (with ``read_ahead="start"``, whether its read started beside the VPR
     branch, wanted or not), ``stream_telling_frames`` (how many of them read a text that tells a floor of the map,
-    learned without the left-out images) and ``fusion_s`` (the fusion's seconds per frame))."""
+    learned without the left-out images), ``stream_floor_texts`` (per frame and the query: [those texts, the
+    floor they vote for most, None without any]) and ``fusion_s`` (the fusion's seconds per frame))."""
     fusion = StreamFusion(reranker, view, config.stream)
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
@@ -290,7 +291,7 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
     ahead = config.stream.read_ahead == "start" and not config.stream.read_carry
-    reads, starts, telling = [], [], 0  # what the read policy reads (a frame it leaves unread gives no text)
+    reads, starts, floor_texts = [], [], []  # what the read policy reads (a frame it leaves unread gives no text)
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
         tick = time.perf_counter()
         starts.append(ahead and bool(fusion.memory) and fusion.wants_text(None, timestamp))  # as Stream.push
@@ -298,7 +299,9 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
-        telling += bool(fusion.memory[-1].texts)  # the texts of this frame that tell a floor
+        told = fusion.memory[-1].texts  # the texts of this frame that tell a floor
+        votes = reranker.floor_evidence.votes(told) if told else {}
+        floor_texts.append([list(told), int(max(votes, key=votes.get)) if votes else None])
     ranking = retrievals[-1].indices[fused.reranked.order]
     single = retrievals[-1].indices[rank_one_frame(reranker, view, retrievals[-1], texts[-1], config.stream)[1].order]
     return (
@@ -311,7 +314,8 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
             "stream_support": fused.support,
             "stream_reads": reads,
             "stream_starts": starts,
-            "stream_telling_frames": telling,
+            "stream_telling_frames": sum(bool(texts) for texts, _ in floor_texts),
+            "stream_floor_texts": floor_texts,
             "fusion_s": seconds / len(items),
         },
     )
