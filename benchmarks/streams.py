@@ -28,8 +28,9 @@ with place consistency; at the other lengths the default only. Maps are the eval
 (the IE Tower ones are shared with benchmarks/ie_tower.py); only the fusion is recomputed per row.
 --tune saves every grid point's scores (one frame and 4-frame stream R@1, both protocols), --sweep
 SWEEP's settings (floor change rate, text memory, text half-life, how much one frame's VPR and texts
-may say), one at a time around the chosen point, on the tune floors' whole walks; both on the tune
-floors only. --floor-signs, --floor-numbering and --read-policy set the rows' re-ranking and reading.
+may say), one at a time around the chosen point, on the tune floors' whole walks against the all-floor
+gallery (``--sweep-set tune-all``, since round 13; ``tune``: against the tune floors only, as before);
+both on the tune floors only. --floor-signs, --floor-numbering and --read-policy set the rows' re-ranking and reading.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ SWEEP = {  # each swept alone on whole walks, the others at their default (the f
     "text_memory_s": (0.0, 5.0, 10.0, 20.0, 40.0),
     "text_half_life_s": (1.0, 2.5, 5.0, 10.0, 20.0),
     "vpr_floor_floor": (0.2, 0.5, 0.7, 0.85, 0.95),  # how much one frame's VPR may say, walks being long
-    "text_strength": (2.0, 4.0, 8.0),
+    "text_strength": (2.0, 4.0, 8.0, 16.0),
 }
 
 
@@ -266,6 +267,9 @@ def main() -> None:
     parser.add_argument(
         "--floor-signs-mirrored", type=int, default=int(RerankConfig().floor_signs_mirrored), help="0: off, 1: on"
     )
+    parser.add_argument(
+        "--sweep-set", default="tune-all", choices=("tune", "tune-all"), help="--sweep: the tune floors' gallery"
+    )
     parser.add_argument("--ie-sets", default="tune,tune-all,test,test-all,dev", help="which IE Tower query sets")
     parser.add_argument("--name", default="streams")
     args = arguments(
@@ -332,7 +336,7 @@ def main() -> None:
             base, payload["tune_grid"] = tune(tune_set, cache, model, args.grid_points)
             print("chosen", base, flush=True)
         if args.sweep:  # on whole walks, where how fast a belief may change and texts fade matters most
-            whole_walks = ie_tower_sets(None)[IE_SETS["tune"]]
+            whole_walks = ie_tower_sets(None)[IE_SETS[args.sweep_set]]
             payload["sweep"] = sweep(whole_walks, base, cache, model, args.sweep_values)
         chosen = {IE_SETS[key.strip()] for key in args.ie_sets.split(",")}
         for length in lengths:

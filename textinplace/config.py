@@ -281,7 +281,8 @@ class StreamConfig:
         vpr_floor_floor: the least likelihood any floor keeps from one frame's VPR evidence (0-1), so a
             single confusing frame cannot rule a floor out.
         text_strength: how strongly the map-learned floor evidence of a frame's texts moves the belief
-            (likelihood ``exp(text_strength * vote)``).
+            (likelihood ``exp(text_strength * vote)``); 8 since round 13, chosen on the IE Tower tune
+            floors' whole walks against the all-floor gallery (4 before, chosen against the tune floors only).
         belief_weight: weight of the floor belief (after the current frame; for a stream's first frame,
             before it) added to each candidate's score; 0 switches the belief out of the ranking.
         alternatives: what follows the fused answer in the ranked list: ``frame`` (the frame's own
@@ -334,7 +335,7 @@ class StreamConfig:
     floor_change_per_s: float = 0.01
     vpr_temperature: float = 0.01
     vpr_floor_floor: float = 0.7
-    text_strength: float = 4.0
+    text_strength: float = 8.0
     belief_weight: float = 0.5
     alternatives: AlternativesName = "frame"
     text_memory_s: float = 10.0
