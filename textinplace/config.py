@@ -67,7 +67,7 @@ class ModelConfig:
             text-free corridor loses 2 of 111 queries (RESULTS.md, round 12).
         rec_runtime: the same choice for the recogniser (the detected lines -> strings); ``onnxruntime``:
             in bfloat16 it reads ICDAR 2015 in 0.73x the time but less (end-to-end 53.6 -> 52.9) and IE
-            Tower's gated streams lose 3 queries in each protocol (RESULTS.md, round 13).
+            Tower's gated streams lose 2-5 queries (RESULTS.md, round 13).
     """
 
     backbone: BackboneName = "effnet"
