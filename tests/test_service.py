@@ -232,7 +232,7 @@ def test_a_stream_goes_on_over_a_map_that_grew_a_floor(built, tmp_path, monkeypa
     after = stream.push(draw_place(0, 3, jitter=6), 1.0, "t1")
     assert after.floor == 3 and after.candidates[0].key == "f3p0.jpg" and set(after.floor_posterior) == {1, 2, 3}
     assert sum(after.floor_posterior.values()) == pytest.approx(1.0)
-    assert gated == [True, True]  # both frames; the second after the map grew (top-K: every image)
+    assert gated == [True]  # the second frame, after the map grew (top-K: every image); a first is always read
 
 
 def test_metrics_count_requests_stages_and_the_map(client):
