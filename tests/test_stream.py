@@ -282,7 +282,7 @@ def test_a_read_started_ahead_is_taken_when_its_gate_wants_it_and_dropped_when_n
     )
     stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead="start"))
     answers = [stream.push(draw_place(0, 2, jitter=2 * t), float(t)) for t in range(3)]
-    assert len(reads) == 3  # the first frame after its gate, then one read started beside VPR per frame
+    assert len(reads) == 3  # the first frame (always read), then one read started beside VPR per frame
     assert answers[1].seconds["sts"] == 0.0 and not answers[1].query_texts  # its own gate said no: dropped
     assert answers[2].seconds["sts"] > 0 and "201" in answers[2].query_texts  # the started read, taken over
     assert all(a.floor == 2 for a in answers)

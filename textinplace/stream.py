@@ -141,6 +141,15 @@ class StreamFusion:
             return True
         return False if config.read_policy == "every" else None
 
+    def starts_read(self, timestamp: float | None = None) -> bool:
+        """With ``read_ahead="start"`` (and not ``read_carry``), whether the next frame's text branch starts
+        before its retrieval: the last frame's retrieval would read it, and the frame's own may still say
+        no (a read :meth:`read_known` settles needs no start)."""
+        config = self.config
+        if config.read_ahead != "start" or config.read_carry or self.read_known(timestamp) is not None:
+            return False
+        return self.wants_text(None, timestamp)
+
     def wants_text(self, retrieval: Retrieval | None, timestamp: float | None = None) -> bool:
         """Whether the next frame, with this (K,) ``retrieval``, taken at ``timestamp`` (None: unknown),
         should be read (``config.read_policy``): a stream's first frame always; no frame within
@@ -306,13 +315,12 @@ class Stream:
         known = None if config.read_carry else self.fusion.read_known(timestamp)
         if deferred and known is not None:  # decided without the retrieval: both branches side by side
             read, deferred = known, False
-        ahead = deferred and config.read_ahead != "off" and not config.read_carry
-        if ahead and config.read_ahead == "decide":
+        if deferred and config.read_ahead == "decide" and not config.read_carry:
             read, deferred = self.fusion.wants_text(None, timestamp), False  # decided: both branches side by side
         coarse = config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
-            if ahead and config.read_ahead == "start" and self.fusion.wants_text(None, timestamp):
+            if deferred and self.fusion.starts_read(timestamp):
                 started = self.localizer.extractor.start_read(image, coarse)  # beside the VPR branch
             extraction = (
                 frame

@@ -290,11 +290,10 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     streamed = [texts[0], *(reread.get((key, k), reread.get(k, t)) for (_, k, _), t in zip(items[1:], texts[1:]))]
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
-    ahead = config.stream.read_ahead == "start" and not config.stream.read_carry
     reads, starts, floor_texts = [], [], []  # what the read policy reads (a frame it leaves unread gives no text)
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
         tick = time.perf_counter()
-        starts.append(ahead and bool(fusion.memory) and fusion.wants_text(None, timestamp))  # as Stream.push
+        starts.append(fusion.starts_read(timestamp))
         reads.append(fusion.wants_text(retrieval, timestamp))
         fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
         seconds += time.perf_counter() - tick
