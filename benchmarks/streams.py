@@ -40,17 +40,18 @@ import csv
 import itertools
 import json
 import os
-from collections import Counter
+from collections import Counter, defaultdict
 from dataclasses import replace
 from pathlib import Path
 
-from common import DATA, WORK, arguments, command, floor_vote, markdown_table, require, write
+from common import DATA, WORK, arguments, command, floor_vote, kept_digit_texts, markdown_table, require, write
 
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.importers import import_ie_tower, import_vpr_bench
 from textinplace.datasets.layout import list_images, parse_pose, read_streams, write_streams
 from textinplace.evaluation.recall import read_exclusion_pairs
 from textinplace.evaluation.run import evaluate
+from textinplace.mapstore import MapStore
 from textinplace.synth.dataset import write_walk_streams
 
 TUNE_FLOORS, TEST_FLOORS = {3, 4, 5, 7, 9, -2, -3}, {6, 8, 0, -4}
@@ -130,10 +131,23 @@ def run(
     )
 
 
-def summary(result: dict) -> dict:
-    """The numbers a row shows."""
+def gallery_texts(store_dir: Path) -> dict[str, dict[int, int]]:
+    """Text -> the images per floor of the map in ``store_dir`` that show it, as re-ranking keeps it."""
+    shown: dict[str, Counter] = defaultdict(Counter)
+    store = MapStore.open(store_dir)
+    for record in store.records():
+        for text in set(kept_digit_texts(record.texts)):
+            shown[text][record.pose.floor] += 1
+    store.close()
+    return {text: dict(sorted(floors.items())) for text, floors in shown.items()}
+
+
+def summary(result: dict, shown: dict[str, dict[int, int]] | None = None) -> dict:
+    """The numbers a row shows; ``shown`` (:func:`gallery_texts`): the texts that told another floor are
+    listed with the gallery's images per floor that show them."""
     overall = result["results"]["all"]
     at95 = {m: (c["at_95_precision"] or {}).get("answered", 0) for m, c in result["calibration"].items()}
+    auc = {m: c["auc"] for m, c in result["calibration"].items()}
     pooled = sum(bool(q["query_texts"]) or bool(q["stream_support"]) for q in result["per_query"])
     told = [q["stream_correct"] for q in result["per_query"] if q["stream_telling_frames"]]
     untold = [q["stream_correct"] for q in result["per_query"] if not q["stream_telling_frames"]]
@@ -155,6 +169,7 @@ def summary(result: dict) -> dict:
         "queries_with_text": result["queries_with_text"],
         "stream_answers_supported_by_earlier_texts": pooled,
         "answered_at_95_precision": at95,
+        "confidence_auc": auc,  # the chance a right answer is surer than a wrong one (0.5: says nothing)
         "calibration": result["calibration"],
         "fusion_ms": result["latency_ms"].get("fusion"),
         "stream_frames_read": result["stream_frames_read"],
@@ -163,7 +178,9 @@ def summary(result: dict) -> dict:
         "stream_R@1_reading_none": round(100 * sum(untold) / len(untold), 2) if untold else None,
         "streams_told_another_floor": len(misled),  # a frame's floor texts vote for another floor most
         "stream_R@1_told_another_floor": round(100 * sum(misled) / len(misled), 2) if misled else None,
-        "texts_telling_another_floor_in_wrong_streams": [[*k, n] for k, n in misleading.most_common(8)],
+        "texts_telling_another_floor_in_wrong_streams": [  # [text, floor voted, query's floor, walks, shown]
+            [*k, n, (shown or {}).get(k[0], {})] for k, n in misleading.most_common(8)
+        ],
     }
 
 
@@ -301,7 +318,9 @@ def main() -> None:
         fusions = ABLATION if length == lengths[0] else {"both (default)": {}}
         frames = "all" if length is None else length
         for label, overrides in fusions.items():
-            result = summary(run(dataset, replace(base, **overrides), exclude, cache, model, rerank))
+            result = run(dataset, replace(base, **overrides), exclude, cache, model, rerank)
+            shown = gallery_texts(cache / f"database-{model.fingerprint()}") if set_name.startswith("IE") else None
+            result = summary(result, shown)
             runs.append({"set": set_name, "protocol": protocol, "length": frames, "fusion": label, **result})
             at95 = result["answered_at_95_precision"]
             rows.append(
@@ -324,6 +343,7 @@ def main() -> None:
                     f"{result['streams_told_another_floor']} ({result['stream_R@1_told_another_floor']})",
                     at95.get("rerank"),
                     at95.get("stream"),
+                    f"{result['confidence_auc'].get('rerank')} / {result['confidence_auc'].get('stream')}",
                     result["fusion_ms"],
                 ]
             )
@@ -382,6 +402,7 @@ def main() -> None:
         "streams told another floor (their R@1)",
         "answered at 95 % precision (single)",
         "answered at 95 % precision (stream)",
+        "confidence AUC: single / stream",
         "fusion ms/frame",
     ]
     payload = {

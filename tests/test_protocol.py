@@ -17,6 +17,7 @@ import pytest
 from textinplace.api import Reranker
 from textinplace.config import Config, RerankConfig
 from textinplace.datasets.layout import Pose, format_name, write_streams
+from textinplace.evaluation.recall import precision_recall, ranking_auc
 from textinplace.evaluation.run import evaluate
 from textinplace.mapstore import MapRecord, MapStore
 from textinplace.text.spotter import TextBox
@@ -200,3 +201,16 @@ def test_leaving_images_out_equals_learning_without_them(filters, numbering):
             full.without(()) is full
             and full.floor_evidence.floor_of == Reranker(config, records).floor_evidence.floor_of
         )
+
+
+def test_the_confidence_auc_says_how_well_it_orders_right_before_wrong():
+    right, wrong = [True, True, False, False], [0.9, 0.8, 0.3, 0.2]
+    assert ranking_auc(wrong, right) == 1.0  # a threshold separates them
+    assert ranking_auc(wrong[::-1], right) == 0.0  # the wrong answers are the surer
+    assert ranking_auc([0.5, 0.5, 0.5, 0.5], right) == 0.5  # ties: says nothing
+    assert ranking_auc([0.9, 0.2, 0.8, 0.3], right) == 0.5
+    assert ranking_auc([0.9, 0.8], [True, True]) is None
+    curve = precision_recall([0.9, 0.8, 0.3, 0.2], right, (0.5,))
+    assert curve["auc"] == 1.0 and curve["at_95_precision"]["answered"] == 2
+    with pytest.raises(ValueError, match="one per answer"):
+        ranking_auc([0.9], right)

@@ -497,10 +497,13 @@ def print_results(result: dict) -> None:
     for method, calibration in result.get("calibration", {}).items():
         best = calibration["at_95_precision"]
         console.print(
-            f"{METHODS[method]}: at 95 % precision {best['answered']} of {result['num_queries']} queries answered "
-            f"(confidence >= {best['threshold']})"
-            if best
-            else f"{METHODS[method]}: no confidence threshold reaches 95 % precision"
+            (
+                f"{METHODS[method]}: at 95 % precision {best['answered']} of {result['num_queries']} queries "
+                f"answered (confidence >= {best['threshold']})"
+                if best
+                else f"{METHODS[method]}: no confidence threshold reaches 95 % precision"
+            )
+            + f"; confidence AUC {calibration['auc']} (0.5: it tells right answers from wrong no better than chance)"
         )
     latency = result["latency_ms"]
     console.print(

@@ -7,6 +7,7 @@ from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
+import scipy.stats
 
 from textinplace.datasets.layout import LayoutError, Pose
 
@@ -100,10 +101,24 @@ def read_exclusions(
     return [table.get(name, set()) for name in query_names]
 
 
+def ranking_auc(confidences: Sequence[float], correct: Sequence[bool]) -> float | None:
+    """How well (N,) ``confidences`` order (N,) ``correct`` answers before wrong ones: the chance that a
+    right answer is more confident than a wrong one (ties count half; ROC AUC). 1: a threshold separates
+    them, 0.5: the confidence says nothing, below 0.5: wrong answers are the surer. None without both."""
+    confidence, hit = np.asarray(confidences, dtype=np.float64), np.asarray(correct, dtype=bool)
+    if confidence.shape != hit.shape:
+        raise ValueError(f"confidences {confidence.shape} and correct {hit.shape}: expected one per answer")
+    right, wrong = int(hit.sum()), int((~hit).sum())
+    if not right or not wrong:
+        return None
+    ranks = scipy.stats.rankdata(confidence)  # ties get their mean rank
+    return round(float((ranks[hit].sum() - right * (right + 1) / 2) / (right * wrong)), 4)
+
+
 def precision_recall(confidences: Sequence[float], correct: Sequence[bool], thresholds: Sequence[float]) -> dict:
     """Answers with confidence >= t count as given: per threshold their precision (share correct) and
-    recall (correct given answers over all queries, in percent), and the most queries answered at 95 %
-    precision (the lowest threshold that still reaches it)."""
+    recall (correct given answers over all queries, in percent), the most queries answered at 95 %
+    precision (the lowest threshold that still reaches it) and the confidence's :func:`ranking_auc`."""
     confidence, hit = np.asarray(confidences, dtype=np.float64), np.asarray(correct, dtype=bool)
     total = max(1, len(hit))
 
@@ -121,4 +136,4 @@ def precision_recall(confidences: Sequence[float], correct: Sequence[bool], thre
         point = at(t)
         if point["precision"] is not None and point["precision"] >= 95.0:
             best = point
-    return {"curve": [at(t) for t in thresholds], "at_95_precision": best}
+    return {"curve": [at(t) for t in thresholds], "at_95_precision": best, "auc": ranking_auc(confidence, hit)}
