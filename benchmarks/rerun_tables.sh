@@ -52,7 +52,16 @@ fi
 run demo_variants benchmarks/rerank_variants.py runs/demo/building-demo-0 --cache runs/demo/maps --name demo_variants
 run synthetic_demo benchmarks/synthetic.py --preset demo --backbones effnet --det-side 640
 [ -d "$synth/demo-traj" ] || [ -n "$dry" ] || "$textinplace" synth "$synth/demo-traj" --preset demo --seed 0 --trajectories
-run streams benchmarks/streams.py --sets ie_tower,corridor,synthetic --synthetic "$synth/demo-traj"
+[ -d "$synth/demo-traj-dense" ] || [ -n "$dry" ] ||
+  "$textinplace" synth "$synth/demo-traj-dense" --preset demo --seed 0 --trajectories --frame-spacing 0.25
+run streams benchmarks/streams.py --sets ie_tower,corridor,synthetic --synthetic "$synth/demo-traj" --lengths 4,16,all
+run streams_sweep_tune_all benchmarks/streams.py --sets ie_tower --ie-sets tune-all --lengths all --sweep \
+  --sweep-set tune-all --name streams_sweep_tune_all
+if reached demo_walks_eval; then  # the rendered walks' per-query answers behind docs/img's stream figures
+  echo "$(date -u +%FT%TZ) demo_walks_eval: textinplace eval $synth/demo-traj --stream"
+  [ -n "$dry" ] || "$textinplace" eval "$synth/demo-traj" --stream --json benchmarks/results/demo_walks_eval.json \
+    >"$logs/demo_walks_eval.log" 2>&1
+fi
 # the timing tables last, once the accuracy runs (and anything else started beside them) are over
 run latency benchmarks/latency.py --images 40 --det-sides 640,960
 before=()  # BEFORE_TREE=DIR (git archive <old commit> | tar -x -C DIR): the old default beside the new one
@@ -60,10 +69,14 @@ before=()  # BEFORE_TREE=DIR (git archive <old commit> | tar -x -C DIR): the old
 run text_speed benchmarks/text_speed.py "${before[@]}" --tree now=. --queries 20 --database 10 --rounds 2 \
   --name text_speed_rerun
 run indexing benchmarks/indexing.py --images 96 --rounds 2
+run stream_cost benchmarks/stream_cost.py --synthetic "$synth/demo-traj" "$synth/demo-traj-dense" --coarse 480,320 \
+  --whole-walks
+run serving_streams benchmarks/serving_streams.py
+run figures benchmarks/figures.py  # from streams, demo_walks_eval, latency, stream_cost and scale's JSON
 if [ -z "$quick" ]; then
   run synthetic_full benchmarks/synthetic.py --preset full --backbones effnet --det-side 640
   [ -d "$synth/full-traj" ] || [ -n "$dry" ] || "$textinplace" synth "$synth/full-traj" --preset full --seed 0 --trajectories
   run streams_full benchmarks/streams.py --sets synthetic --synthetic "$synth/full-traj" --det-side 640 \
-    --name streams_full
+    --lengths 4,all --name streams_full
 fi
 echo "$(date -u +%FT%TZ) done: benchmarks/results/*.md hold the new tables"
