@@ -19,7 +19,9 @@ lines (``StreamConfig.read_carry``: a plate seen in the last read frame is taken
 depends on the frames before it in its stream, so that policy reads each stream in order (cached per
 query; 4-frame streams and rendered walks, not whole walks). Per policy: stream R@1, the
 share of frames read, the frames whose full read keeps a digit text that the policy skipped or read
-without one, and the CPU per frame: the VPR branch plus the read it ran (and the fusion), mean and p95
+without one, and the CPU per frame: the VPR branch plus the read it ran (and the fusion; a read started
+ahead that the frame's own gate does not want is cancelled once its retrieval decides, so it costs its
+CPU up to the VPR branch's, beside which it ran, since round 14; its whole read before), mean and p95
 over the streams' frames, against reading every frame in full (round 9's default, the first row). A
 single query (no stream) is read in full by every policy: its cost does not change.
 """
@@ -195,8 +197,10 @@ def cost(
                 read_s, texts = carried[entry["query"]][position]
                 ms += 1000 * read_s
                 kept = has_digit([TextBox.from_dict(t) for t in texts])
-            elif was_read or started:  # a read started ahead costs its CPU, wanted or not
+            elif was_read:
                 ms += 1000 * stage["read"][str(used)][0]
+            elif started:  # started beside the VPR branch, cancelled once the frame's retrieval says no
+                ms += 1000 * min(stage["read"][str(used)][0], stage["vpr"])
             per_frame.append(ms)
             read += was_read
             digits += digit[key]

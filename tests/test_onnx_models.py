@@ -3,6 +3,7 @@ detector read coarse to fine."""
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -15,8 +16,12 @@ from textinplace.text import recognizer as rec
 from textinplace.text.onnx_models import (
     DETECTOR_FILE,
     RECOGNIZER_FILE,
+    Cancel,
+    ReadCancelled,
+    cancellable,
     flush_subnormals,
     rapidocr_models_dir,
+    run_model,
     session,
     shipped_model,
 )
@@ -177,3 +182,31 @@ def test_the_recogniser_on_openvino_reads_the_same_words(corridor_wall):
     assert "402" in words
     with pytest.raises(ValueError, match="recogniser runtime 'tensorrt'"):
         TextSpotter(detector, rec_runtime="tensorrt")
+
+
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_a_cancelled_read_stops_inside_its_model_call_and_leaves_the_session_as_it_was(runtime):
+    model = session(shipped_model(DETECTOR_FILE), runtime)
+    feeds = {"x": np.random.default_rng(0).random((1, 3, 736, 1280), np.float32)}
+    before = run_model(model, feeds)[0]  # no Cancel in force: a plain call
+    cancel = Cancel()
+
+    def read() -> float:
+        start = time.perf_counter()
+        with cancellable(cancel), pytest.raises(ReadCancelled):
+            run_model(model, feeds)
+        return time.perf_counter() - start
+
+    with ThreadPoolExecutor(1) as thread:
+        started = time.perf_counter()
+        stopped = thread.submit(read)
+        time.sleep(0.02)
+        cancel.cancel()
+        stopped.result()
+    whole = time.perf_counter() - started
+    start = time.perf_counter()
+    again = run_model(model, feeds)[0]
+    assert np.array_equal(again, before)  # the stopped call left nothing behind
+    assert whole < time.perf_counter() - start  # it stopped before a whole call's time
+    with cancellable(cancel), pytest.raises(ReadCancelled):  # once cancelled, a later call does not start
+        run_model(model, feeds)

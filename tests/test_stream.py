@@ -269,12 +269,13 @@ def test_a_stream_deciding_ahead_reads_beside_the_vpr_branch(localizer, monkeypa
         StreamConfig(read_ahead="yes")
 
 
-def test_a_read_started_ahead_is_taken_when_its_gate_wants_it_and_dropped_when_not(localizer, monkeypatch):
-    from textinplace.api import Extractor
+def test_a_read_started_ahead_is_taken_when_its_gate_wants_it_and_cancelled_when_not(localizer, monkeypatch):
+    from textinplace.api import Extractor, StartedRead
 
-    reads, own_gates = [], iter([False, True])  # the 2nd and 3rd frames' own gates
-    read_branch, wants_text = Extractor._read, StreamFusion.wants_text
+    reads, cancelled, own_gates = [], [], iter([False, True])  # the 2nd and 3rd frames' own gates
+    read_branch, wants_text, cancel = Extractor._read, StreamFusion.wants_text, StartedRead.cancel
     monkeypatch.setattr(Extractor, "_read", lambda self, *args: reads.append(1) or read_branch(self, *args))
+    monkeypatch.setattr(StartedRead, "cancel", lambda self: cancelled.append(self) or cancel(self))
     monkeypatch.setattr(
         StreamFusion,
         "wants_text",
@@ -282,8 +283,9 @@ def test_a_read_started_ahead_is_taken_when_its_gate_wants_it_and_dropped_when_n
     )
     stream = Stream(localizer, StreamConfig(read_policy="map", read_ahead="start"))
     answers = [stream.push(draw_place(0, 2, jitter=2 * t), float(t)) for t in range(3)]
-    assert len(reads) == 3  # the first frame (always read), then one read started beside VPR per frame
-    assert answers[1].seconds["sts"] == 0.0 and not answers[1].query_texts  # its own gate said no: dropped
+    assert len(reads) <= 3  # the first frame (always read), then one read started beside VPR per frame
+    assert len(cancelled) == 1 and cancelled[0].token.cancelled  # the 2nd frame's, given up
+    assert answers[1].seconds["sts"] == 0.0 and not answers[1].query_texts  # its own gate said no: cancelled
     assert answers[2].seconds["sts"] > 0 and "201" in answers[2].query_texts  # the started read, taken over
     assert all(a.floor == 2 for a in answers)
 

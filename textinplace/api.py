@@ -34,6 +34,7 @@ from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
 from textinplace.text.floors import FloorEvidence
 from textinplace.text.normalize import normalize_text
+from textinplace.text.onnx_models import Cancel, cancellable
 from textinplace.text.scores import get_score
 from textinplace.text.spotter import PPOCRDetector, ReadLine, TextBox, TextSpotter, line_words
 
@@ -49,6 +50,24 @@ class Extraction:
     texts: list[TextBox]
     seconds: dict[str, float]
     lines: tuple[ReadLine, ...] = ()
+
+
+@dataclass(frozen=True)
+class StartedRead:
+    """A text branch running in :class:`Extractor`'s side-by-side thread (:meth:`Extractor.start_read`)."""
+
+    future: Future
+    token: Cancel
+
+    def result(self) -> tuple[list[ReadLine], float]:
+        """The read's (lines, seconds), once it ends."""
+        return self.future.result()
+
+    def cancel(self) -> None:
+        """Give the read up: not started, it never runs; running, its model call stops
+        (:class:`~textinplace.text.onnx_models.Cancel`) and it ends with ``ReadCancelled``."""
+        self.token.cancel()
+        self.future.cancel()
 
 
 class Extractor:
@@ -100,10 +119,18 @@ class Extractor:
         lines, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared, coarse_side)
         return Extraction(descriptor, line_words(lines), seconds, tuple(lines))
 
-    def start_read(self, image: np.ndarray, coarse_side: int = 0) -> Future | None:
+    def start_read(self, image: np.ndarray, coarse_side: int = 0) -> StartedRead | None:
         """``image``'s text branch started in the side-by-side thread (None without one): :meth:`read`
-        with ``started`` takes its result; a read nobody takes is dropped (it still runs to its end)."""
-        return self._text_threads.submit(self._read, image, None, coarse_side) if self._text_threads else None
+        with ``started`` takes its result; a read nobody wants is given up with :meth:`StartedRead.cancel`
+        (its model call stops, and its CPU with it)."""
+        if self._text_threads is None:
+            return None
+        cancel = Cancel()
+        return StartedRead(self._text_threads.submit(self._read_cancellable, cancel, image, coarse_side), cancel)
+
+    def _read_cancellable(self, cancel: Cancel, image: np.ndarray, coarse_side: int) -> tuple[list[ReadLine], float]:
+        with cancellable(cancel):
+            return self._read(image, None, coarse_side)
 
     def read(
         self,
@@ -111,7 +138,7 @@ class Extractor:
         extraction: Extraction,
         coarse_side: int = 0,
         carried: Sequence[ReadLine] = (),
-        started: Future | None = None,
+        started: StartedRead | None = None,
     ) -> Extraction:
         """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read; with
         ``coarse_side``, coarse to fine (a pass at that side finds the regions the detector's side reads);

@@ -36,13 +36,21 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Collection, Sequence
-from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from textinplace.api import Extraction, Extractor, FloorView, Localization, Localizer, Reranker, Retrieval
+from textinplace.api import (
+    Extraction,
+    Extractor,
+    FloorView,
+    Localization,
+    Localizer,
+    Reranker,
+    Retrieval,
+    StartedRead,
+)
 from textinplace.config import StreamConfig
 from textinplace.fusion import predict, similarity_weights
 from textinplace.images import ImageLoadError, load_image
@@ -336,6 +344,8 @@ class Stream:
             read = self.fusion.wants_text(searched[1], timestamp)
             if read:
                 extraction = self._read(image, extraction, coarse, started)
+            elif started is not None:  # started beside the VPR branch, not wanted: given up
+                started.cancel()
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
             if searched is None or searched[0] is not self.localizer.reranker:  # none yet, or the map changed
                 searched = self._search(extraction.descriptor, exclude)
@@ -357,7 +367,7 @@ class Stream:
             )
 
     def _read(
-        self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: Future | None = None
+        self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: StartedRead | None = None
     ) -> Extraction:
         """``extraction`` with ``image``'s texts read (``started``: a read already under way, taken over);
         with ``read_carry``, as :func:`read_carrying` reads."""

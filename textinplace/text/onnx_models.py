@@ -13,6 +13,10 @@ every load rather than cached. The recogniser's 241 subnormal weights are flushe
 from __future__ import annotations
 
 import queue
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from functools import cache
 from pathlib import Path
 from typing import NamedTuple
@@ -73,14 +77,86 @@ def session(model: onnx.ModelProto | str | bytes, runtime: str = "onnxruntime") 
     return ort.InferenceSession(payload, sess_options=options, providers=["CPUExecutionProvider"])
 
 
+class ReadCancelled(Exception):
+    """A model call given up because its :class:`Cancel` was cancelled."""
+
+
+class Cancel:
+    """Gives up the model calls made under it (:func:`cancellable`, :func:`run_model`): :meth:`cancel` stops
+    the call running now (OpenVINO's ``InferRequest.cancel``, onnxruntime's ``RunOptions.terminate``; both
+    stop within a layer) and makes every later call raise :class:`ReadCancelled`. A call stopped so leaves
+    its session as it was. Thread-safe: cancelled from one thread, checked in another."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._stop: Callable[[], None] | None = None
+        self.cancelled = False
+
+    def cancel(self) -> None:
+        with self._lock:
+            self.cancelled = True
+            stop = self._stop
+        if stop is not None:
+            stop()
+
+    def check(self) -> None:
+        """Raises :class:`ReadCancelled` once cancelled."""
+        if self.cancelled:
+            raise ReadCancelled("the read was cancelled")
+
+    @contextmanager
+    def running(self, stop: Callable[[], None]) -> Iterator[None]:
+        """A call under way that ``stop()`` stops: raises :class:`ReadCancelled` before it when cancelled
+        already, and after it when it was stopped (whatever the runtime raised)."""
+        with self._lock:
+            self.check()
+            self._stop = stop
+        try:
+            yield
+        except Exception:
+            self.check()
+            raise
+        finally:
+            with self._lock:
+                self._stop = None
+        self.check()
+
+
+_CANCEL: ContextVar[Cancel | None] = ContextVar("textinplace_cancel", default=None)
+
+
+@contextmanager
+def cancellable(cancel: Cancel) -> Iterator[None]:
+    """Every :func:`run_model` call of this thread inside the block may be given up by ``cancel``."""
+    token = _CANCEL.set(cancel)
+    try:
+        yield
+    finally:
+        _CANCEL.reset(token)
+
+
+def run_model(model: ort.InferenceSession | OpenVINOSession, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """Every output of ``model`` (an onnxruntime session or an :class:`OpenVINOSession`) for ``feeds``;
+    inside :func:`cancellable`, stopped by its :class:`Cancel` (then raises :class:`ReadCancelled`)."""
+    cancel = _CANCEL.get()
+    if cancel is None:
+        return model.run(None, feeds)
+    if isinstance(model, OpenVINOSession):
+        return model.run(None, feeds, cancel)
+    options = ort.RunOptions()
+    with cancel.running(lambda: setattr(options, "terminate", True)):
+        return model.run(None, feeds, options)
+
+
 class OpenVINOSession:
     """A model on OpenVINO's CPU plugin at the plugin's own inference precision (bfloat16 on a CPU with
     AMX or AVX-512 BF16, float32 elsewhere), behind the two calls the project makes of an onnxruntime
     session: ``get_inputs()[0].name`` and ``run(None, feeds)``. Input shapes stay dynamic (a new shape
     costs one slower first call). Threads as :func:`session`'s. A compiled model runs one call at a time
     (one stream: the call runs in the caller's thread), so calls from several threads at once each take
-    a compiled copy from a pool that grows to the most calls made at once (~0.2 s and ~15 MB a copy);
-    one thread's calls always find the first.
+    the infer request of a compiled copy from a pool that grows to the most calls made at once (~0.2 s
+    and ~15 MB a copy); one thread's calls always find the first. A call under a :class:`Cancel` runs
+    asynchronously in its request, so that the cancel can stop it.
     """
 
     def __init__(self, model: str | bytes):
@@ -94,9 +170,10 @@ class OpenVINOSession:
         )
         first = self._compile()
         self._inputs = [SessionInput(port.get_any_name()) for port in first.inputs]
+        self._outputs = len(first.outputs)
         self._precision = first.get_property("INFERENCE_PRECISION_HINT").get_type_name()
-        self._free = queue.LifoQueue()  # the compiled copies no call holds now, the most used on top
-        self._free.put(first)
+        self._free = queue.LifoQueue()  # the copies' infer requests no call holds now, the most used on top
+        self._free.put(first.create_infer_request())
 
     @property
     def precision(self) -> str:
@@ -106,18 +183,25 @@ class OpenVINOSession:
     def get_inputs(self) -> list[SessionInput]:
         return self._inputs
 
-    def run(self, output_names: None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        """Every output of the model for ``feeds`` (input name -> array), in the model's order."""
+    def run(self, output_names: None, feeds: dict[str, np.ndarray], cancel: Cancel | None = None) -> list[np.ndarray]:
+        """Every output of the model for ``feeds`` (input name -> array), in the model's order; ``cancel``
+        may stop the call (:class:`ReadCancelled`)."""
         if output_names is not None:
             raise ValueError("OpenVINOSession.run returns every output: pass None as output_names")
         try:
-            compiled = self._free.get_nowait()
+            request = self._free.get_nowait()
         except queue.Empty:  # every copy is running a call of another thread
-            compiled = self._compile()
+            request = self._compile().create_infer_request()
         try:
-            return list(compiled(feeds).to_tuple())  # in the model's output order, copied out of the request
+            if cancel is None:
+                request.infer(feeds)
+            else:
+                with cancel.running(request.cancel):
+                    request.start_async(feeds)
+                    request.wait()
+            return [request.get_output_tensor(i).data.copy() for i in range(self._outputs)]  # out of the request
         finally:
-            self._free.put(compiled)
+            self._free.put(request)
 
 
 class SessionInput(NamedTuple):

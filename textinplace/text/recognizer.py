@@ -26,7 +26,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from textinplace.text.onnx_models import RECOGNIZER_FILE, session, shipped_model
+from textinplace.text.onnx_models import RECOGNIZER_FILE, run_model, session, shipped_model
 from textinplace.text.onnx_torch import OnnxModule
 
 FEATURES = "p2o.pd_op.transpose.8.0"  # (N, T, 120): the sequence features before the CTC head
@@ -192,7 +192,7 @@ def shipped_probabilities(
     batch: np.ndarray, indices: list[int], widths: list[int], runtime: str = "onnxruntime"
 ) -> np.ndarray:
     """The :data:`ProbabilityFn` of the recogniser as shipped (the default, no text branch), on ``runtime``."""
-    return recognizer_session(runtime).run(None, {"x": batch})[0]
+    return run_model(recognizer_session(runtime), {"x": batch})[0]
 
 
 @cache

@@ -22,7 +22,7 @@ import onnxruntime as ort
 from textinplace.config import ModelConfig, checked_runtime
 from textinplace.images import resize_long_side
 from textinplace.text.normalize import trim_edge_punctuation
-from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, session, shipped_model
+from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, run_model, session, shipped_model
 from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
 from textinplace.text.recognizer import prepare as prepare_crops
 
@@ -241,18 +241,18 @@ class PPOCRDetector:
     def backbone(self, network_input: np.ndarray) -> list[np.ndarray]:
         """(1, 3, H, W) -> four stage maps (1, C, H/s, W/s) for C = 48, 96, 192, 384 and s = 4, 8, 16, 32."""
         backbone, _ = _detector_parts(self.runtime)  # built at first use: a process that never reads builds none
-        return backbone.run(None, {backbone.get_inputs()[0].name: network_input})
+        return run_model(backbone, {backbone.get_inputs()[0].name: network_input})
 
     def probability(self, stages: list[np.ndarray]) -> np.ndarray:
         """Four stage maps -> the text probability map (1, 1, H, W) at the network input's size."""
         _, head = _detector_parts(self.runtime)
-        return head.run(None, dict(zip(STAGE_OUTPUTS, stages)))[0]
+        return run_model(head, dict(zip(STAGE_OUTPUTS, stages)))[0]
 
     def whole_probability(self, network_input: np.ndarray) -> np.ndarray:
         """(1, 3, H, W) -> the text probability map (1, 1, H, W), the whole detector in one session: equal to
         ``probability(backbone(network_input))`` when the stage maps are not needed."""
         whole = _whole_detector(self.runtime)
-        return whole.run(None, {whole.get_inputs()[0].name: network_input})[0]
+        return run_model(whole, {whole.get_inputs()[0].name: network_input})[0]
 
     def boxes(self, probability: np.ndarray, image_size: tuple[int, int]) -> tuple[np.ndarray, list[float]]:
         """Quadrilaterals (N, 4, 2) in the original image's pixels (``image_size`` = (width, height))."""
@@ -319,7 +319,7 @@ def upright_lines(bgr: np.ndarray, quads: np.ndarray, crops: list[np.ndarray]) -
     """
     batch, _ = prepare_crops(crops, DIRECTION_WIDTH)  # height 48, (v/255 - 0.5)/0.5, zeros to the right
     direction = _direction_session()
-    upside_down = direction.run(None, {direction.get_inputs()[0].name: batch})[0][:, 1] > DIRECTION_THRESH
+    upside_down = run_model(direction, {direction.get_inputs()[0].name: batch})[0][:, 1] > DIRECTION_THRESH
     quads = np.array(quads, np.float32)
     crops = list(crops)
     for row in np.flatnonzero(upside_down):
