@@ -323,8 +323,8 @@ class StreamConfig:
             is decided from the last frame's retrieval (its nearest map images and VPR top-1) instead of
             its own (the answers change: a plate is known one frame late); ``start``, the text branch
             starts beside the VPR branch when the last frame's retrieval would read, and the frame's own
-            retrieval still decides (the answers of ``off``; a started read it does not want is dropped,
-            which costs CPU).
+            retrieval still decides (the answers of ``off``; a started read it does not want is cancelled
+            once the retrieval says so, at the CPU it ran beside the VPR branch).
         read_neighbours: with ``map``, how many of the frame's retrieved map images (best first) decide.
         read_every: with ``every``, ``belief`` and ``map``, the longest run of frames between two read ones (1: read
             every frame).
