@@ -336,6 +336,8 @@ class Stream:
                 else self.localizer.extractor(image, read=read and not deferred, coarse_side=coarse)
             )
         except (ImageLoadError, ValueError) as error:
+            if started is not None:  # a frame skipped: its read is not wanted either
+                started.cancel()
             warnings.warn(f"{name}: skipped ({error}); the stream goes on", stacklevel=2)
             return None
         searched = None
