@@ -191,11 +191,9 @@ def test_a_cancelled_read_stops_inside_its_model_call_and_leaves_the_session_as_
     before = run_model(model, feeds)[0]  # no Cancel in force: a plain call
     cancel = Cancel()
 
-    def read() -> float:
-        start = time.perf_counter()
+    def read() -> None:
         with cancellable(cancel), pytest.raises(ReadCancelled):
             run_model(model, feeds)
-        return time.perf_counter() - start
 
     with ThreadPoolExecutor(1) as thread:
         started = time.perf_counter()

@@ -503,7 +503,11 @@ def print_results(result: dict) -> None:
                 if best
                 else f"{METHODS[method]}: no confidence threshold reaches 95 % precision"
             )
-            + f"; confidence AUC {calibration['auc']} (0.5: it tells right answers from wrong no better than chance)"
+            + (
+                f"; confidence AUC {calibration['auc']} (0.5: it tells right answers from wrong no better than chance)"
+                if calibration.get("auc") is not None
+                else ""
+            )
         )
     latency = result["latency_ms"]
     console.print(
