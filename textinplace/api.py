@@ -108,7 +108,7 @@ class Extractor:
         start = time.perf_counter()
         beside = self._text_threads if known is None else None  # where the text branch runs, if not after
         own = not self.backbone.shares_text or coarse_side  # the text branch runs from the image
-        reading = self.start_read(image, coarse_side) if beside and own else None
+        reading = beside.submit(self._read, image, None, coarse_side) if beside and own else None  # nothing cancels it
         shared = self.backbone.shared(image)
         if beside and not own:
             reading = beside.submit(self._read, image, shared)
