@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import itertools
 import json
 import os
@@ -131,6 +132,7 @@ def run(
     )
 
 
+@functools.cache  # one map for every IE Tower row: read once
 def gallery_texts(store_dir: Path) -> dict[str, dict[int, int]]:
     """Text -> the images per floor of the map in ``store_dir`` that show it, as re-ranking keeps it."""
     shown: dict[str, Counter] = defaultdict(Counter)
