@@ -7,16 +7,22 @@ IE Tower dev frame resized as the default reads it (longer side 960: a 960x544 i
 milliseconds of ``--runs`` runs after one warm-up, per runtime and thread count, in one process, one
 after the other; the largest difference of each probability map from onnxruntime float32's. int8:
 onnxruntime's static quantisation (QDQ, calibrated on ``--calibration`` IE Tower frames), per tensor
-and per channel (a variant that does not load is reported with its error, not timed).
+and per channel, on onnxruntime and on OpenVINO (whose CPU plugin runs a QDQ graph's quantised operations
+in int8: VNNI or AMX-INT8 where the CPU has them). Each variant is loaded and timed in a child process of
+its own, so a variant that does not load, or crashes its process, is reported as such, not timed.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import statistics
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -55,16 +61,36 @@ def openvino_runner(precision: str):
     """A maker of the same on OpenVINO's CPU plugin at inference ``precision`` (``f32``, or ``default``:
     the plugin's own choice, bf16 on a CPU with AMX or AVX-512 BF16)."""
 
-    def make(path: Path, threads: int):
-        import openvino as ov
+    return partial(_openvino, precision)
 
-        config = {"INFERENCE_NUM_THREADS": threads} | (
-            {} if precision == "default" else {"INFERENCE_PRECISION_HINT": precision}
-        )
-        compiled = ov.Core().compile_model(str(path), "CPU", config)
-        return lambda x: compiled(x)[0]
 
-    return make
+def _openvino(precision: str, path: Path, threads: int):
+    import openvino as ov
+
+    config = {"INFERENCE_NUM_THREADS": threads} | (
+        {} if precision == "default" else {"INFERENCE_PRECISION_HINT": precision}
+    )
+    compiled = ov.Core().compile_model(str(path), "CPU", config)
+    return lambda x: compiled(x)[0]
+
+
+def measured(make, path: Path, threads: int, x: np.ndarray, runs: int) -> tuple[float, np.ndarray] | str:
+    """(median ms, the map of ``x``) of the runner ``make(path, threads)``, or why it does not load."""
+    try:
+        run = make(path, threads)
+        return median_ms(run, x, runs), run(x)
+    except (InvalidGraph, RuntimeError) as error:  # a model that does not load is the finding
+        return f"does not load: {str(error)[:300]}"
+
+
+def in_child(make, path: Path, threads: int, x: np.ndarray, runs: int) -> tuple[float, np.ndarray] | str:
+    """:func:`measured` in a fresh child process: one runtime's state cannot touch another's timing, and a
+    variant that crashes its process is reported (``crashes: ...``) instead of ending the run."""
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as child:
+        try:
+            return child.submit(measured, make, path, threads, x, runs).result()
+        except BrokenProcessPool:
+            return "crashes: the process running it died (a segmentation fault or an abort)"
 
 
 def quantized(path: Path, out: Path, name: str, frames: list[np.ndarray], per_channel: bool) -> Path:
@@ -123,22 +149,21 @@ def main() -> None:
             try:
                 path = quantized(float32, Path(folder) / f"{label.split()[-1]}.onnx", input_name, inputs, per_channel)
                 variants.append(("onnxruntime", label, path, onnxruntime_runner))
+                variants.append(("OpenVINO", label, path, openvino_runner("default")))
             except Exception as error:  # noqa: BLE001 - the variant's failure is the finding
                 runs.append(
                     {"runtime": "onnxruntime", "model": label, "error": f"{type(error).__name__}: {error}"[:300]}
                 )
         for runtime, label, path, make in variants:
             for threads in (int(t) for t in args.threads.split(",")):
-                try:
-                    run = make(path, threads)
-                    ms = median_ms(run, query, args.runs)
-                    found = run(query)
-                    diff = float(np.abs(found - reference).max())
-                    boxes = len(detector.boxes(found, image_size)[0])
-                except (InvalidGraph, RuntimeError) as error:  # a model that does not load is the finding
-                    runs.append({"runtime": runtime, "model": label, "threads": threads, "error": str(error)[:300]})
-                    rows.append([runtime, label, threads, "does not load", "-", "-"])
+                result = in_child(make, path, threads, query, args.runs)
+                if isinstance(result, str):
+                    runs.append({"runtime": runtime, "model": label, "threads": threads, "error": result})
+                    rows.append([runtime, label, threads, result.split(":")[0], "-", "-"])
                     continue
+                ms, found = result
+                diff = float(np.abs(found - reference).max())
+                boxes = len(detector.boxes(found, image_size)[0])
                 runs.append(
                     {
                         "runtime": runtime,
