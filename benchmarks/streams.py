@@ -284,6 +284,9 @@ def main() -> None:
     parser.add_argument("--read-ahead", default=StreamConfig().read_ahead, help="StreamConfig.read_ahead")
     parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
     parser.add_argument(
+        "--bare-number-min-score", type=float, default=RerankConfig().bare_number_min_score, help="0: as any text"
+    )
+    parser.add_argument(
         "--floor-signs-mirrored", type=int, default=int(RerankConfig().floor_signs_mirrored), help="0: off, 1: on"
     )
     parser.add_argument(
@@ -312,6 +315,7 @@ def main() -> None:
     rerank = RerankConfig(
         floor_numbering=args.floor_numbering,
         floor_signs=args.floor_signs,
+        bare_number_min_score=args.bare_number_min_score,
         floor_signs_mirrored=bool(args.floor_signs_mirrored),
     )
 

@@ -188,3 +188,17 @@ def test_mirrored_a_bare_number_sign_points_to_its_floor_and_its_basement_alike(
     assert mirrored.votes(["L4"]) == {4: 1.0} and mirrored.votes(["-4"]) == {-4: 1.0}  # not bare: one floor
     assert mirrored.votes(["3"]) == {3: 1.0}  # no basement 3 in this map
     assert FloorEvidence(images, signs=1.0).votes(["4"]) == {4: 1.0}  # off: the floor it names
+
+
+def test_a_bare_number_takes_part_only_when_read_surely():
+    from textinplace.api import normalised_texts
+    from textinplace.config import RerankConfig
+    from textinplace.text.spotter import TextBox
+
+    quad = ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
+    boxes = [
+        TextBox(text, score, quad) for text, score in [("4", 0.98), ("8", 0.995), ("412", 0.8), ("B4", 0.8), ("1", 0.6)]
+    ]
+    assert normalised_texts(boxes, RerankConfig()) == ["8", "412", "B4"]  # "4" at 0.98: a likely misreading
+    assert normalised_texts(boxes, RerankConfig(bare_number_min_score=0.0)) == ["4", "8", "412", "B4"]
+    assert normalised_texts(boxes, RerankConfig(min_text_score=0.9)) == ["8"]

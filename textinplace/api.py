@@ -32,7 +32,7 @@ from textinplace.images import ImageLoadError, load_image
 from textinplace.mapstore import MapError, MapRecord, MapStore, check_building_name, in_building
 from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, digit_filter
-from textinplace.text.floors import FloorEvidence
+from textinplace.text.floors import FloorEvidence, bare_number
 from textinplace.text.normalize import normalize_text
 from textinplace.text.onnx_models import Cancel, cancellable
 from textinplace.text.scores import get_score
@@ -471,10 +471,16 @@ def floor_label(name: FloorName) -> int | str:
 
 
 def normalised_texts(texts: Iterable[TextBox], config: RerankConfig) -> list[str]:
-    """The normalised strings of the texts read with at least ``config.min_text_score`` confidence: what
-    re-ranking matches, before its filters."""
-    kept = (normalize_text(t.text, config.fix_confusions) for t in texts if t.score >= config.min_text_score)
-    return [t for t in kept if t]
+    """The normalised strings of the texts read with at least ``config.min_text_score`` confidence (a bare
+    number: ``config.bare_number_min_score``): what re-ranking matches, before its filters."""
+    kept = []
+    for box in texts:
+        if box.score < config.min_text_score or not (text := normalize_text(box.text, config.fix_confusions)):
+            continue
+        if box.score < config.bare_number_min_score and bare_number(text):
+            continue
+        kept.append(text)
+    return kept
 
 
 class Reranker:
@@ -552,7 +558,7 @@ class Reranker:
         return reranker
 
     def normalise(self, texts: Iterable[TextBox]) -> list[str]:
-        """The normalised strings of the texts read with at least ``min_text_score`` confidence."""
+        """The normalised strings of the texts read surely enough (:func:`normalised_texts`)."""
         return normalised_texts(texts, self.config)
 
     def query_texts(self, texts: Iterable[TextBox]) -> list[str]:

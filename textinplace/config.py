@@ -188,6 +188,9 @@ class RerankConfig:
         fuzzy_min_ratio: with ``fuzzy``, string pairs below this similarity (0-100) count as no match.
         min_text_score: texts read with a lower recogniser confidence take no part in re-ranking
             (both sides; OCR noise on texture reads as "0", "00", "1" at low confidence).
+        bare_number_min_score: the same for a number alone of one or two digits ("4", "04", the
+            commonest misreading and the one a floor sign reads as): it takes part only when read at
+            least this surely (chosen on the IE Tower tune floors, RESULTS.md round 15; 0: as any text).
         floor_weight: weight of the map-learned floor evidence (:mod:`textinplace.text.floors`) added
             to each candidate's text score; 0 (with ``StreamConfig.first_frame_belief`` off) gives the
             paper's re-ranking.
@@ -209,6 +212,7 @@ class RerankConfig:
     idf_max_places: int = 10
     fuzzy_min_ratio: float = 80.0
     min_text_score: float = 0.7
+    bare_number_min_score: float = 0.99
     floor_weight: float = 0.5
     floor_numbering: bool = False
     floor_signs: float = 1.0
