@@ -13,8 +13,8 @@ image (alternating which goes first), so each sees the same machine load, and th
 per image are timed. ICDAR: words, IoU >= 0.5, no lexicon. IE Tower: how many query frames keep a text
 with a digit and how many read exactly the texts of the first setting. The rendered building (every
 ``--synthetic-every``-th query): how many keep a digit text as re-ranking keeps it (confidence at least
-``RerankConfig.min_text_score``, the digits filter), and how many of those whose ground truth shows a
-legible word with a digit.
+``RerankConfig.min_text_score``, a bare number ``bare_number_min_score``, the digits filter), and how
+many of those whose ground truth shows a legible word with a digit.
 """
 
 from __future__ import annotations

@@ -138,7 +138,8 @@ def training_loop(args, seed: int) -> dict:
 
 def kept_digit_texts(boxes) -> list[str]:
     """The texts of ``boxes`` (TextBox) that default re-ranking keeps from a query: read with at least
-    ``RerankConfig.min_text_score``, normalised, through the digits filter (``Reranker.query_texts``)."""
+    ``RerankConfig.min_text_score`` (a bare number: ``bare_number_min_score``), normalised, through the
+    digits filter (``Reranker.query_texts``)."""
     from textinplace.api import normalised_texts
     from textinplace.config import RerankConfig
     from textinplace.text.filters import digit_filter

@@ -30,7 +30,8 @@ with place consistency; at the other lengths the default only. Maps are the eval
 SWEEP's settings (floor change rate, text memory, text half-life, how much one frame's VPR and texts
 may say), one at a time around the chosen point, on the tune floors' whole walks against the all-floor
 gallery (``--sweep-set tune-all``, since round 13; ``tune``: against the tune floors only, as before);
-both on the tune floors only. --floor-signs, --floor-numbering and --read-policy set the rows' re-ranking and reading.
+both on the tune floors only. --floor-signs, --bare-number-min-score, --floor-numbering and --read-policy
+set the rows' re-ranking and reading.
 """
 
 from __future__ import annotations

@@ -5,8 +5,9 @@ of the same images (e.g. a cached map of the default and one of a reading settin
     python benchmarks/text_diff.py --smoke     # two maps of the smoke building, detector sides 160 and 320
 
 A text counts when re-ranking would keep it from a query (confidence at least ``RerankConfig.min_text_score``,
-normalised, through the digits filter). Per image of A that B also holds: the texts B adds and drops;
-in all: how many of the added texts are one or two characters long (a "1" or "-4" tells no floor).
+a bare number ``bare_number_min_score``, normalised, through the digits filter). Per image of A that B
+also holds: the texts B adds and drops; in all: how many of the added texts are one or two characters
+long (a "1" or "-4" tells no floor).
 """
 
 from __future__ import annotations
