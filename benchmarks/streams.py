@@ -24,7 +24,11 @@ written again from its walks.csv at each length (``all``: the walk so far, lift 
 Rows at the first length: single frame (VPR, re-ranked) and the ablation of the fusion: floor belief
 alone, carried texts alone, both (the default: the fused answer, then the frame's own ranking), both
 with the fused list (every candidate on the believed floor first, the default before round 7), both
-with place consistency; at the other lengths the default only. Maps are the evaluation's cached maps
+with place consistency; at the other lengths the default only. On the rendered walks, at every length,
+also the default given the robot's height at each frame (a robot's odometry z or barometer, made from
+the frame's floor times StreamConfig.floor_height_m plus its height_error_m: evaluate's stream_heights),
+since their lift and stair rides change floor; IE Tower's and the corridor's walks stay on one floor.
+Maps are the evaluation's cached maps
 (the IE Tower ones are shared with benchmarks/ie_tower.py); only the fusion is recomputed per row.
 --tune saves every grid point's scores (one frame and 4-frame stream R@1, both protocols), --sweep
 SWEEP's settings (floor change rate, text memory, text half-life, how much one frame's VPR and texts
@@ -72,6 +76,7 @@ ABLATION = {
     "both, fused list (before round 7)": {"alternatives": "fused"},
     "both + place consistency": {"sequence_weight": 1.0},
 }
+HEIGHTS = "both + the robot's height"  # each frame's height from its floor (evaluate's stream_heights)
 GRID = {
     "vpr_temperature": (0.01, 0.015, 0.02),
     "text_strength": (4.0, 8.0),
@@ -121,6 +126,7 @@ def run(
     cache: Path,
     model: ModelConfig,
     rerank: RerankConfig | None = None,
+    heights: bool = False,
 ) -> dict:
     return evaluate(
         dataset,
@@ -130,6 +136,7 @@ def run(
         cache_dir=cache,
         progress=True,
         stream=True,
+        stream_heights=heights,
     )
 
 
@@ -321,11 +328,14 @@ def main() -> None:
     )
 
     def add(set_name: str, protocol: str, length: int | None, dataset: Path, exclude: Path | None, cache: Path) -> None:
-        """The rows of one set and protocol (the ablation at the first length, else the default)."""
+        """The rows of one set and protocol (the ablation at the first length, else the default; on the
+        rendered walks, whose rides change floor, also the default with the robot's height)."""
         fusions = ABLATION if length == lengths[0] else {"both (default)": {}}
+        if set_name.startswith("synthetic"):
+            fusions = {**fusions, HEIGHTS: {}}
         frames = "all" if length is None else length
         for label, overrides in fusions.items():
-            result = run(dataset, replace(base, **overrides), exclude, cache, model, rerank)
+            result = run(dataset, replace(base, **overrides), exclude, cache, model, rerank, label == HEIGHTS)
             shown = gallery_texts(cache / f"database-{model.fingerprint()}") if set_name.startswith("IE") else None
             result = summary(result, shown)
             runs.append({"set": set_name, "protocol": protocol, "length": frames, "fusion": label, **result})

@@ -311,6 +311,28 @@ def test_round_trip_bag_to_map_to_answers_bag(recorded, tmp_path):
     assert not half.exists() and not list(tmp_path.glob(".half*"))  # no answers bag half-written
 
 
+def test_a_bag_localised_with_its_poses_heights_climbs_with_the_lift(recorded, monkeypatch):
+    """--height-from-poses: each frame's odometry z reaches the stream (the ride: 3.5 m up after the third
+    frame); the climb itself is tested in tests/test_stream.py."""
+    from textinplace.api import Localizer
+    from textinplace.evaluation.recording import localize_recording
+    from textinplace.stream import Stream
+
+    pushed, push = [], Stream.push
+
+    def recording_push(self, frame, timestamp=None, name=None, top=10, exclude=(), height_m=None):
+        pushed.append(height_m)
+        return push(self, frame, timestamp, name, top, exclude, height_m)
+
+    monkeypatch.setattr(Stream, "push", recording_push)
+    frames = read_bag(recorded / "query", "/camera/image_raw", "/odom")
+    result = localize_recording(Localizer(recorded / "map"), frames, floor_height_m=FLOOR_M, heights=True)
+    assert pushed == pytest.approx([0.2, 0.2, 0.2, 3.7, 3.7, 3.7])
+    assert [a["floor"] for a in result["answers"]] == [0, 0, 0, 1, 1, 1]
+    without = localize_recording(Localizer(recorded / "map"), read_bag(recorded / "query", "/camera/image_raw"))
+    assert pushed[6:] == [None] * 6 and without["answered"] == 6
+
+
 def test_benchmark_smoke_runs_and_writes_its_figures(tmp_path):
     """benchmarks/recordings.py --smoke: drawn scenes through bags, import, map, stream and eval."""
     import os

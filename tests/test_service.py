@@ -183,6 +183,24 @@ def test_a_stream_carries_its_floor_belief_until_it_is_dropped(client):
     assert client.post("/v1/localize", params={"stream": "../x"}, files={"image": query_jpeg(0, 1)}).status_code == 422
 
 
+def test_a_served_stream_climbs_with_the_robots_height(client):
+    """Two views of floor 2's plate; one robot says it went a storey (3.5 m) down between them, the other
+    that it stayed: the first one's belief follows the height towards floor 1 against the plate."""
+
+    def push(stream: str, timestamp: float, height: float | str):
+        params = {"stream": stream, "timestamp": timestamp, "height": height}
+        return client.post("/v1/localize", params=params, files={"image": (f"h{timestamp}.jpg", query_jpeg(0, 2))})
+
+    beliefs = {}
+    for stream, after in (("lift-robot", 6.5), ("still-robot", 10.0)):
+        assert push(stream, 0.0, 10.0).json()["floor_posterior"]["2"] > 0.9
+        beliefs[stream] = push(stream, 1.0, after).json()["floor_posterior"]["1"]
+        assert client.delete(f"/v1/streams/{stream}").status_code == 204
+    assert beliefs["lift-robot"] > 0.3 and beliefs["still-robot"] < 0.01
+    bad = push("lift-robot", 2.0, "up")
+    assert bad.status_code == 422 and "height" in bad.text
+
+
 def test_a_served_stream_with_carried_lines_answers_from_the_plate_it_read(built, tmp_path):
     answers = []
     with running_service(built[1], tmp_path / "log.txt", "--read-policy", "always", "--read-carry") as service:

@@ -13,8 +13,8 @@ from textinplace.api import FloorView, Localizer, Reranker, Retrieval, build_map
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import Pose, parse_pose, write_streams
 from textinplace.evaluation.report import write_report
-from textinplace.evaluation.run import evaluate
-from textinplace.fusion import predict, similarity_weights, update
+from textinplace.evaluation.run import evaluate, simulated_height
+from textinplace.fusion import climb, predict, similarity_weights, update
 from textinplace.mapstore import MapRecord
 from textinplace.stream import Stream, StreamFusion
 from textinplace.text.spotter import TextBox
@@ -107,6 +107,40 @@ def test_fusion_functions():
     assert moved.sum() == pytest.approx(1.0) and moved[0] < 0.9 and moved[1] > 0.1
     assert update(np.array([0.5, 0.5]), np.array([3.0, 1.0])) == pytest.approx([0.75, 0.25])
     assert update(np.array([1.0, 0.0]), np.array([0.0, 2.0])) == pytest.approx([0.0, 1.0])  # never all zero
+
+
+def test_a_long_gap_forgets_the_floor_and_a_climb_moves_it():
+    belief = np.array([0.9, 0.05, 0.05])
+    assert predict(belief, 9.0, 0.0, forget_after_s=10.0).tolist() == belief.tolist()  # no change at 0/s
+    assert predict(belief, 25.0, 0.0, forget_after_s=10.0) == pytest.approx([1 / 3] * 3)  # a ride unseen
+    names = [(None, 3), (None, 4), (None, 5), ("B", 4)]
+    on_three = np.array([1.0, 0.0, 0.0, 0.0])
+    assert climb(on_three, names, 0.1, 0.15) == pytest.approx([1.0, 0.0, 0.0, 0.0], abs=1e-6)  # stayed
+    assert climb(on_three, names, 2.0, 0.15) == pytest.approx([0.0, 0.0, 1.0, 0.0], abs=1e-6)  # two up
+    assert climb(on_three, names, 5.0, 0.15) == pytest.approx([0.0, 0.0, 1.0, 0.0], abs=1e-6)  # past the top
+    assert climb(np.array([0.0, 0.0, 0.0, 1.0]), names, -1.0, 0.15)[3] == 1.0  # building B has one floor
+    with pytest.raises(ValueError, match="spread"):
+        climb(on_three, names, 1.0, 0.0)
+
+
+def test_a_lift_ride_the_camera_did_not_stream_is_followed_by_the_robots_height():
+    """A whole walk on floor 4, then no frame for 25 s (a lift): the stream forgets the floor (it may be
+    any); given the robot's height, 3.5 m more after the gap, it is on floor 5 at the first frame."""
+    reranker, view = twin_map()
+    beliefs = {}
+    for heights in (False, True):
+        fusion = StreamFusion(reranker, view)
+        for t in range(20):
+            fusion.observe(f"floor4-{t}", float(t), retrieval(t % 3, 4, 0.05), [], height_m=0.0 if heights else None)
+        assert fusion.belief[view.floors.index(4)] > 0.95
+        fused = fusion.observe("floor5-0", 45.0, retrieval(1, 5, 0.0), [], height_m=3.5 if heights else None)
+        beliefs[heights] = fused.posterior[view.floors.index(5)]
+    assert beliefs[False] == pytest.approx(0.5, abs=0.01) and beliefs[True] > 0.99
+    key = "stream/@1.0@2.0@5@90.0@f5_walk000_003@.jpg"
+    assert simulated_height(key, 3.5, 0.5) == simulated_height(key, 3.5, 0.5)  # the same frame, the same height
+    assert abs(simulated_height(key, 3.5, 0.5) - 17.5) < 2.5
+    with pytest.raises(ValueError, match="floor_height_m"):
+        StreamConfig(floor_height_m=0.0)
 
 
 def test_a_floor_sign_keeps_the_floor_after_it_leaves_the_view():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated
@@ -342,6 +342,13 @@ def localize(
     reset_gap: Annotated[
         float | None, typer.Option(help="a bag: start the stream over after a pause this long (s)")
     ] = None,
+    height_from_poses: Annotated[
+        bool,
+        typer.Option(
+            help="a bag: each frame's pose z (--pose-topic, --tf: the robot's odometry) is the camera's "
+            "height: a lift ride moves the floor belief by the floors it climbed (--floor-height per floor)"
+        ),
+    ] = False,
     threshold: Annotated[float, typer.Option(help="ground truth: correct within this many metres")] = 10.0,
     camera_yaw: CameraYaw = 0.0,
     floor: FloorOpt = None,
@@ -368,7 +375,13 @@ def localize(
     )
     if stream and len(images) == 1 and is_bag(images[0]):
         truth = pose_topic or tf
-        options = {"camera_yaw_deg": camera_yaw, "threshold_m": threshold, "reset_gap_s": reset_gap, "top": top}
+        options = {
+            "camera_yaw_deg": camera_yaw,
+            "threshold_m": threshold,
+            "reset_gap_s": reset_gap,
+            "top": top,
+            "heights": height_from_poses,
+        }
         if floor_height is not None:
             options["floor_height_m"] = floor_height
         ground_truth = _run(_floors, floor, floor_height, floors) if truth else None
@@ -970,7 +983,7 @@ def serve(
         queue=queue,
         max_upload_mb=max_upload_mb,
         floor_height_m=floor_height,
-        stream=_run(_stream, read_policy, read_interval, read_carry, read_ahead),
+        stream=replace(_run(_stream, read_policy, read_interval, read_carry, read_ahead), floor_height_m=floor_height),
     )
     _run(check_binding, config.host, token)  # before the networks are imported
 

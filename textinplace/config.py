@@ -280,6 +280,13 @@ class StreamConfig:
     Attributes:
         floor_change_per_s: probability per second that the camera changes floor (lift, stairs); the
             floor belief's transition spreads that mass evenly over the other floors.
+        floor_forget_after_s: a stream with no frame for more than this many seconds (the camera off
+            during a lift or stair ride) starts its floor belief over from the even prior; 0: never. Not
+            where the frames give the camera's height (below): that tells whether it changed floor.
+        floor_height_m: with frames that give the camera's height (a robot's odometry z, a barometer:
+            :meth:`~textinplace.stream.Stream.push`'s ``height_m``), the height of one storey: a height
+            change of n storeys moves the floor belief n floors up or down (:func:`~textinplace.fusion.climb`).
+        height_error_m: the error of a height change between two frames (metres).
         vpr_temperature: softmax temperature over the top-K's cosine similarities that turns them into
             each floor's share of the frame's VPR evidence (lower trusts the nearest images more).
         vpr_floor_floor: the least likelihood any floor keeps from one frame's VPR evidence (0-1), so a
@@ -337,6 +344,9 @@ class StreamConfig:
     """
 
     floor_change_per_s: float = 0.01
+    floor_forget_after_s: float = 10.0
+    floor_height_m: float = 3.5
+    height_error_m: float = 0.5
     vpr_temperature: float = 0.01
     vpr_floor_floor: float = 0.7
     text_strength: float = 8.0
@@ -374,6 +384,11 @@ class StreamConfig:
             raise ValueError(f"stream read_interval_s must be 0 (off) or positive, got {self.read_interval_s}")
         if self.read_every < 1:
             raise ValueError(f"stream read_every must be at least 1, got {self.read_every}")
+        if not (self.floor_height_m > 0 and self.height_error_m > 0):
+            raise ValueError(
+                f"stream floor_height_m ({self.floor_height_m}) and height_error_m ({self.height_error_m}) "
+                "must be positive metres"
+            )
         if self.read_coarse_side < 0:
             raise ValueError(
                 f"stream read_coarse_side must be 0 (off) or a side in pixels, got {self.read_coarse_side}"

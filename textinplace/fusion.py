@@ -45,14 +45,37 @@ def observation_likelihood(
     return vpr * text
 
 
-def predict(belief: np.ndarray, seconds: float, change_per_s: float) -> np.ndarray:
+def predict(belief: np.ndarray, seconds: float, change_per_s: float, forget_after_s: float = 0.0) -> np.ndarray:
     """(F,) belief after ``seconds``: each floor keeps ``exp(-change_per_s * seconds)`` of its mass and
-    spreads the rest evenly over the other floors."""
+    spreads the rest evenly over the other floors; after more than ``forget_after_s`` (0: never) the
+    belief is even: the camera may have ridden to any floor meanwhile."""
     count = len(belief)
     if count < 2 or seconds <= 0:
         return belief.copy()
+    if 0 < forget_after_s < seconds:
+        return np.full(count, 1.0 / count)
     stay = float(np.exp(-change_per_s * seconds))
     return stay * belief + (1.0 - stay) * (1.0 - belief) / (count - 1)
+
+
+def climb(belief: np.ndarray, names: Sequence[tuple], storeys: float, spread: float) -> np.ndarray:
+    """(F,) belief after the camera climbed ``storeys`` storeys (its height change over the storey height;
+    negative: down) with an error of ``spread`` storeys: the mass of floor ``i`` (``names[i]``: (building,
+    floor number)) moves to the floors ``j`` of its building in proportion to
+    ``exp(-(n_j - n_i - storeys)^2 / (2 spread^2))``, so a climb past the map's floors ends on the nearest.
+
+    Raises:
+        ValueError: a ``spread`` that is not positive.
+    """
+    if spread <= 0:
+        raise ValueError(f"spread must be positive, got {spread}")
+    buildings = [building for building, _ in names]
+    numbers = np.array([number for _, number in names], dtype=np.float64)
+    offset = numbers[None, :] - numbers[:, None] - storeys  # (F, F): from floor i (rows) to floor j
+    same = np.array([[a == b for b in buildings] for a in buildings], dtype=bool).reshape(len(names), len(names))
+    logits = np.where(same, -0.5 * (offset / spread) ** 2, -np.inf)
+    moves = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return belief @ (moves / moves.sum(axis=1, keepdims=True))
 
 
 def update(prior: np.ndarray, likelihood: np.ndarray) -> np.ndarray:

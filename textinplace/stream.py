@@ -4,9 +4,11 @@ A door plate passed two seconds ago still tells the floor. Per stream this keeps
 
 - a floor belief, a discrete Bayes filter over the map's floors (over (building, floor) in a map of
   several buildings: walking from one into the other moves it to the other's floors): between frames
-  each floor keeps most of its mass and leaks a little to the others (``floor_change_per_s``); each
-  frame multiplies in its VPR evidence (similarity mass of its top-K per floor) and its texts'
-  map-learned floor evidence;
+  each floor keeps most of its mass and leaks a little to the others (``floor_change_per_s``), after
+  a gap longer than ``floor_forget_after_s`` (a ride the camera did not stream) it starts over even,
+  and where the frames give the robot's height a ride of n storeys moves it n floors; each frame
+  multiplies in its VPR evidence (similarity mass of its top-K per floor) and its texts' map-learned
+  floor evidence;
 - the texts read in the last seconds, which join the current frame's for re-ranking, weighted down
   with age;
 - the recent frames' top-K, for place consistency along the stream (optional, ``sequence_weight``).
@@ -52,7 +54,7 @@ from textinplace.api import (
     StartedRead,
 )
 from textinplace.config import StreamConfig
-from textinplace.fusion import predict, similarity_weights
+from textinplace.fusion import climb, predict, similarity_weights
 from textinplace.images import ImageLoadError, load_image
 from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.carry import CarriedView, follow, thumbnail
@@ -111,6 +113,7 @@ class StreamFusion:
         self.belief = np.full(len(self.view.floors), 1.0 / max(1, len(self.view.floors)))
         self.memory: deque[FrameMemory] = deque(maxlen=self.config.max_frames)
         self.last_timestamp: float | None = None
+        self.last_height_m: float | None = None
         self.last_read_timestamp: float | None = None
         self.unread = 0  # frames since the last one read
 
@@ -191,12 +194,16 @@ class StreamFusion:
         texts: Sequence[TextBox],
         reranker: Reranker | None = None,
         read: bool = True,
+        height_m: float | None = None,
     ) -> Fused:
         """Fuse one frame: its retrieval (top-K, best first) and the texts read in it.
 
         ``reranker``: this frame's, instead of the stream's (e.g. the map's without the images an
         evaluation protocol leaves out, :meth:`~textinplace.api.Reranker.without`). ``read``: whether the
-        frame was read at all (its ``texts`` are then empty), for :meth:`wants_text`.
+        frame was read at all (its ``texts`` are then empty), for :meth:`wants_text`. ``height_m``: the
+        camera's height (metres, any fixed origin), when the robot knows it: after a frame that gave one
+        too, the belief climbs by their difference in storeys (:func:`~textinplace.fusion.climb`) instead
+        of being forgotten after a gap.
 
         Raises:
             ValueError: a timestamp earlier than the last frame's (the state is left as it was).
@@ -206,7 +213,13 @@ class StreamFusion:
         reranker = reranker or self.reranker
         config, view = self.config, self.view
         elapsed = 0.0 if self.last_timestamp is None else timestamp - self.last_timestamp
-        prior = predict(self.belief, elapsed, config.floor_change_per_s)
+        storeys = None if height_m is None or self.last_height_m is None else height_m - self.last_height_m
+        storeys = None if storeys is None else storeys / config.floor_height_m
+        if storeys is not None and abs(storeys) >= 0.5:  # a ride: the belief moves with it, nothing else
+            prior = climb(self.belief, view.names, storeys, config.height_error_m / config.floor_height_m)
+        else:  # the height says the camera stayed, or says nothing: then a long gap may have been a ride
+            forget = config.floor_forget_after_s if storeys is None else 0.0
+            prior = predict(self.belief, elapsed, config.floor_change_per_s, forget)
         query = reranker.query_texts(texts)
         posterior = view.posterior(retrieval, reranker.floor_evidence.votes(query), config, prior)
 
@@ -239,6 +252,7 @@ class StreamFusion:
         telling = tuple(t for t in query if reranker.floor_evidence.tells_floor(t))  # not "0", "EXIT 2"
         self.memory.append(FrameMemory(name, timestamp, telling, indices.copy(), weights))
         self.belief, self.last_timestamp = posterior, timestamp
+        self.last_height_m = height_m
         self.unread = 0 if read else self.unread + 1
         self.last_read_timestamp = timestamp if read else self.last_read_timestamp
         return Fused(query, reranked, posterior, support)
@@ -300,11 +314,15 @@ class Stream:
         name: str | None = None,
         top: int | None = 10,
         exclude: Collection[int] = (),
+        height_m: float | None = None,
     ) -> Localization | None:
         """Localise the next frame (an RGB uint8 (H, W, 3) array, an image file or an extraction).
 
         Args:
             timestamp: seconds; default one ``frame_interval_s`` after the last frame.
+            height_m: the camera's height (metres, any fixed origin: a robot's odometry z, a barometer's
+                altitude) where the robot knows it: a change of a storey or more moves the floor belief
+                to the floor the ride reached (``StreamConfig.floor_height_m``).
             exclude: database indices this frame may not retrieve (evaluation protocols); what the
                 map learned (floor evidence, idf, which texts are carried) is learned without them too.
 
@@ -354,7 +372,7 @@ class Stream:
             _, retrieval, retrieval_s = searched
             retrieved = time.perf_counter()
             left_out = self.localizer.reranker.without(exclude) if exclude else None  # learned without them too
-            fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts, left_out, read)
+            fused = self.fusion.observe(name, timestamp, retrieval, extraction.texts, left_out, read, height_m)
             seconds = {"retrieval": retrieval_s, "fusion": time.perf_counter() - retrieved}
             return self.localizer.answer(
                 name,

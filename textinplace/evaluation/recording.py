@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from contextlib import nullcontext
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,7 @@ def localize_recording(
     reset_gap_s: float | None = None,
     top: int = 5,
     floor_height_m: float = ServiceConfig().floor_height_m,
+    heights: bool = False,
 ) -> dict:
     """Answer every frame of a recording as one stream.
 
@@ -51,6 +53,9 @@ def localize_recording(
         ground_truth: the floors of the frames' own poses; given, the frames without a pose are skipped
             (counted) and the answers are scored.
         camera_yaw_deg: the ground truth's heading offset (reported per frame only).
+        floor_height_m: metres per floor, for the answers' z and the stream's climbs.
+        heights: each frame's pose z (the robot's odometry) goes to the stream as the camera's height,
+            so a lift ride moves the floor belief as far as it climbed.
 
     Returns:
         ``{"frames", "answered", "answers": [per frame: t, name, floor, confidence, x, y, top, texts
@@ -65,7 +70,7 @@ def localize_recording(
         items = select_frames(frames, selection, ground_truth, summary)
     else:
         items = _all_frames(frames)
-    stream = Stream(localizer)
+    stream = Stream(localizer, replace(localizer.stream_config, floor_height_m=floor_height_m))
     answers: list[dict] = []
     writer = AnswerWriter(out) if out is not None else None
     last_t, pushed = None, 0
@@ -75,7 +80,8 @@ def localize_recording(
             if reset_gap_s is not None and last_t is not None and frame.timestamp - last_t > reset_gap_s:
                 stream.reset()
             last_t = frame.timestamp
-            answer = stream.push(image, frame.timestamp, name=frame.name, top=top)
+            height = float(frame.pose[2, 3]) if heights and frame.pose is not None else None
+            answer = stream.push(image, frame.timestamp, name=frame.name, top=top, height_m=height)
             if answer is None:
                 continue
             frame_id = map_frame(answer.building or localizer.store.building)  # the building's map frame

@@ -26,7 +26,7 @@ from textinplace.api import (
     rank_one_frame,
 )
 from textinplace.config import Config, cache_dir
-from textinplace.datasets.layout import load_eval_dataset, read_streams
+from textinplace.datasets.layout import load_eval_dataset, parse_pose, read_streams
 from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
 from textinplace.mapindex import index_label
 from textinplace.mapstore import DB_FILE, MapStore, indexed_copy
@@ -56,6 +56,7 @@ def evaluate(
     progress: bool = True,
     stream: bool = False,
     stream_texts: Mapping[str | tuple[str, str], Sequence[TextBox]] | None = None,
+    stream_heights: bool = False,
 ) -> dict:
     """Recall@K per floor and overall, VPR alone and re-ranked, and the latency per stage.
 
@@ -70,6 +71,11 @@ def evaluate(
     a key (query key, frame key) gives that query's stream its own reading of the frame (carried lines,
     which depend on the frames before it, ``StreamConfig.read_carry``);
     the stream rows use them, the single-frame rows keep the cached texts.
+
+    ``stream_heights``: every frame of a stream (the query included) gives the camera's height, as a
+    robot with an odometry height or a barometer knows it, made from the frame's true floor:
+    ``floor * StreamConfig.floor_height_m`` plus a Gaussian error of ``height_error_m`` drawn from the
+    frame's key (:func:`simulated_height`). Only its changes reach the fusion, never the floor itself.
 
     Leave-out: everything a query's answer uses that is learned from the map (the idf filter, the
     floor evidence, which texts a stream carries) is learned without the images that query (or its
@@ -202,6 +208,7 @@ def evaluate(
                 view,
                 config,
                 stream_texts or {},
+                stream_heights,
             )
             fusion_s.append(fields.pop("fusion_s"))
             stream_rankings.append(fused_ranking)
@@ -270,10 +277,18 @@ def evaluate(
     }
 
 
-def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread):
+def simulated_height(key: str, floor_height_m: float, error_m: float) -> float:
+    """The camera's height (m) at the frame ``key`` (a name carrying its pose) as a robot's odometry would
+    give it: its floor times ``floor_height_m``, plus a Gaussian error of ``error_m`` seeded by the key."""
+    seed = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "little")
+    return parse_pose(key).floor * floor_height_m + float(np.random.default_rng(seed).normal(0.0, error_m))
+
+
+def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread, heights=False):
     """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion` over
     ``reranker`` (the map's, without the stream's left-out images); the frames after the first with
-    their texts in ``reread`` where they are there (keyed by (query key, frame key), else by frame key).
+    their texts in ``reread`` where they are there (keyed by (query key, frame key), else by frame key);
+    with ``heights``, each with its :func:`simulated_height`.
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
     exclusions, the per-query fields: ``stream_frames`` (keys), ``stream_posteriors`` (the floor
@@ -291,11 +306,14 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
     reads, starts, floor_texts = [], [], []  # what the read policy reads (a frame it leaves unread gives no text)
+    storey, error = config.stream.floor_height_m, config.stream.height_error_m
     for (_, frame_key, timestamp), retrieval, frame_texts in zip(items, retrievals, streamed):
+        height = simulated_height(frame_key, storey, error) if heights else None
         tick = time.perf_counter()
         starts.append(fusion.starts_read(timestamp))
         reads.append(fusion.wants_text(retrieval, timestamp))
-        fused = fusion.observe(frame_key, timestamp, retrieval, frame_texts if reads[-1] else [], read=reads[-1])
+        texts_read = frame_texts if reads[-1] else []
+        fused = fusion.observe(frame_key, timestamp, retrieval, texts_read, read=reads[-1], height_m=height)
         seconds += time.perf_counter() - tick
         posteriors.append([round(float(p), 4) for p in fused.posterior])
         told = fusion.memory[-1].texts  # the texts of this frame that tell a floor

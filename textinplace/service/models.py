@@ -37,6 +37,13 @@ class LocalizeOptions(BaseModel):
     timestamp: float | None = Field(
         None, ge=0, le=1e11, description="the frame's time (s): the pose's stamp and, in a stream, the fusion's clock"
     )
+    height: float | None = Field(
+        None,
+        ge=-1e4,
+        le=1e4,
+        description="in a stream, the camera's height (m, any fixed origin: a robot's odometry z, a barometer): "
+        "a change of a storey or more moves the floor belief to the floor the ride reached",
+    )
 
     def rerank(self) -> RerankConfig:
         filters = () if self.filters == "none" else tuple(self.filters.split(","))

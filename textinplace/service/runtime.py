@@ -215,7 +215,7 @@ class Runtime:
         else:
             lock, stream = self.streams.get(options.stream)
             with lock:
-                pushed = stream.push(image.pixels, options.timestamp, name, options.top)
+                pushed = stream.push(image.pixels, options.timestamp, name, options.top, height_m=options.height)
                 read = stream.fusion.unread == 0  # whether the read policy read this frame
             if pushed is None:
                 raise HTTPException(
