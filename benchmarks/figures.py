@@ -41,6 +41,8 @@ SOURCES = {
     " --lengths 4,16,all",
     "demo_walks_eval.json": "textinplace synth runs/synth/demo-traj --preset demo --seed 0 --trajectories && "
     "textinplace eval runs/synth/demo-traj --stream --json benchmarks/results/demo_walks_eval.json",
+    "demo_walks_eval_heights.json": "textinplace eval runs/synth/demo-traj --stream --stream-heights --json "
+    "benchmarks/results/demo_walks_eval_heights.json",
     "latency.json": "python benchmarks/latency.py --images 40 --det-sides 640,960",
     "stream_cost.json": "python benchmarks/stream_cost.py --synthetic runs/synth/demo-traj runs/synth/demo-traj-dense "
     "--coarse 480,320 --whole-walks",
@@ -88,31 +90,32 @@ def recall_stream(streams: dict):
     return figure
 
 
-def floor_belief(evaluation: dict, query: str = WALK_QUERY):
-    """The floor belief after each frame of one rendered demo walk's stream (results/demo_walks_eval.json's
-    ``stream_posteriors``): the walk leaves the lift on another floor than it entered."""
-    entry = next(q for q in evaluation["per_query"] if q["query"] == query)
+def floor_belief(evaluation: dict, with_heights: dict, query: str = WALK_QUERY):
+    """The floor belief after each frame of one rendered demo walk's stream that leaves the lift on another
+    floor than it entered: as the stream sees it (results/demo_walks_eval.json's ``stream_posteriors``) and
+    given the robot's height (results/demo_walks_eval_heights.json, ``eval --stream-heights``)."""
     floors = evaluation["floors"]
-    frames = [*entry["stream_frames"], entry["query"]]
-    posteriors = list(zip(*entry["stream_posteriors"]))  # floor -> one value per frame
-    figure, axis = plt.subplots(figsize=(6, 2.8))
-    steps = range(len(frames))
-    for floor, values in zip(floors, posteriors):
-        axis.plot(steps, values, marker="o", label=f"floor {floor}")
-    labels = [
-        f"floor {Path(f).name.split('@')[3]}\n{'query' if i == len(frames) - 1 else f'frame {i + 1}'}"
-        for i, f in enumerate(frames)
-    ]
-    axis.set_xticks(list(steps), labels, fontsize=7)
-    axis.set_ylim(0, 1.05)
-    axis.set_ylabel("P(floor)")
-    verdict = "right" if entry["stream_correct"] else "wrong"
-    one = "right" if entry["rerank_correct"] else "wrong"
-    axis.set_title(
-        f"a rendered walk out of the lift (true floor {entry['floor']}): stream {verdict}, one frame {one}", fontsize=9
-    )
-    axis.legend(fontsize=7, loc="center left")
-    axis.grid(alpha=0.3)
+    figure, axes = plt.subplots(1, 2, figsize=(9, 2.8), sharey=True)
+    for axis, result, title in (
+        (axes[0], evaluation, "the camera alone"),
+        (axes[1], with_heights, "with the robot's height"),
+    ):
+        entry = next(q for q in result["per_query"] if q["query"] == query)
+        frames = [*entry["stream_frames"], entry["query"]]
+        steps = range(len(frames))
+        for floor, values in zip(floors, zip(*entry["stream_posteriors"])):  # floor -> one value per frame
+            axis.plot(steps, values, marker="o", label=f"floor {floor}")
+        labels = [
+            f"floor {Path(f).name.split('@')[3]}\n{'query' if i == len(frames) - 1 else f'frame {i + 1}'}"
+            for i, f in enumerate(frames)
+        ]
+        axis.set_xticks(list(steps), labels, fontsize=7)
+        axis.set_ylim(0, 1.05)
+        verdict = "right" if entry["stream_correct"] else "wrong"
+        axis.set_title(f"{title} (true floor {entry['floor']}): stream {verdict}", fontsize=9)
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel("P(floor)")
+    axes[0].legend(fontsize=7, loc="center left")
     figure.tight_layout()
     return figure
 
@@ -230,10 +233,10 @@ def scale(rows: list[dict]):
     return figure
 
 
-# figure name -> (function, results file)
+# figure name -> (function, its results files)
 FIGURES = {
     "recall_stream": (recall_stream, "streams.json"),
-    "floor_belief": (floor_belief, "demo_walks_eval.json"),
+    "floor_belief": (floor_belief, "demo_walks_eval.json", "demo_walks_eval_heights.json"),
     "latency": (latency, "latency.json"),
     "stream_cost": (stream_cost, "stream_cost.json"),
     "scale": (scale, "scale.json"),
@@ -271,10 +274,11 @@ def shown(path: Path) -> str:
 def draw(out: Path, input_dir: Path = INPUT) -> list[dict]:
     """Every figure of FIGURES into ``out``: name, file, source and size of each."""
     made = []
-    for name, (function, source) in FIGURES.items():
+    for name, (function, *sources) in FIGURES.items():
         path = out / f"{name}.png"
-        size = save_png(function(load(source, input_dir)), path)
-        made.append({"name": name, "file": shown(path), "source": f"benchmarks/results/{source}", "bytes": size})
+        size = save_png(function(*(load(source, input_dir) for source in sources)), path)
+        source = ", ".join(f"benchmarks/results/{source}" for source in sources)
+        made.append({"name": name, "file": shown(path), "source": source, "bytes": size})
         print(f"wrote {path} ({size} bytes) from {source}")
     return made
 

@@ -58,9 +58,11 @@ run streams benchmarks/streams.py --sets ie_tower,corridor,synthetic --synthetic
 run streams_sweep_tune_all benchmarks/streams.py --sets ie_tower --ie-sets tune-all --lengths all --sweep \
   --sweep-set tune-all --name streams_sweep_tune_all
 if reached demo_walks_eval; then  # the rendered walks' per-query answers behind docs/img's stream figures
-  echo "$(date -u +%FT%TZ) demo_walks_eval: textinplace eval $synth/demo-traj --stream"
+  echo "$(date -u +%FT%TZ) demo_walks_eval: textinplace eval $synth/demo-traj --stream (and --stream-heights)"
   [ -n "$dry" ] || "$textinplace" eval "$synth/demo-traj" --stream --json benchmarks/results/demo_walks_eval.json \
     >"$logs/demo_walks_eval.log" 2>&1
+  [ -n "$dry" ] || "$textinplace" eval "$synth/demo-traj" --stream --stream-heights \
+    --json benchmarks/results/demo_walks_eval_heights.json >"$logs/demo_walks_eval_heights.log" 2>&1
 fi
 # the timing tables last, once the accuracy runs (and anything else started beside them) are over
 run latency benchmarks/latency.py --images 40 --det-sides 640,960

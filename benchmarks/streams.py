@@ -16,10 +16,11 @@ eleven floors: where a setting that matters only across floors, such as the floo
 building's), "test, all-floor gallery" (the same queries against all eleven floors) and "dev" (all
 queries, all floors). Per row also the walks whose floor texts (a frame's texts that tell a floor)
 voted most for another floor than the query's, their R@1, and in the JSON the texts that did so most
-often in wrong streams. The VPR-Bench corridor (stream: the N
-preceding query frames) checks the fusion does no harm; a synthetic building rendered with
---trajectories (`textinplace synth DIR --preset demo --trajectories`) is the third set, its streams
-written again from its walks.csv at each length (``all``: the walk so far, lift and stair rides included).
+often in wrong streams; the streams across a ride (a frame on another floor than the query's) and
+their R@1. The VPR-Bench corridor (stream: the N preceding query frames) checks the fusion does no
+harm; a synthetic building rendered with --trajectories (`textinplace synth DIR --preset demo
+--trajectories`) is the third set, its streams written again from its walks.csv at each length
+(``all``: the walk so far, lift and stair rides included).
 
 Rows at the first length: single frame (VPR, re-ranked) and the ablation of the fusion: floor belief
 alone, carried texts alone, both (the default: the fused answer, then the frame's own ranking), both
@@ -161,6 +162,11 @@ def summary(result: dict, shown: dict[str, dict[int, int]] | None = None) -> dic
     pooled = sum(bool(q["query_texts"]) or bool(q["stream_support"]) for q in result["per_query"])
     told = [q["stream_correct"] for q in result["per_query"] if q["stream_telling_frames"]]
     untold = [q["stream_correct"] for q in result["per_query"] if not q["stream_telling_frames"]]
+    rode = [  # streams with a frame on another floor than the query's: a lift or stair ride on the way
+        q["stream_correct"]
+        for q in result["per_query"]
+        if any(parse_pose(frame).floor != parse_pose(q["query"]).floor for frame in q["stream_frames"])
+    ]
     misled, misleading = [], Counter()  # walks whose texts voted for another floor than the query's
     for q in result["per_query"]:
         truth = parse_pose(q["query"]).floor
@@ -186,6 +192,8 @@ def summary(result: dict, shown: dict[str, dict[int, int]] | None = None) -> dic
         "streams_reading_a_floor_text": len(told),  # a frame or the query reads a text telling a floor
         "stream_R@1_reading_a_floor_text": round(100 * sum(told) / len(told), 2) if told else None,
         "stream_R@1_reading_none": round(100 * sum(untold) / len(untold), 2) if untold else None,
+        "streams_across_a_ride": len(rode),
+        "stream_R@1_across_a_ride": round(100 * sum(rode) / len(rode), 2) if rode else None,
         "streams_told_another_floor": len(misled),  # a frame's floor texts vote for another floor most
         "stream_R@1_told_another_floor": round(100 * sum(misled) / len(misled), 2) if misled else None,
         "texts_telling_another_floor_in_wrong_streams": [  # [text, floor voted, query's floor, walks, shown]
@@ -358,6 +366,7 @@ def main() -> None:
                     result["streams_reading_a_floor_text"],
                     f"{result['stream_R@1_reading_a_floor_text']} / {result['stream_R@1_reading_none']}",
                     f"{result['streams_told_another_floor']} ({result['stream_R@1_told_another_floor']})",
+                    f"{result['streams_across_a_ride']} ({result['stream_R@1_across_a_ride']})",
                     at95.get("rerank"),
                     at95.get("stream"),
                     f"{result['confidence_auc'].get('rerank')} / {result['confidence_auc'].get('stream')}",
@@ -417,6 +426,7 @@ def main() -> None:
         "streams reading a floor text",
         "stream R@1: those / the others",
         "streams told another floor (their R@1)",
+        "streams across a ride (their R@1)",
         "answered at 95 % precision (single)",
         "answered at 95 % precision (stream)",
         "confidence AUC: single / stream",

@@ -133,6 +133,7 @@ def test_a_lift_ride_the_camera_did_not_stream_is_followed_by_the_robots_height(
         for t in range(20):
             fusion.observe(f"floor4-{t}", float(t), retrieval(t % 3, 4, 0.05), [], height_m=0.0 if heights else None)
         assert fusion.belief[view.floors.index(4)] > 0.95
+        fusion.observe("no height", 20.0, retrieval(2, 4, 0.05), [])  # a frame without one: the last is kept
         fused = fusion.observe("floor5-0", 45.0, retrieval(1, 5, 0.0), [], height_m=3.5 if heights else None)
         beliefs[heights] = fused.posterior[view.floors.index(5)]
     assert beliefs[False] == pytest.approx(0.5, abs=0.01) and beliefs[True] > 0.99
@@ -524,6 +525,21 @@ def test_eval_stream_carries_the_plate_to_the_query(stream_dataset):
     assert "fusion" in result["latency_ms"]
     page = write_report(result, stream_dataset / "report.html").read_text()
     assert 'id="streams"' in page and 'id="calibration"' in page and page.count('alt="floor posterior"') == 4
+
+
+def test_eval_stream_with_the_robots_height_rides_to_the_querys_floor(stream_dataset):
+    """Each query's stream: the same place one floor away, plate shown, one second before (a ride the
+    camera streamed). Alone, the stream carries the other floor's plate and answers its floor; with the
+    robot's height (``stream_heights``) the belief climbs to the query's floor and the plate is dropped."""
+    frames = {
+        (parse_pose(p).floor, int(round(parse_pose(p).x + 1.0))): p.name for p in (stream_dataset / "stream").iterdir()
+    }
+    write_streams_to(stream_dataset, lambda q: frames[(3 - parse_pose(q).floor, int(round(parse_pose(q).x)))])
+    config = Config(ModelConfig(backbone="effnet"))
+    alone = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
+    riding = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True, stream_heights=True)
+    assert riding["results"]["all"]["stream"]["R@1"] == 100.0 > alone["results"]["all"]["stream"]["R@1"]
+    assert all(q["stream_support"] == [] for q in riding["per_query"])  # nothing carried up the ride
 
 
 def test_eval_stream_reads_the_frames_after_the_first_as_told(stream_dataset):

@@ -552,13 +552,21 @@ def evaluate_command(
     stream: Annotated[
         bool, typer.Option("--stream", help="also answer each query after its stream (DATASET_DIR/streams.csv)")
     ] = False,
+    stream_heights: Annotated[
+        bool,
+        typer.Option(
+            help="--stream: each frame gives the robot's height, as odometry would (its floor x 3.5 m + noise)"
+        ),
+    ] = False,
     index_kind: IndexKind = None,
     code_bytes: CodeBytes = INDEX.code_bytes,
 ) -> None:
     """Recall@K per floor, VPR alone and re-ranked, and latency per stage, on DATASET_DIR/{database,queries}.
 
     With --stream, each query is also answered after the frames before it (streams.csv: query, frames,
-    seconds); none of a query's stream frames can answer it."""
+    seconds); none of a query's stream frames can answer it. With --stream-heights a ride of n storeys
+    between two frames moves the floor belief n floors (StreamConfig.floor_height_m), as for a robot that
+    knows its height."""
     from textinplace.evaluation.run import evaluate
 
     config = Config(
@@ -567,7 +575,9 @@ def evaluate_command(
         index=_index(index_kind, code_bytes) or IndexConfig(),
     )
     ks = _run(lambda: [int(v) for v in recall.split(",") if v.strip()])
-    result = _run(evaluate, dataset_dir, config, threshold, ks, exclude, cache, stream=stream)
+    result = _run(
+        evaluate, dataset_dir, config, threshold, ks, exclude, cache, stream=stream, stream_heights=stream_heights
+    )
     print_results(result)
     if json_path:
         json_path.write_text(json.dumps(result, indent=1))

@@ -203,7 +203,8 @@ class StreamFusion:
         frame was read at all (its ``texts`` are then empty), for :meth:`wants_text`. ``height_m``: the
         camera's height (metres, any fixed origin), when the robot knows it: after a frame that gave one
         too, the belief climbs by their difference in storeys (:func:`~textinplace.fusion.climb`) instead
-        of being forgotten after a gap.
+        of being forgotten after a gap, and after a ride of half a storey or more the frames remembered
+        from the floor left (their texts, their places) are dropped.
 
         Raises:
             ValueError: a timestamp earlier than the last frame's (the state is left as it was).
@@ -213,10 +214,12 @@ class StreamFusion:
         reranker = reranker or self.reranker
         config, view = self.config, self.view
         elapsed = 0.0 if self.last_timestamp is None else timestamp - self.last_timestamp
-        storeys = None if height_m is None or self.last_height_m is None else height_m - self.last_height_m
-        storeys = None if storeys is None else storeys / config.floor_height_m
+        last_height = self.last_height_m
+        storeys = None if height_m is None or last_height is None else (height_m - last_height) / config.floor_height_m
+        first = not self.memory
         if storeys is not None and abs(storeys) >= 0.5:  # a ride: the belief moves with it, nothing else
             prior = climb(self.belief, view.names, storeys, config.height_error_m / config.floor_height_m)
+            self.memory.clear()  # the texts and places seen on the floor left are not carried up
         else:  # the height says the camera stayed, or says nothing: then a long gap may have been a ride
             forget = config.floor_forget_after_s if storeys is None else 0.0
             prior = predict(self.belief, elapsed, config.floor_change_per_s, forget)
@@ -227,7 +230,7 @@ class StreamFusion:
         recent = [m for m in self.memory if timestamp - m.timestamp <= config.text_memory_s]
         carried = [(0.5 ** ((timestamp - m.timestamp) / config.text_half_life_s), m.texts) for m in recent]
         floor_position = view.floor_positions(indices)
-        belief = posterior if self.memory or config.first_frame_belief else prior  # a first frame as one frame
+        belief = posterior if not first or config.first_frame_belief else prior  # a first frame as one frame
         bonus = config.belief_weight * belief[floor_position]
         votes = reranker.floor_bonus(query, indices)
         if votes is not None:
@@ -252,7 +255,7 @@ class StreamFusion:
         telling = tuple(t for t in query if reranker.floor_evidence.tells_floor(t))  # not "0", "EXIT 2"
         self.memory.append(FrameMemory(name, timestamp, telling, indices.copy(), weights))
         self.belief, self.last_timestamp = posterior, timestamp
-        self.last_height_m = height_m
+        self.last_height_m = height_m if height_m is not None else self.last_height_m  # the last one known
         self.unread = 0 if read else self.unread + 1
         self.last_read_timestamp = timestamp if read else self.last_read_timestamp
         return Fused(query, reranked, posterior, support)

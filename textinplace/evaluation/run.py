@@ -74,8 +74,9 @@ def evaluate(
 
     ``stream_heights``: every frame of a stream (the query included) gives the camera's height, as a
     robot with an odometry height or a barometer knows it, made from the frame's true floor:
-    ``floor * StreamConfig.floor_height_m`` plus a Gaussian error of ``height_error_m`` drawn from the
-    frame's key (:func:`simulated_height`). Only its changes reach the fusion, never the floor itself.
+    ``floor * StreamConfig.floor_height_m`` plus a Gaussian error drawn from the frame's key, so that a
+    change between two frames errs by ``height_error_m`` (:func:`simulated_height`). Only its changes
+    reach the fusion, never the floor itself.
 
     Leave-out: everything a query's answer uses that is learned from the map (the idf filter, the
     floor evidence, which texts a stream carries) is learned without the images that query (or its
@@ -279,9 +280,11 @@ def evaluate(
 
 def simulated_height(key: str, floor_height_m: float, error_m: float) -> float:
     """The camera's height (m) at the frame ``key`` (a name carrying its pose) as a robot's odometry would
-    give it: its floor times ``floor_height_m``, plus a Gaussian error of ``error_m`` seeded by the key."""
+    give it: its floor times ``floor_height_m``, plus a Gaussian error seeded by the key, of ``error_m`` /
+    sqrt(2) so that the change between two frames errs by ``error_m`` (``StreamConfig.height_error_m``)."""
     seed = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "little")
-    return parse_pose(key).floor * floor_height_m + float(np.random.default_rng(seed).normal(0.0, error_m))
+    error = float(np.random.default_rng(seed).normal(0.0, error_m / np.sqrt(2.0)))
+    return parse_pose(key).floor * floor_height_m + error
 
 
 def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread, heights=False):
