@@ -311,7 +311,7 @@ def test_round_trip_bag_to_map_to_answers_bag(recorded, tmp_path):
     assert not half.exists() and not list(tmp_path.glob(".half*"))  # no answers bag half-written
 
 
-def test_a_bag_localised_with_its_poses_heights_climbs_with_the_lift(recorded, monkeypatch):
+def test_a_bag_localised_with_height_from_poses_gives_the_stream_its_odometry_z(recorded, monkeypatch):
     """--height-from-poses: each frame's odometry z reaches the stream (the ride: 3.5 m up after the third
     frame); the climb itself is tested in tests/test_stream.py."""
     from textinplace.api import Localizer
