@@ -310,8 +310,9 @@ def screenshot(out: Path, work: Path) -> dict:
     if chromium is None:
         raise SystemExit("the screenshot needs Debian's chromium (apt-get install chromium; ./run.sh setup does)")
     building = ensure_building(SMOKE_BUILDING if SMOKE_MODE else work / "building-smoke-0", synth_preset("smoke"), 0)
-    map_dir = work / "page-map"
-    build_map(building / "database", map_dir, ModelConfig(), progress=False)  # resumes: nothing to do once built
+    model = ModelConfig()
+    map_dir = work / f"page-map-{model.fingerprint()}"  # one per model: a map of an older default is not reused
+    build_map(building / "database", map_dir, model, progress=False)  # resumes: nothing to do once built
     query = screenshot_query(building)
     process, url = start_service(map_dir, 1, work / "serve.log")  # benchmarks/serving.py's, on 127.0.0.1
     try:

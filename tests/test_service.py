@@ -344,6 +344,14 @@ def test_the_page_shows_the_floor_of_a_dropped_photo(service, tmp_path):
             page.wait_for_function("document.querySelectorAll('figure.candidate canvas').length === 5", timeout=60_000)
             assert "203" in page.inner_text("#candidates")
             assert page.inner_text("#error") == ""
+            page.fill("#stream", "page-walk")  # two photos of one stream, the second a storey up
+            for rows, height in ((2, "0"), (3, "3.5")):  # a row per answer, the first photo's included
+                page.fill("#height", height)
+                page.set_input_files("#file", [])
+                page.set_input_files("#file", str(photo))
+                rows_shown = f"document.querySelectorAll('#history tbody tr').length === {rows}"
+                page.wait_for_function(rows_shown, timeout=60_000)
+            assert page.inner_text("#error") == ""
         finally:
             browser.close()
 

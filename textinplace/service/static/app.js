@@ -79,9 +79,9 @@ async function localize(file) {
   $("summary").textContent = "localising…";
   $("candidates").replaceChildren();
   const params = new URLSearchParams({ top: $("top").value || "5" });
-  if ($("stream").value) {
+  if ($("stream").value) {  // each photo the stream's next frame (no timestamp: one frame interval on)
     params.set("stream", $("stream").value);
-    params.set("timestamp", (Date.now() / 1000).toString());
+    if ($("height").value) params.set("height", $("height").value);  // where the camera is: a ride moves the floor
   }
   const form = new FormData();
   form.append("image", file);
