@@ -142,6 +142,8 @@ def test_a_lift_ride_the_camera_did_not_stream_is_followed_by_the_robots_height(
     assert abs(simulated_height(key, 3.5, 0.5) - 17.5) < 2.5
     with pytest.raises(ValueError, match="floor_height_m"):
         StreamConfig(floor_height_m=0.0)
+    with pytest.raises(ValueError, match="finite"):
+        StreamFusion(reranker, view).observe("bad", 0.0, retrieval(0, 4), [], height_m=float("nan"))
 
 
 def test_a_floor_sign_keeps_the_floor_after_it_leaves_the_view():
@@ -465,6 +467,9 @@ def test_a_stream_keeps_the_floor_it_read_and_skips_bad_frames(localizer, tmp_pa
         assert stream.push(broken, 0.5) is None
     with pytest.warns(UserWarning, match="skipped"):
         assert stream.push(np.zeros((4, 4), np.uint8), 0.6) is None
+    with pytest.warns(UserWarning, match="height nan ignored"):  # the frame is answered, its height not used
+        assert stream.push(draw_place(0, 2, jitter=6), 0.7, height_m=float("nan")) is not None
+    assert stream.fusion.last_height_m is None
     belief = stream.fusion.belief.copy()
     for t, place in ((1.0, 1), (2.0, 2)):
         answer = stream.push(without_plate(place, 2), t)

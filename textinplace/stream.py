@@ -207,10 +207,13 @@ class StreamFusion:
         from the floor left (their texts, their places) are dropped.
 
         Raises:
-            ValueError: a timestamp earlier than the last frame's (the state is left as it was).
+            ValueError: a timestamp earlier than the last frame's, or a height that is not a finite number
+                (the state is left as it was).
         """
         if self.last_timestamp is not None and timestamp < self.last_timestamp:
             raise ValueError(f"{name}: timestamp {timestamp} is earlier than the last frame's ({self.last_timestamp})")
+        if height_m is not None and not np.isfinite(height_m):
+            raise ValueError(f"{name}: height {height_m} is not a finite number of metres")
         reranker = reranker or self.reranker
         config, view = self.config, self.view
         elapsed = 0.0 if self.last_timestamp is None else timestamp - self.last_timestamp
@@ -338,6 +341,9 @@ class Stream:
         if self.fusion.last_timestamp is not None and timestamp < self.fusion.last_timestamp:
             warnings.warn(f"{name}: skipped, its timestamp {timestamp} is before the last frame's", stacklevel=2)
             return None
+        if height_m is not None and not np.isfinite(height_m):
+            warnings.warn(f"{name}: height {height_m} ignored (not a finite number of metres)", stacklevel=2)
+            height_m = None
         config = self.fusion.config
         deferred = not isinstance(frame, Extraction) and (config.read_policy != "always" or config.read_carry)
         read, started = True, None
