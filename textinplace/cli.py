@@ -992,7 +992,6 @@ def serve(
         workers=workers,
         queue=queue,
         max_upload_mb=max_upload_mb,
-        floor_height_m=floor_height,
         stream=replace(_run(_stream, read_policy, read_interval, read_carry, read_ahead), floor_height_m=floor_height),
     )
     _run(check_binding, config.host, token)  # before the networks are imported

@@ -530,13 +530,13 @@ class ServiceConfig:
         retry_after_s: the Retry-After a 503 carries.
         max_upload_mb: the largest request body accepted (413 beyond).
         max_pixels: PIL's decompression-bomb limit (``Image.MAX_IMAGE_PIXELS``); larger images get 413.
-        floor_height_m: the pose's z is ``floor * floor_height_m``.
         min_position_std_m: the smallest standard deviation the pose covariance gives x, y and z.
         min_yaw_std_deg: the smallest standard deviation it gives the yaw.
         unknown_variance: the variance of the angles the map does not know (roll, pitch; yaw without headings).
         max_streams: streams kept at once; the least recently used is dropped beyond.
         thumbnail_side: the longer side of the map thumbnails the page shows (px).
-        stream: how the service's streams are fused and read (:class:`StreamConfig`).
+        stream: how the service's streams are fused and read (:class:`StreamConfig`); its
+            ``floor_height_m`` is also the answers' (:attr:`floor_height_m`).
     """
 
     host: str = "127.0.0.1"
@@ -546,7 +546,6 @@ class ServiceConfig:
     retry_after_s: int = 1
     max_upload_mb: float = 20.0
     max_pixels: int = 40_000_000
-    floor_height_m: float = 3.5
     min_position_std_m: float = 0.5
     min_yaw_std_deg: float = 5.0
     unknown_variance: float = 1e6
@@ -557,3 +556,8 @@ class ServiceConfig:
     @property
     def max_upload_bytes(self) -> int:
         return int(self.max_upload_mb * 1024 * 1024)
+
+    @property
+    def floor_height_m(self) -> float:
+        """Metres per floor: the pose's z is ``floor * floor_height_m``, and a stream's climbs use it."""
+        return self.stream.floor_height_m

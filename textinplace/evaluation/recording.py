@@ -63,14 +63,14 @@ def localize_recording(
         was skipped), ``"recall_at_1"`` (percent), ``"floor_accuracy"`` (percent), ``"position_error_m"``
         (median and mean over the answers on the right floor).
     """
-    config = ServiceConfig(floor_height_m=floor_height_m)
+    config = ServiceConfig(stream=replace(localizer.stream_config, floor_height_m=floor_height_m))
     summary = Summary()
     if ground_truth is not None:  # every posed frame: none dropped as near the last or blurred
         selection = SelectionConfig(every_m=0.0, every_deg=0.0, blur_threshold=0.0, camera_yaw_deg=camera_yaw_deg)
         items = select_frames(frames, selection, ground_truth, summary)
     else:
         items = _all_frames(frames)
-    stream = Stream(localizer, replace(localizer.stream_config, floor_height_m=floor_height_m))
+    stream = Stream(localizer, config.stream)
     answers: list[dict] = []
     writer = AnswerWriter(out) if out is not None else None
     last_t, pushed = None, 0
