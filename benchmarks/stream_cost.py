@@ -1,14 +1,15 @@
 """Stream cost (issue 26): the CPU a stream spends per frame by read policy, beside its answers.
 
     python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj [runs/synth/demo-traj-dense]]
-        [--coarse 480,320] [--whole-walks]
+        [--coarse 480,320] [--whole-walks] [--no-ie-tower] [--runtimes onnxruntime,openvino] [--policies REGEX]
 
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
 VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine
 read from a pass at each --coarse side (``StreamConfig.read_coarse_side``), and the full read with the
 detector on OpenVINO (``ModelConfig.det_runtime``), and the recogniser too (``rec_runtime``), whose policies read
-the map with them too. Stages are cached per frame
+the map with them too; each frame by every runtime in turn, so that a drift of the machine's speed
+falls on all alike (round 17; before, all frames by one runtime, then by the next). Stages are cached per frame
 under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read, and how) then answers every
 query through ``evaluate(stream=True)`` with leave-out evidence, in the split and the +-5 window
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
@@ -23,7 +24,9 @@ without one, and the CPU per frame: the VPR branch plus the read it ran (and the
 ahead that the frame's own gate does not want is cancelled once its retrieval decides, so it costs its
 CPU up to the VPR branch's, beside which it ran, since round 14; its whole read before), mean and p95
 over the streams' frames, against reading every frame in full (round 9's default, the first row). A
-single query (no stream) is read in full by every policy: its cost does not change.
+single query (no stream) is read in full by every policy: its cost does not change. --no-ie-tower leaves
+the IE Tower sets out; --runtimes and --policies (a regular expression over the rows' labels) keep only
+some rows, and only what those rows read is measured.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import argparse
 import json
 import os
 import random
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -45,7 +49,7 @@ from textinplace.api import Extraction, Extractor, normalised_texts
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import read_streams
 from textinplace.evaluation.run import evaluate
-from textinplace.images import load_image
+from textinplace.images import image_size, load_image
 from textinplace.stream import read_carrying
 from textinplace.text.filters import digit_filter
 from textinplace.text.spotter import TextBox
@@ -62,27 +66,35 @@ RUNTIME_MODELS = {  # what a policy's ``runtime`` names: the networks a frame (a
 
 
 class Policy(NamedTuple):
-    """When a stream reads a frame (``stream``), at which side (:data:`FULL` or a coarse side) and with which
-    detector and recogniser runtimes (a key of :data:`RUNTIME_MODELS`: the map is then read with them too)."""
+    """When and how a stream reads a frame (``stream``: its read policy, and its coarse side for the frames
+    ``StreamConfig.coarse_side_for`` sends to one) and with which detector and recogniser runtimes (a key
+    of :data:`RUNTIME_MODELS`: the map is then read with them too)."""
 
     stream: StreamConfig
-    side: int = 0
     runtime: str = "onnxruntime"
+
+    def side(self, size: tuple[int, int], position: int) -> int:
+        """The side a frame of ``size`` (width, height) at ``position`` in its stream is read from
+        (:data:`FULL`: in full, as a stream's first frame always is)."""
+        detector_side = RUNTIME_MODELS[self.runtime].det_side
+        return FULL if position == 0 else self.stream.coarse_side_for(size, detector_side) or FULL
 
 
 def policies(coarse_sides: list[int]) -> dict[str, Policy]:
     """Label -> policy: reading every frame in full (round 9's default) first, the ``map`` gate (round 10's
     default) next, then the gate's settings around it and the other policies, each with the detector on
-    onnxruntime; last reading every frame and the gate (the default) with the detector on OpenVINO."""
-    base = StreamConfig()
+    onnxruntime; last reading every frame and the gate (the default) with the detector on OpenVINO, and
+    the gate reading the frames the detector enlarges coarse to fine at each coarse side."""
+    base = replace(StreamConfig(), read_coarse_side=0)
     always = replace(base, read_policy="always")
     out = {"always, in full (round 9)": Policy(always, runtime="onnxruntime")}
     out[f"map gate (top {base.read_neighbours}, every {base.read_every}; round 10's default)"] = Policy(base)
     for neighbours, every in ((1, 8), (2, 8), (3, 8), (5, 4), (10, 8)):
         gate = replace(base, read_policy="map", read_neighbours=neighbours, read_every=every)
         out[f"map gate (top {neighbours}, every {every})"] = Policy(gate)
+    everywhere = replace(always, read_coarse_frames="all")
     for side in coarse_sides:
-        out[f"always, coarse {side} after the first"] = Policy(replace(always, read_coarse_side=side), side)
+        out[f"always, coarse {side} after the first"] = Policy(replace(everywhere, read_coarse_side=side))
     out[f"always, {CARRY}"] = Policy(replace(always, read_carry=True))
     for interval in (0.7, 1.0):
         out[f"map gate, one read per {interval} s"] = Policy(replace(base, read_interval_s=interval))
@@ -90,11 +102,11 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
     out["belief (read_every 4), in full"] = Policy(replace(base, read_policy="belief", read_every=4))
     out["every 2nd frame, in full"] = Policy(replace(base, read_policy="every", read_every=2))
     for side in coarse_sides[:1]:
-        belief = replace(base, read_policy="belief", read_every=4, read_coarse_side=side)
-        out[f"belief, coarse {side}"] = Policy(belief, side)
-        out[f"map gate, coarse {side}"] = Policy(replace(base, read_coarse_side=side), side)
+        belief = replace(base, read_policy="belief", read_every=4, read_coarse_side=side, read_coarse_frames="all")
+        out[f"belief, coarse {side}"] = Policy(belief)
+        out[f"map gate, coarse {side}"] = Policy(replace(base, read_coarse_side=side, read_coarse_frames="all"))
     out[f"always, {OPENVINO}"] = Policy(always, runtime="openvino")
-    out[f"map gate, {OPENVINO} (the default)"] = Policy(base, runtime="openvino")
+    out[f"map gate, {OPENVINO}"] = Policy(base, runtime="openvino")
     out[f"map gate, decided ahead, {OPENVINO}"] = Policy(replace(base, read_ahead="decide"), runtime="openvino")
     out[f"map gate, started ahead, {OPENVINO}"] = Policy(replace(base, read_ahead="start"), runtime="openvino")
     out[f"map gate and belief, {OPENVINO}"] = Policy(replace(base, read_policy="map-belief"), runtime="openvino")
@@ -103,7 +115,14 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
     out[f"always, {OPENVINO_REC}"] = Policy(always, runtime="openvino+rec")
     out[f"map gate, {OPENVINO_REC}"] = Policy(base, runtime="openvino+rec")
     out[f"map gate, started ahead, {OPENVINO_REC}"] = Policy(replace(base, read_ahead="start"), runtime="openvino+rec")
-    return out
+    for side in coarse_sides:
+        enlarged = replace(base, read_coarse_side=side, read_coarse_frames="upscaled")
+        out[f"map gate, {OPENVINO}, coarse {side} where enlarged"] = Policy(enlarged, runtime="openvino")
+    default = StreamConfig(), ModelConfig()
+    return {
+        label + (" (the default)" if (p.stream, RUNTIME_MODELS[p.runtime]) == default else ""): p
+        for label, p in out.items()
+    }
 
 
 def stream_frames(dataset: Path, queries: list[str]) -> dict[str, Path]:
@@ -123,31 +142,44 @@ def cpu(call, *args, **kwargs):
     return result, time.process_time() - start
 
 
-def measure(frames: dict[str, Path], sides: list[int], cache: Path, extractor: Extractor) -> dict[str, dict]:
-    """Key -> {"vpr": CPU s, "read": {side: [CPU s, texts]}} for every frame, resumed from ``cache``."""
-    stages = json.loads(cache.read_text()) if cache.is_file() else {}
-    todo = [k for k in frames if k not in stages or any(str(s) not in stages[k]["read"] for s in sides)]
+def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache: Path, extractors: dict) -> dict:
+    """Runtime (:data:`RUNTIME_MODELS`) -> key -> {"vpr": CPU s, "read": {side: [CPU s, texts]}, "size":
+    [width, height]} for every frame, read in full and at each coarse side a policy of that runtime reads.
+
+    Each frame is measured by every runtime in turn, so that a drift of the machine's speed during the run
+    falls on all of them alike (the VPR branch, the same network under each, shows any left). Resumed from
+    ``cache`` (onnxruntime's) and its ``-RUNTIME`` siblings.
+    """
+    files, stages, sides = {}, {}, {}
+    for runtime in extractors:
+        sides[runtime] = sorted({FULL} | {p.stream.read_coarse_side for p in labelled.values() if p.runtime == runtime})
+        files[runtime] = cache if runtime == "onnxruntime" else cache.with_name(f"{cache.stem}-{runtime}.json")
+        stages[runtime] = json.loads(files[runtime].read_text()) if files[runtime].is_file() else {}
+        for key, entry in stages[runtime].items():
+            if key in frames and "size" not in entry:  # a cache from before round 17
+                entry["size"] = list(image_size(frames[key]))
+
+    def missing(runtime: str, key: str) -> bool:
+        entry = stages[runtime].get(key)
+        return entry is None or any(str(side) not in entry["read"] for side in sides[runtime])
+
+    todo = [key for key in frames if any(missing(runtime, key) for runtime in extractors)]
     for done, key in enumerate(todo, start=1):
         image = load_image(frames[key])
-        extraction, vpr_s = cpu(extractor, image, read=False)
-        entry = stages.setdefault(key, {"vpr": vpr_s, "read": {}})
-        for side in sides:
-            read, read_s = cpu(extractor.read, image, extraction, side)
-            entry["read"][str(side)] = [read_s, [t.to_dict() for t in read.texts]]
+        for runtime, extractor in extractors.items():
+            if not missing(runtime, key):
+                continue
+            extraction, vpr_s = cpu(extractor, image, read=False)
+            size = [image.shape[1], image.shape[0]]
+            entry = stages[runtime].setdefault(key, {"vpr": vpr_s, "read": {}, "size": size})
+            for side in sides[runtime]:
+                read, read_s = cpu(extractor.read, image, extraction, side)
+                entry["read"][str(side)] = [read_s, [t.to_dict() for t in read.texts]]
         if done % 50 == 0 or done == len(todo):
-            cache.write_text(json.dumps(stages))
+            for runtime in extractors:
+                files[runtime].write_text(json.dumps(stages[runtime]))
             print(f"{cache.name}: {done}/{len(todo)} frames measured", flush=True)
-    return {k: stages[k] for k in frames}
-
-
-def measure_runtimes(frames: dict[str, Path], sides: list[int], cache: Path, extractors: dict) -> dict[str, dict]:
-    """Runtime (:data:`RUNTIME_MODELS`) -> :func:`measure`'s stages: onnxruntime's at every side in ``cache``,
-    each other's in full in ``cache``'s ``-RUNTIME`` sibling."""
-    out = {"onnxruntime": measure(frames, sides, cache, extractors["onnxruntime"])}
-    for runtime, extractor in extractors.items():
-        if runtime != "onnxruntime":
-            out[runtime] = measure(frames, [FULL], cache.with_name(f"{cache.stem}-{runtime}.json"), extractor)
-    return out
+    return {runtime: {key: stages[runtime][key] for key in frames} for runtime in extractors}
 
 
 def measure_carried(dataset: Path, queries: list[str], cache: Path, extractor: Extractor) -> dict[str, list]:
@@ -177,7 +209,13 @@ def has_digit(texts: list[TextBox]) -> bool:
 
 
 def cost(
-    result: dict, stages: dict[str, dict], side: int, fusion_ms: float, digit: dict, found: dict, carried: dict | None
+    result: dict,
+    stages: dict[str, dict],
+    policy: Policy,
+    fusion_ms: float,
+    digit: dict,
+    found: dict,
+    carried: dict | None,
 ) -> dict:
     """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run;
     ``stages``: the policy's runtime's per-frame stages (:func:`measure`); ``digit``: key -> whether the
@@ -190,7 +228,7 @@ def cost(
         starts = entry["stream_starts"]
         for position, (key, was_read, started) in enumerate(zip(keys, entry["stream_reads"], starts)):
             stage = stages[key]
-            used = FULL if position == 0 else side  # a stream's first frame is read in full
+            used = policy.side(stage["size"], position)
             ms = 1000 * stage["vpr"] + fusion_ms
             kept = found[used][key]
             if was_read and carried is not None and position > 0:  # this stream's own carried reading
@@ -229,18 +267,24 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
     }
     texts, found = {}, {}  # (runtime, side) -> key -> texts; runtime -> side -> key -> keeps a digit text
     for runtime, measured in stages.items():
-        sides = {FULL} | {p.side for p in labelled.values() if p.runtime == runtime}
+        sides = {FULL} | {p.stream.read_coarse_side for p in labelled.values() if p.runtime == runtime}
         for side in sides:
             texts[runtime, side] = {
                 key: [TextBox.from_dict(t) for t in stage["read"][str(side)][1]] for key, stage in measured.items()
             }
         found[runtime] = {side: {k: has_digit(t) for k, t in texts[runtime, side].items()} for side in sides}
     digit = found["onnxruntime"][FULL]
-    for label, (stream, side, runtime) in labelled.items():
+    for label, policy in labelled.items():
+        stream, runtime = policy
         if (stream.read_carry and carried is None) or runtime not in stages:
             continue
+        coarse = {  # every frame after a stream's first as the policy reads it (None: all in full, the map's reading)
+            key: texts[runtime, side][key]
+            for key, stage in stages[runtime].items()
+            if (side := policy.side(stage["size"], 1)) != FULL
+        }
         for protocol, exclude in protocols:
-            reread = carried_texts if stream.read_carry else texts[runtime, side] if side != FULL else None
+            reread = carried_texts if stream.read_carry else coarse or None
             result = evaluate(
                 dataset,
                 Config(model=RUNTIME_MODELS[runtime], stream=stream),
@@ -266,7 +310,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
                     **cost(
                         result,
                         stages[runtime],
-                        side,
+                        policy,
                         result["latency_ms"]["fusion"],
                         digit,
                         found[runtime],
@@ -278,36 +322,24 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
     return runs
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--synthetic", type=Path, nargs="*", default=[], help="buildings rendered with --trajectories")
-    parser.add_argument("--coarse", default="480,320", help="coarse to fine first-pass sides to compare")
-    parser.add_argument("--queries", type=int, default=0, help="a seeded sample of IE Tower queries (0: all)")
-    parser.add_argument("--whole-walks", action="store_true", help="also every walk so far (IE Tower, --synthetic)")
-    parser.add_argument("--name", default="stream_cost")
-    args = arguments(parser, coarse="320", queries=3, whole_walks=True)
-    os.environ.setdefault("TEXTINPLACE_THREADS", "1")
-    sides = [int(s) for s in args.coarse.split(",") if s.strip()]
-    labelled = policies(sides)
-    extractors = {  # one thread: CPU time per stage
-        runtime: Extractor(model, side_by_side=False) for runtime, model in RUNTIME_MODELS.items()
-    }
-    extractor = extractors["onnxruntime"]
-    out = WORK / "stream_cost"
-    out.mkdir(parents=True, exist_ok=True)
+def ie_tower_runs(args, labelled: dict[str, Policy], extractors: dict, out: Path) -> list[dict]:
+    """Every policy on IE Tower dev's 4-frame streams (and the tune floors', and with --whole-walks the whole
+    walks), both protocols."""
     runs = []
+    extractor = extractors["onnxruntime"]
     dataset = ie_tower_sets(4)[IE_SETS["dev"]]
     queries = sorted(p.name for p in (dataset / "queries").iterdir())
     if args.queries:
         queries = sorted(random.Random(0).sample(queries, min(args.queries, len(queries))))
-    stages = measure_runtimes(stream_frames(dataset, queries), [FULL, *sides], out / f"{dataset.name}.json", extractors)
-    carried = measure_carried(dataset, queries, out / f"{dataset.name}-carried.json", extractor)
+    stages = measure_runtimes(stream_frames(dataset, queries), labelled, out / f"{dataset.name}.json", extractors)
+    carries = any(p.stream.read_carry for p in labelled.values())  # streams read in order, when a row needs them
+    carried = measure_carried(dataset, queries, out / f"{dataset.name}-carried.json", extractor) if carries else {}
     protocols = [("split", None), (f"+-{WINDOW} window", dataset / f"exclude_window{WINDOW}.csv")]
     cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py and streams.py
     if not args.queries:  # the gate's settings are chosen on the tune floors (their frames are dev's)
         tune = ie_tower_sets(4)[IE_SETS["tune"]]
         tune_protocols = [("split", None), (f"+-{WINDOW} window", tune / f"exclude_window{WINDOW}.csv")]
-        tune_carried = {q: carried[q] for q in sorted(p.name for p in (tune / "queries").iterdir())}
+        tune_carried = {q: carried[q] for q in sorted(p.name for p in (tune / "queries").iterdir()) if q in carried}
         runs += run_set(
             f"IE Tower {IE_SETS['tune']}", tune, tune_protocols, cache, stages, labelled, None, tune_carried
         )
@@ -317,10 +349,47 @@ def main() -> None:
     if args.whole_walks:  # a robot's stream: every earlier frame of the walk (17 on average)
         whole = ie_tower_sets(None)[IE_SETS["dev"]]
         frames = stream_frames(whole, queries)
-        stages = measure_runtimes(frames, [FULL, *sides], out / f"{dataset.name}.json", extractors)  # 4 frames' cache
+        stages = measure_runtimes(frames, labelled, out / f"{dataset.name}.json", extractors)  # 4 frames' cache
         window = (f"+-{WINDOW} window", whole / f"exclude_window{WINDOW}.csv")
         name = "IE Tower dev, all 11 floors, whole walks"
         runs += run_set(name, whole, [("split", None), window], cache, stages, labelled, args.queries and queries)
+    return runs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--synthetic", type=Path, nargs="*", default=[], help="buildings rendered with --trajectories")
+    parser.add_argument("--coarse", default="480,320", help="coarse to fine first-pass sides to compare")
+    parser.add_argument("--queries", type=int, default=0, help="a seeded sample of IE Tower queries (0: all)")
+    parser.add_argument("--whole-walks", action="store_true", help="also every walk so far (IE Tower, --synthetic)")
+    parser.add_argument("--ie-tower", action=argparse.BooleanOptionalAction, default=True, help="the IE Tower sets")
+    parser.add_argument(
+        "--runtimes", default=",".join(RUNTIME_MODELS), help="the runtimes measured (their policies only)"
+    )
+    parser.add_argument(
+        "--policies", default="", help="a regular expression: only the rows whose label it finds (and the first)"
+    )
+    parser.add_argument("--name", default="stream_cost")
+    args = arguments(parser, coarse="320", queries=3, whole_walks=True)
+    os.environ.setdefault("TEXTINPLACE_THREADS", "1")
+    sides = [int(s) for s in args.coarse.split(",") if s.strip()]
+    runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]
+    if set(runtimes) - set(RUNTIME_MODELS) or "onnxruntime" not in runtimes:
+        raise SystemExit(f"--runtimes {args.runtimes}: choose among {', '.join(RUNTIME_MODELS)}, onnxruntime included")
+    every = policies(sides)
+    first = next(iter(every))  # reading every frame in full: what every row is compared with
+    labelled = {
+        label: p
+        for label, p in every.items()
+        if p.runtime in runtimes and (label == first or re.search(args.policies, label))
+    }
+    extractors = {runtime: Extractor(RUNTIME_MODELS[runtime], side_by_side=False) for runtime in runtimes}  # one thread
+    extractor = extractors["onnxruntime"]
+    out = WORK / "stream_cost"
+    out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    if args.ie_tower:
+        runs += ie_tower_runs(args, labelled, extractors, out)
     for building in args.synthetic:
         walks = sorted(p.name for p in (building / "queries").iterdir())
         sets = [(f"rendered walks {building.name}", building)]
@@ -328,10 +397,10 @@ def main() -> None:
             sets.append((f"rendered walks {building.name}, whole walks", walk_set(building, None)))
         for name, walked in sets:
             frames = stream_frames(walked, walks)
-            stages = measure_runtimes(frames, [FULL, *sides], out / f"{building.name}.json", extractors)
+            stages = measure_runtimes(frames, labelled, out / f"{building.name}.json", extractors)
             carried = (
                 None
-                if walked != building
+                if walked != building or not any(p.stream.read_carry for p in labelled.values())
                 else measure_carried(walked, walks, out / f"{building.name}-carried.json", extractor)
             )
             trajectories = [("trajectories", None)]

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from textinplace.api import Reranker
-from textinplace.config import Config, RerankConfig
+from textinplace.config import Config, RerankConfig, StreamConfig
 from textinplace.datasets.layout import Pose, format_name, write_streams
 from textinplace.evaluation.recall import precision_recall, ranking_auc
 from textinplace.evaluation.run import evaluate
@@ -65,7 +65,8 @@ def write_exclusions(root: Path, pairs: list[tuple[str, str]]) -> Path:
 
 
 def run(root: Path, exclude: Path | None = None, stream: bool = False, rerank: RerankConfig | None = None) -> dict:
-    config = Config(rerank=rerank or RerankConfig(top_k=10))
+    # the crafted files hold no pixels, so the streams take the maps' texts: no frame read coarse to fine
+    config = Config(rerank=rerank or RerankConfig(top_k=10), stream=StreamConfig(read_coarse_side=0))
     return evaluate(root, config, recall_values=(1, 5), exclude=exclude, progress=False, stream=stream)
 
 

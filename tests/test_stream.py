@@ -109,6 +109,20 @@ def test_fusion_functions():
     assert update(np.array([1.0, 0.0]), np.array([0.0, 2.0])) == pytest.approx([0.0, 1.0])  # never all zero
 
 
+def test_the_coarse_pass_is_for_the_frames_the_detector_enlarges():
+    config = StreamConfig(read_coarse_side=480)
+    assert config.coarse_side_for((640, 480), 960) == 480  # a robot's VGA camera, enlarged to 960
+    assert config.coarse_side_for((480, 640), 960) == 480  # either way up
+    assert config.coarse_side_for((544, 960), 960) == 0  # at the detector's own side: not enlarged
+    assert config.coarse_side_for((1280, 720), 960) == 0  # IE Tower's frames: reduced, so read in full
+    assert replace(config, read_coarse_frames="all").coarse_side_for((1280, 720), 960) == 480
+    assert StreamConfig().coarse_side_for((640, 480), 960) == StreamConfig().read_coarse_side
+    assert replace(config, read_coarse_side=0).coarse_side_for((640, 480), 960) == 0
+    assert config.coarse_side_for((320, 240), 480) == 0  # no pass under a 480 px detector's own
+    with pytest.raises(ValueError, match="read_coarse_frames 'some'"):
+        StreamConfig(read_coarse_frames="some")
+
+
 def test_a_long_gap_forgets_the_floor_and_a_climb_moves_it():
     belief = np.array([0.9, 0.05, 0.05])
     assert predict(belief, 9.0, 0.0, forget_after_s=10.0).tolist() == belief.tolist()  # no change at 0/s
@@ -377,19 +391,22 @@ def test_a_gated_stream_searches_the_map_once_per_frame(localizer, monkeypatch):
     assert all(a.seconds["retrieval"] > 0 for a in answers)
 
 
-def test_a_stream_reads_its_frames_after_the_first_coarse_to_fine(localizer, monkeypatch):
+def test_a_stream_reads_the_frames_the_detector_enlarges_coarse_to_fine(localizer, monkeypatch):
     from textinplace.text.spotter import TextSpotter
 
     sides = []
     read_lines = TextSpotter.read_lines
     monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *args: sides.append(args[3]) or read_lines(self, *args))
-    stream = Stream(localizer, StreamConfig(read_coarse_side=320))
+    stream = Stream(localizer, StreamConfig(read_coarse_side=320))  # read_coarse_frames="upscaled"
     first = stream.push(draw_place(0, 2, jitter=6), 0.0)
     second = stream.push(draw_place(0, 2, jitter=3), 1.0)
-    assert sides == [0, 320]  # the first frame in full, the next from a 320 px pass's regions
+    stream.push(draw_place(0, 2, jitter=3, size=(1280, 720)), 2.0)  # over the detector's 960 px: in full
+    assert sides == [0, 320, 0]  # the first frame in full, the next (640 px) from a 320 px pass's regions
     assert "201" in first.query_texts and "201" in second.query_texts
-    with pytest.raises(ValueError, match="read_coarse_side"):
-        Stream(localizer, StreamConfig(read_coarse_side=localizer.extractor.model.det_side))
+    everywhere = Stream(localizer, StreamConfig(read_coarse_side=320, read_coarse_frames="all"))
+    for t in range(2):
+        everywhere.push(draw_place(0, 2, jitter=3, size=(1280, 720)), float(t))
+    assert sides[3:] == [0, 320]
 
 
 def test_a_carrying_stream_reads_a_plate_once_and_a_still_view_not_at_all(localizer, monkeypatch):
@@ -400,7 +417,7 @@ def test_a_carrying_stream_reads_a_plate_once_and_a_still_view_not_at_all(locali
     read_crops, detect = spotter_module.read_crops, PPOCRDetector.whole_probability
     monkeypatch.setattr(spotter_module, "read_crops", lambda c, *a: crops.append(len(c)) or read_crops(c, *a))
     monkeypatch.setattr(PPOCRDetector, "whole_probability", lambda self, x: detections.append(1) or detect(self, x))
-    stream = Stream(localizer, StreamConfig(read_policy="always", read_carry=True))
+    stream = Stream(localizer, StreamConfig(read_policy="always", read_carry=True, read_coarse_side=0))  # in full
     frames = [draw_place(0, 2, jitter=6), draw_place(0, 2, jitter=10), draw_place(0, 2, jitter=10)]
     answers = [stream.push(frame, float(t)) for t, frame in enumerate(frames)]
     assert all("201" in a.query_texts and a.floor == 2 for a in answers)
@@ -557,6 +574,27 @@ def test_eval_stream_reads_the_frames_after_the_first_as_told(stream_dataset):
     as_read = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
     assert [q["rerank_top1"] for q in result["per_query"]] == [q["rerank_top1"] for q in as_read["per_query"]]
     assert result["results"]["all"]["stream"]["R@1"] < as_read["results"]["all"]["stream"]["R@1"] == 100.0
+
+
+def test_eval_stream_reads_coarse_to_fine_where_a_stream_would_and_keeps_what_it_read(stream_dataset, monkeypatch):
+    from textinplace.text.spotter import TextSpotter
+
+    write_plate_streams(stream_dataset)
+    model = ModelConfig(backbone="effnet")
+    in_full = Config(model, stream=StreamConfig(read_coarse_side=0))
+    in_full = evaluate(stream_dataset, in_full, recall_values=(1,), progress=False, stream=True)  # and the maps
+    for read in (stream_dataset / ".textinplace").glob("coarse-*.json"):  # left by the tests before, which read so
+        read.unlink()
+    sides = []
+    read_lines = TextSpotter.read_lines
+    monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *args: sides.append(args[3]) or read_lines(self, *args))
+    config = Config(model, stream=StreamConfig(read_coarse_side=320))
+    first = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
+    assert sides == [320] * first["num_queries"]  # each query, its stream's second frame; not the first frames
+    again = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
+    assert len(sides) == first["num_queries"]  # read once, then kept
+    assert [q["stream_top1"] for q in again["per_query"]] == [q["stream_top1"] for q in first["per_query"]]
+    assert [q["rerank_top1"] for q in first["per_query"]] == [q["rerank_top1"] for q in in_full["per_query"]]
 
 
 def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):

@@ -36,6 +36,19 @@ def load_image(path: str | Path) -> np.ndarray:
     return _decode(path, path)
 
 
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image file as stored, from its header (the pixels are not decoded).
+
+    Raises:
+        ImageLoadError: a missing or non-image file.
+    """
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except (OSError, UnidentifiedImageError) as error:
+        raise ImageLoadError(f"{path}: not a readable image ({error}); remove it or convert it to JPEG/PNG") from error
+
+
 def decode_image(data: bytes, name: str = "upload") -> np.ndarray:
     """:func:`load_image` for an encoded image in memory (an upload); messages name it ``name``."""
     return _decode(io.BytesIO(data), name)

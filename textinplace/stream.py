@@ -23,7 +23,8 @@ are not). With ``read_policy="every"`` only every n-th frame is read; with ``"be
 only while the belief is unsure, the frame's VPR disagrees with it, or ``read_every`` frames have gone
 unread; with ``"map"`` only where the frame's nearest map images show a text the re-ranking uses
 (:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first are read
-coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side); with
+coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side; with
+``read_coarse_frames="upscaled"`` only the frames the detector enlarges); with
 ``read_carry`` a read frame takes over the lines of the last read frame that it shows again instead of
 reading them (:mod:`textinplace.text.carry`); ``read_interval_s`` reads no frame within that many
 seconds of the last read one, whatever the camera's frame rate.
@@ -293,11 +294,6 @@ class Stream:
     def __init__(self, localizer: Localizer, config: StreamConfig | None = None):
         self.localizer = localizer
         config = config or localizer.stream_config
-        side = localizer.extractor.model.det_side
-        if config.read_coarse_side >= side:
-            raise ValueError(
-                f"stream read_coarse_side {config.read_coarse_side}: expected under the map's detector side {side}"
-            )
         with localizer.lock:  # the records the fusion's rows are of, for renumbering after a removal
             self._records = localizer.records
             self.fusion = StreamFusion(localizer.reranker, localizer.floor_view, config)
@@ -352,9 +348,9 @@ class Stream:
             read, deferred = known, False
         if deferred and config.read_ahead == "decide" and not config.read_carry:
             read, deferred = self.fusion.wants_text(None, timestamp), False  # decided: both branches side by side
-        coarse = config.read_coarse_side if self.fusion.memory else 0  # a first frame is read in full
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
+            coarse = self._coarse_side(image)
             if deferred and self.fusion.starts_read(timestamp):
                 started = self.localizer.extractor.start_read(image, coarse)  # beside the VPR branch
             extraction = (
@@ -394,6 +390,14 @@ class Stream:
                 seconds,
                 fused.support,
             )
+
+    def _coarse_side(self, image: np.ndarray | None) -> int:
+        """The side an (H, W, 3) frame is read coarse to fine from (0: in full; a stream's first frame is,
+        and so is a frame not given as an image): :meth:`~textinplace.config.StreamConfig.coarse_side_for`."""
+        if image is None or not self.fusion.memory:
+            return 0
+        side = self.localizer.extractor.model.det_side
+        return self.fusion.config.coarse_side_for((image.shape[1], image.shape[0]), side)
 
     def _read(
         self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: StartedRead | None = None

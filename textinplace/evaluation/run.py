@@ -8,14 +8,17 @@ another VPR head (aggregator, checkpoint) takes the texts over from a cached map
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from textinplace.api import (
+    Extraction,
     Extractor,
     FloorView,
     Reranker,
@@ -25,9 +28,11 @@ from textinplace.api import (
     known_extractions,
     rank_one_frame,
 )
+from textinplace.atomic import write_atomically
 from textinplace.config import Config, cache_dir
-from textinplace.datasets.layout import load_eval_dataset, parse_pose, read_streams
+from textinplace.datasets.layout import StreamFrames, load_eval_dataset, parse_pose, read_streams
 from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
+from textinplace.images import image_size, load_image
 from textinplace.mapindex import index_label
 from textinplace.mapstore import DB_FILE, MapStore, indexed_copy
 from textinplace.stream import StreamFusion
@@ -70,7 +75,9 @@ def evaluate(
     stream reads them when not as the map was read (coarse to fine, ``StreamConfig.read_coarse_side``);
     a key (query key, frame key) gives that query's stream its own reading of the frame (carried lines,
     which depend on the frames before it, ``StreamConfig.read_carry``);
-    the stream rows use them, the single-frame rows keep the cached texts.
+    the stream rows use them, the single-frame rows keep the cached texts. None, with
+    ``read_coarse_side``: the frames a stream reads coarse to fine are read so here
+    (:func:`coarse_stream_texts`, cached).
 
     ``stream_heights``: every frame of a stream (the query included) gives the camera's height, as a
     robot with an odometry height or a barometer knows it, made from the frame's true floor:
@@ -144,6 +151,11 @@ def evaluate(
         row = position[side][key]
         return descriptors[side][row], records[side][row].texts
 
+    reread = stream_texts or {}
+    if stream and stream_texts is None and config.stream.read_coarse_side:  # as a Stream reads them
+        paths = {(side, e.key): e.path for side, side_entries in entries.items() for e in side_entries}
+        reread = coarse_stream_texts(streams, paths, config, cache, networks, progress)
+
     stream_excluded = []
     for q, key in enumerate(query_keys):
         frames = streams[key].frames if key in streams else ()
@@ -208,7 +220,7 @@ def evaluate(
                 reranker.without(stream_excluded[q]),
                 view,
                 config,
-                stream_texts or {},
+                reread,
                 stream_heights,
             )
             fusion_s.append(fields.pop("fusion_s"))
@@ -276,6 +288,41 @@ def evaluate(
         "latency_ms": latency,
         "per_query": per_query,
     }
+
+
+def coarse_stream_texts(
+    streams: Mapping[str, StreamFrames],
+    paths: Mapping[tuple[str, str], Path],
+    config: Config,
+    cache: Path,
+    networks,
+    progress: bool = False,
+) -> dict[str, list[TextBox]]:
+    """Key -> the texts of every frame a stream reads coarse to fine, as :class:`~textinplace.stream.Stream`
+    reads it: a frame after its stream's first (the query included) whose size
+    :meth:`~textinplace.config.StreamConfig.coarse_side_for` sends to a coarse pass. Read once and kept by
+    image in ``cache/coarse-FINGERPRINT.json`` (written whole each time, so a stopped run resumes).
+
+    ``streams``: query key -> its frames (:func:`~textinplace.datasets.layout.read_streams`); ``paths``: (side,
+    key) -> image file of every frame and query; ``networks``: () -> the :class:`Extractor` to read with.
+    """
+    later = {("queries", q) for q, s in streams.items() if s.frames}
+    later |= {frame for s in streams.values() for frame in s.frames[1:]}
+    detector_side = config.model.det_side
+    wanted = {f: config.stream.coarse_side_for(image_size(paths[f]), detector_side) for f in sorted(later)}
+    wanted = {frame: coarse for frame, coarse in wanted.items() if coarse}
+    if not wanted:
+        return {}
+    file = cache / f"coarse-{config.model.fingerprint()}.json"
+    done = json.loads(file.read_text()) if file.is_file() else {}
+    name = {frame: f"{coarse}/{frame[0]}/{frame[1]}" for frame, coarse in wanted.items()}
+    todo = [frame for frame in wanted if name[frame] not in done]
+    for count, frame in enumerate(tqdm(todo, desc="reading stream frames coarse", disable=not progress), start=1):
+        blank = Extraction(np.empty(0), [], {"sts": 0.0})
+        done[name[frame]] = [t.to_dict() for t in networks().read(load_image(paths[frame]), blank, wanted[frame]).texts]
+        if count % 100 == 0 or count == len(todo):
+            write_atomically(file, lambda tmp: Path(tmp).write_text(json.dumps(done)))
+    return {key: [TextBox.from_dict(t) for t in done[name[side, key]]] for side, key in wanted}
 
 
 def simulated_height(key: str, floor_height_m: float, error_m: float) -> float:
