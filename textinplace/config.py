@@ -367,7 +367,7 @@ class StreamConfig:
     read_confidence: float = 0.9
     read_every: int = 8
     read_neighbours: int = 5
-    read_coarse_side: int = 0
+    read_coarse_side: int = 320
     read_coarse_frames: ReadCoarseFramesName = "upscaled"
     read_carry: bool = False
     read_interval_s: float = 0.0
