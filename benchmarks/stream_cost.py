@@ -144,24 +144,27 @@ def cpu(call, *args, **kwargs):
 
 def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache: Path, extractors: dict) -> dict:
     """Runtime (:data:`RUNTIME_MODELS`) -> key -> {"vpr": CPU s, "read": {side: [CPU s, texts]}, "size":
-    [width, height]} for every frame, read in full and at each coarse side a policy of that runtime reads.
+    [width, height]} for every frame, read in full and at each coarse side a policy of that runtime reads it
+    at (:meth:`Policy.side`: none for a frame the detector does not enlarge, with ``upscaled``).
 
     Each frame is measured by every runtime in turn, so that a drift of the machine's speed during the run
     falls on all of them alike (the VPR branch, the same network under each, shows any left). Resumed from
     ``cache`` (onnxruntime's) and its ``-RUNTIME`` siblings.
     """
-    files, stages, sides = {}, {}, {}
+    files, stages = {}, {}
     for runtime in extractors:
-        sides[runtime] = sorted({FULL} | {p.stream.read_coarse_side for p in labelled.values() if p.runtime == runtime})
         files[runtime] = cache if runtime == "onnxruntime" else cache.with_name(f"{cache.stem}-{runtime}.json")
         stages[runtime] = json.loads(files[runtime].read_text()) if files[runtime].is_file() else {}
         for key, entry in stages[runtime].items():
             if key in frames and "size" not in entry:  # a cache from before round 17
                 entry["size"] = list(image_size(frames[key]))
 
+    def sides(runtime: str, size: list[int]) -> list[int]:
+        return sorted({FULL} | {p.side(size, 1) for p in labelled.values() if p.runtime == runtime})
+
     def missing(runtime: str, key: str) -> bool:
         entry = stages[runtime].get(key)
-        return entry is None or any(str(side) not in entry["read"] for side in sides[runtime])
+        return entry is None or any(str(side) not in entry["read"] for side in sides(runtime, entry["size"]))
 
     todo = [key for key in frames if any(missing(runtime, key) for runtime in extractors)]
     for done, key in enumerate(todo, start=1):
@@ -172,7 +175,7 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
             extraction, vpr_s = cpu(extractor, image, read=False)
             size = [image.shape[1], image.shape[0]]
             entry = stages[runtime].setdefault(key, {"vpr": vpr_s, "read": {}, "size": size})
-            for side in sides[runtime]:
+            for side in sides(runtime, entry["size"]):
                 read, read_s = cpu(extractor.read, image, extraction, side)
                 entry["read"][str(side)] = [read_s, [t.to_dict() for t in read.texts]]
         if done % 50 == 0 or done == len(todo):
@@ -267,10 +270,12 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
     }
     texts, found = {}, {}  # (runtime, side) -> key -> texts; runtime -> side -> key -> keeps a digit text
     for runtime, measured in stages.items():
-        sides = {FULL} | {p.stream.read_coarse_side for p in labelled.values() if p.runtime == runtime}
+        sides = {int(side) for stage in measured.values() for side in stage["read"]}  # each where measured
         for side in sides:
             texts[runtime, side] = {
-                key: [TextBox.from_dict(t) for t in stage["read"][str(side)][1]] for key, stage in measured.items()
+                key: [TextBox.from_dict(t) for t in stage["read"][str(side)][1]]
+                for key, stage in measured.items()
+                if str(side) in stage["read"]
             }
         found[runtime] = {side: {k: has_digit(t) for k, t in texts[runtime, side].items()} for side in sides}
     digit = found["onnxruntime"][FULL]
