@@ -3,6 +3,7 @@ detector read coarse to fine."""
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -208,3 +209,19 @@ def test_a_cancelled_read_stops_inside_its_model_call_and_leaves_the_session_as_
     assert whole < time.perf_counter() - start  # it stopped before a whole call's time
     with cancellable(cancel), pytest.raises(ReadCancelled):  # once cancelled, a later call does not start
         run_model(model, feeds)
+
+
+def test_a_cancel_as_its_call_ends_is_over_before_the_next_call_starts():
+    cancel, stopping, order = Cancel(), threading.Event(), []
+
+    def stop() -> None:  # a runtime's stop that takes a while, reached as the call ends
+        stopping.set()
+        time.sleep(0.2)
+        order.append("stopped")
+
+    with ThreadPoolExecutor(1) as thread:
+        with pytest.raises(ReadCancelled), cancel.running(stop):  # given up, though it had run to its end
+            thread.submit(cancel.cancel)
+            assert stopping.wait(5)
+        order.append("next call")  # the session's next user: the stop must not reach it
+    assert order == ["stopped", "next call"]

@@ -93,11 +93,10 @@ class Cancel:
         self.cancelled = False
 
     def cancel(self) -> None:
-        with self._lock:
+        with self._lock:  # stopped under the lock: once a call is over, its stop cannot reach its next user
             self.cancelled = True
-            stop = self._stop
-        if stop is not None:
-            stop()
+            if self._stop is not None:
+                self._stop()
 
     def check(self) -> None:
         """Raises :class:`ReadCancelled` once cancelled."""
@@ -201,7 +200,8 @@ class OpenVINOSession:
                     request.wait()
             return [request.get_output_tensor(i).data.copy() for i in range(self._outputs)]  # out of the request
         finally:
-            self._free.put(request)
+            if cancel is None or not cancel.cancelled:  # one a cancel may have stopped is not handed on
+                self._free.put(request)
 
 
 class SessionInput(NamedTuple):
