@@ -15,8 +15,9 @@ query through ``evaluate(stream=True)`` with leave-out evidence, in the split an
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
 the IE Tower tune floors' walks too (their frames are dev's), where the ``map`` gate's settings were
 chosen; with --whole-walks also every query's walk so far (a robot's stream: IE Tower's 17 frames on
-average), where a stream's first frame, always read in full, weighs less. Every frame read with carried
-lines (``StreamConfig.read_carry``: a plate seen in the last read frame is taken over, not read again)
+average), where a stream's first frame (read in full but with ``read_coarse_first``) weighs less.
+Every frame read with carried lines (``StreamConfig.read_carry``: a plate seen in the last read frame is
+taken over, not read again)
 depends on the frames before it in its stream, so that policy reads each stream in order (cached per
 query; 4-frame streams and rendered walks, not whole walks). Per policy: stream R@1, the
 share of frames read, the frames whose full read keeps a digit text that the policy skipped or read
@@ -75,17 +76,18 @@ class Policy(NamedTuple):
 
     def side(self, size: tuple[int, int], position: int) -> int:
         """The side a frame of ``size`` (width, height) at ``position`` in its stream is read from
-        (:data:`FULL`: in full, as a stream's first frame always is)."""
+        (:data:`FULL`: in full, as a stream's first frame is unless ``read_coarse_first``)."""
         detector_side = RUNTIME_MODELS[self.runtime].det_side
-        return FULL if position == 0 else self.stream.coarse_side_for(size, detector_side) or FULL
+        return self.stream.coarse_side_for(size, detector_side, first=position == 0) or FULL
 
 
 def policies(coarse_sides: list[int]) -> dict[str, Policy]:
     """Label -> policy: reading every frame in full (round 9's default) first, the ``map`` gate (round 10's
     default) next, then the gate's settings around it and the other policies, each with the detector on
     onnxruntime; last reading every frame and the gate (the default) with the detector on OpenVINO, and
-    the gate reading the frames the detector enlarges coarse to fine at each coarse side."""
-    base = replace(StreamConfig(), read_coarse_side=0)
+    the gate reading the frames the detector enlarges coarse to fine at each coarse side (after a stream's
+    first frame, round 17's default, and from its first)."""
+    base = replace(StreamConfig(), read_coarse_side=0, read_coarse_first=False)  # coarse rows: after the first
     always = replace(base, read_policy="always")
     out = {"always, in full (round 9)": Policy(always, runtime="onnxruntime")}
     out[f"map gate (top {base.read_neighbours}, every {base.read_every}; round 10's default)"] = Policy(base)
@@ -117,7 +119,9 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
     out[f"map gate, started ahead, {OPENVINO_REC}"] = Policy(replace(base, read_ahead="start"), runtime="openvino+rec")
     for side in coarse_sides:
         enlarged = replace(base, read_coarse_side=side, read_coarse_frames="upscaled")
-        out[f"map gate, {OPENVINO}, coarse {side} where enlarged"] = Policy(enlarged, runtime="openvino")
+        label = f"map gate, {OPENVINO}, coarse {side} where enlarged"
+        out[f"{label} after the first frame"] = Policy(enlarged, runtime="openvino")  # round 17's default
+        out[label] = Policy(replace(enlarged, read_coarse_first=True), runtime="openvino")
     default = StreamConfig(), ModelConfig()
     return {
         label + (" (the default)" if (p.stream, RUNTIME_MODELS[p.runtime]) == default else ""): p
@@ -148,8 +152,8 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
     at (:meth:`Policy.side`: none for a frame the detector does not enlarge, with ``upscaled``).
 
     Each frame is measured by every runtime in turn, so that a drift of the machine's speed during the run
-    falls on all of them alike (the VPR branch, the same network under each, shows any left). Resumed from
-    ``cache`` (onnxruntime's) and its ``-RUNTIME`` siblings.
+    falls on all of them alike (the VPR branch runs on the detector's runtime too: the ``ppocr`` backbone is
+    the detector's). Resumed from ``cache`` (onnxruntime's) and its ``-RUNTIME`` siblings.
     """
     files, stages = {}, {}
     for runtime in extractors:
@@ -256,6 +260,21 @@ def cost(
     }
 
 
+def stage_means(stages: dict[str, dict]) -> dict[str, dict[str, float]]:
+    """Runtime -> stage -> mean CPU ms over the frames of ``stages`` (:func:`measure_runtimes`): the VPR
+    branch (on the runtime's detector backbone) and the read at each side measured (``in full``, ``coarse
+    N``)."""
+    means = {}
+    for runtime, by_key in stages.items():
+        means[runtime] = {"VPR": round(1000 * float(np.mean([s["vpr"] for s in by_key.values()])), 1)}
+        for side in sorted({int(side) for s in by_key.values() for side in s["read"]}):
+            times = [s["read"][str(side)][0] for s in by_key.values() if str(side) in s["read"]]
+            means[runtime]["read " + ("in full" if side == FULL else f"coarse {side}")] = round(
+                1000 * float(np.mean(times)), 1
+            )
+    return means
+
+
 def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carried=None) -> list[dict]:
     """Every policy on one set, each protocol: R@1 and cost; ``stages``: runtime -> :func:`measure`'s
     stages (the policies of a runtime not measured are left out); the carrying policies only with
@@ -279,6 +298,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
             }
         found[runtime] = {side: {k: has_digit(t) for k, t in texts[runtime, side].items()} for side in sides}
     digit = found["onnxruntime"][FULL]
+    measured = stage_means(stages)
     for label, policy in labelled.items():
         stream, runtime = policy
         if (stream.read_carry and carried is None) or runtime not in stages:
@@ -312,6 +332,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
                     "queries": len(correct),
                     "stream_R@1": round(100 * float(np.mean(correct)), 2),
                     "stream_correct": int(sum(correct)),
+                    "stage_ms": measured,
                     **cost(
                         result,
                         stages[runtime],
@@ -424,7 +445,7 @@ def main() -> None:
                 r["stream_correct"] - base["stream_correct"],
                 r["cpu_ms_mean"],
                 r["cpu_ms_p95"],
-                round(r["cpu_ms_mean"] / base["cpu_ms_mean"], 2),
+                round(r["cpu_ms_mean"] / base["cpu_ms_mean"], 3),
                 r["read_share"],
                 f"{r['digit_frames_lost']} of {r['digit_frames']}",
             ]
@@ -432,9 +453,19 @@ def main() -> None:
     header = ["set", "protocol", "policy", "queries", "stream R@1", "queries vs always", "CPU ms/frame"]
     header += ["p95 ms", "x always", "frames read", "digit-text frames skipped or lost"]
     load = os.getloadavg()
+    means = {r["set"]: r["stage_ms"] for r in runs}
+    stages = "; ".join(
+        f"{name}: "
+        + ", ".join(
+            f"{runtime} " + ", ".join(f"{stage} {ms}" for stage, ms in by.items()) for runtime, by in by_runtime.items()
+        )
+        for name, by_runtime in means.items()
+    )
     note = (
-        f"\n\nOne thread, process CPU time per stage (VPR branch + the read a policy runs + fusion); "
-        f"load average at the end {load[0]:.1f}. `{command()}`"
+        f"\n\nOne thread, process CPU time per stage (VPR branch + the read a policy runs + fusion), each frame "
+        f"measured by every runtime in turn. Mean ms per stage over each set's frames, by runtime (the VPR branch "
+        f"runs on the detector's runtime: the ppocr backbone is the detector's): {stages}. "
+        f"Load average at the end {load[0]:.1f}. `{command()}`"
     )
     payload = {"runs": runs, "load_average": load, "command": command()}
     write(args.name, payload, markdown_table(header, rows) + note)

@@ -35,8 +35,8 @@ Maps are the evaluation's cached maps
 SWEEP's settings (floor change rate, text memory, text half-life, how much one frame's VPR and texts
 may say), one at a time around the chosen point, on the tune floors' whole walks against the all-floor
 gallery (``--sweep-set tune-all``, since round 13; ``tune``: against the tune floors only, as before);
-both on the tune floors only. --floor-signs, --bare-number-min-score, --floor-numbering, --read-policy
-and --read-coarse-side set the rows' re-ranking and reading.
+both on the tune floors only. --floor-signs, --bare-number-min-score, --floor-numbering, --read-policy,
+--read-coarse-side and --read-coarse-first set the rows' re-ranking and reading.
 """
 
 from __future__ import annotations
@@ -301,6 +301,12 @@ def main() -> None:
     parser.add_argument(
         "--read-coarse-side", type=int, default=StreamConfig().read_coarse_side, help="StreamConfig.read_coarse_side"
     )
+    parser.add_argument(
+        "--read-coarse-first",
+        type=int,
+        default=int(StreamConfig().read_coarse_first),
+        help="StreamConfig.read_coarse_first (0: off, 1: on)",
+    )
     parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
     parser.add_argument(
         "--bare-number-min-score", type=float, default=RerankConfig().bare_number_min_score, help="0: as any text"
@@ -331,6 +337,7 @@ def main() -> None:
         read_policy=args.read_policy,
         read_ahead=args.read_ahead,
         read_coarse_side=args.read_coarse_side,
+        read_coarse_first=bool(args.read_coarse_first),
     )
     rerank = RerankConfig(
         floor_numbering=args.floor_numbering,

@@ -119,6 +119,9 @@ def test_the_coarse_pass_is_for_the_frames_the_detector_enlarges():
     assert StreamConfig().coarse_side_for((640, 480), 960) == StreamConfig().read_coarse_side
     assert replace(config, read_coarse_side=0).coarse_side_for((640, 480), 960) == 0
     assert config.coarse_side_for((320, 240), 480) == 0  # no pass under a 480 px detector's own
+    assert config.coarse_side_for((640, 480), 960, first=True) == 480  # a stream's first frame too (the default)
+    assert replace(config, read_coarse_first=False).coarse_side_for((640, 480), 960, first=True) == 0  # in full
+    assert config.coarse_side_for((1280, 720), 960, first=True) == 0
     with pytest.raises(ValueError, match="read_coarse_frames 'some'"):
         StreamConfig(read_coarse_frames="some")
 
@@ -397,16 +400,22 @@ def test_a_stream_reads_the_frames_the_detector_enlarges_coarse_to_fine(localize
     sides = []
     read_lines = TextSpotter.read_lines
     monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *args: sides.append(args[3]) or read_lines(self, *args))
-    stream = Stream(localizer, StreamConfig(read_coarse_side=320))  # read_coarse_frames="upscaled"
+    stream = Stream(localizer, StreamConfig(read_coarse_side=320, read_coarse_first=False))  # frames "upscaled"
     first = stream.push(draw_place(0, 2, jitter=6), 0.0)
     second = stream.push(draw_place(0, 2, jitter=3), 1.0)
     stream.push(draw_place(0, 2, jitter=3, size=(1280, 720)), 2.0)  # over the detector's 960 px: in full
     assert sides == [0, 320, 0]  # the first frame in full, the next (640 px) from a 320 px pass's regions
     assert "201" in first.query_texts and "201" in second.query_texts
-    everywhere = Stream(localizer, StreamConfig(read_coarse_side=320, read_coarse_frames="all"))
+    everywhere = Stream(
+        localizer, StreamConfig(read_coarse_side=320, read_coarse_frames="all", read_coarse_first=False)
+    )
     for t in range(2):
         everywhere.push(draw_place(0, 2, jitter=3, size=(1280, 720)), float(t))
     assert sides[3:] == [0, 320]
+    from_the_first = Stream(localizer, StreamConfig(read_coarse_side=320))  # read_coarse_first: the default
+    assert "201" in from_the_first.push(draw_place(0, 2, jitter=6), 0.0).query_texts
+    from_the_first.push(draw_place(0, 2, jitter=3, size=(1280, 720)), 1.0)
+    assert sides[5:] == [320, 0]  # the first frame coarse too; a frame the detector reduces still in full
 
 
 def test_a_carrying_stream_reads_a_plate_once_and_a_still_view_not_at_all(localizer, monkeypatch):
@@ -467,11 +476,13 @@ def without_plate(place: int, floor: int) -> np.ndarray:
 def test_an_empty_stream_answers_like_a_single_frame(localizer):
     frame = draw_place(1, 2, jitter=6)
     single = localizer.localize(frame)
-    streamed = Stream(localizer).push(frame, 0.0)
+    streamed = Stream(localizer, StreamConfig(read_coarse_first=False)).push(frame, 0.0)  # read as one frame is
     assert [c.key for c in streamed.candidates] == [c.key for c in single.candidates]
     assert streamed.floor == single.floor == 2
     assert streamed.floor_posterior == pytest.approx(single.floor_posterior)
     assert 0.0 <= single.confidence <= 1.0
+    coarse = Stream(localizer).push(frame, 0.0)  # the default: a 640 px first frame read coarse to fine
+    assert coarse.query_texts == single.query_texts and coarse.candidates[0].key == single.candidates[0].key
 
 
 def test_a_stream_keeps_the_floor_it_read_and_skips_bad_frames(localizer, tmp_path):
@@ -588,13 +599,23 @@ def test_eval_stream_reads_coarse_to_fine_where_a_stream_would_and_keeps_what_it
     sides = []
     read_lines = TextSpotter.read_lines
     monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *args: sides.append(args[3]) or read_lines(self, *args))
-    config = Config(model, stream=StreamConfig(read_coarse_side=320))
+    config = Config(model, stream=StreamConfig(read_coarse_side=320, read_coarse_first=False))
     first = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
     assert sides == [320] * first["num_queries"]  # each query, its stream's second frame; not the first frames
     again = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
     assert len(sides) == first["num_queries"]  # read once, then kept
     assert [q["stream_top1"] for q in again["per_query"]] == [q["stream_top1"] for q in first["per_query"]]
     assert [q["rerank_top1"] for q in first["per_query"]] == [q["rerank_top1"] for q in in_full["per_query"]]
+    first_too = evaluate(
+        stream_dataset,
+        replace(config, stream=replace(config.stream, read_coarse_first=True)),
+        recall_values=(1,),
+        progress=False,
+        stream=True,
+    )
+    assert len(sides) == 2 * first["num_queries"]  # now each stream's first frame too, the queries kept
+    assert all(q["stream_floor_texts"][0][0] for q in first_too["per_query"])  # its plate read coarse to fine
+    assert [q["rerank_top1"] for q in first_too["per_query"]] == [q["rerank_top1"] for q in in_full["per_query"]]
 
 
 def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):

@@ -321,13 +321,17 @@ class StreamConfig:
             ``map-belief``: only when both would read it (the map shows a number near and the belief is
             unsure or disagrees with the frame's VPR top-1), at least every ``read_every``-th frame.
         read_confidence: with ``belief``, the belief at or above which a frame may go unread.
-        read_coarse_side: 0, or a stream reads its frames after the first coarse to fine: a detector pass
-            at this side finds the text regions and the model's detector side reads only them (the map
-            and single frames are read as the model says; a side not under the detector's: in full).
+        read_coarse_side: 0, or a stream reads its frames coarse to fine (its first: ``read_coarse_first``):
+            a detector pass at this side finds the text regions and the model's detector side reads only
+            them (the map and single frames are read as the model says; a side not under the detector's:
+            in full).
         read_coarse_frames: which of those frames: ``upscaled``, only a frame the detector enlarges (its
             longer side under the detector's; a 640x480 camera's at 960: the coarse pass sees it at close
             to its own resolution), while a frame it keeps or reduces is read in full (its small plates
             would be lost in a pass at a fraction of its pixels), or ``all`` (:meth:`coarse_side_for`).
+        read_coarse_first: a stream's first frame is read coarse to fine too (where ``read_coarse_frames``
+            sends its size; round 18); off, it is read in full, so that a stream's first answer is exactly the
+            single frame's.
         read_carry: a read frame takes over the lines of the stream's last read frame that it shows again
             (tracked by optical flow, :mod:`textinplace.text.carry`) instead of reading them again, and a
             frame whose whole view has not moved is not read at all: its lines are the last read frame's.
@@ -369,6 +373,7 @@ class StreamConfig:
     read_neighbours: int = 5
     read_coarse_side: int = 320
     read_coarse_frames: ReadCoarseFramesName = "upscaled"
+    read_coarse_first: bool = True
     read_carry: bool = False
     read_interval_s: float = 0.0
     read_ahead: ReadAheadName = "off"
@@ -403,12 +408,13 @@ class StreamConfig:
             choices = ", ".join(get_args(ReadCoarseFramesName))
             raise ValueError(f"stream read_coarse_frames {self.read_coarse_frames!r}: choose one of {choices}")
 
-    def coarse_side_for(self, frame_size: tuple[int, int], detector_side: int) -> int:
-        """The coarse pass's side for a stream frame after its first, of ``frame_size`` (width, height)
-        pixels, under a detector of ``detector_side`` (``ModelConfig.det_side``): ``read_coarse_side``, or 0
-        (read in full) where ``read_coarse_frames`` keeps the frame out (``upscaled``: its longer side not
-        under the detector's) and where the detector's side is no larger than the coarse pass's."""
-        if not 0 < self.read_coarse_side < detector_side:
+    def coarse_side_for(self, frame_size: tuple[int, int], detector_side: int, first: bool = False) -> int:
+        """The coarse pass's side for a stream frame of ``frame_size`` (width, height) pixels under a
+        detector of ``detector_side`` (``ModelConfig.det_side``; ``first``: the stream's first frame):
+        ``read_coarse_side``, or 0 (read in full) for a first frame without ``read_coarse_first``, where
+        ``read_coarse_frames`` keeps the frame out (``upscaled``: its longer side not under the detector's)
+        and where the detector's side is no larger than the coarse pass's."""
+        if not 0 < self.read_coarse_side < detector_side or (first and not self.read_coarse_first):
             return 0
         if self.read_coarse_frames == "upscaled" and max(frame_size) >= detector_side:
             return 0

@@ -22,9 +22,10 @@ texts that tell a floor in this map are carried ("0" misread on texture, "EXIT 2
 are not). With ``read_policy="every"`` only every n-th frame is read; with ``"belief"`` a frame is read
 only while the belief is unsure, the frame's VPR disagrees with it, or ``read_every`` frames have gone
 unread; with ``"map"`` only where the frame's nearest map images show a text the re-ranking uses
-(:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first are read
-coarse to fine (a cheap pass finds the text regions, only they are read at the detector's side; with
-``read_coarse_frames="upscaled"`` only the frames the detector enlarges); with
+(:meth:`StreamFusion.wants_text`). With ``read_coarse_side`` the frames after the first (with
+``read_coarse_first`` the first too) are read coarse to fine (a cheap pass finds the text regions, only
+they are read at the detector's side; with ``read_coarse_frames="upscaled"`` only the frames the detector
+enlarges); with
 ``read_carry`` a read frame takes over the lines of the last read frame that it shows again instead of
 reading them (:mod:`textinplace.text.carry`); ``read_interval_s`` reads no frame within that many
 seconds of the last read one, whatever the camera's frame rate.
@@ -392,12 +393,12 @@ class Stream:
             )
 
     def _coarse_side(self, image: np.ndarray | None) -> int:
-        """The side an (H, W, 3) frame is read coarse to fine from (0: in full; a stream's first frame is,
-        and so is a frame not given as an image): :meth:`~textinplace.config.StreamConfig.coarse_side_for`."""
-        if image is None or not self.fusion.memory:
+        """The side an (H, W, 3) frame is read coarse to fine from (0: in full, as a frame not given as an
+        image is): :meth:`~textinplace.config.StreamConfig.coarse_side_for`."""
+        if image is None:
             return 0
-        side = self.localizer.extractor.model.det_side
-        return self.fusion.config.coarse_side_for((image.shape[1], image.shape[0]), side)
+        side, first = self.localizer.extractor.model.det_side, not self.fusion.memory
+        return self.fusion.config.coarse_side_for((image.shape[1], image.shape[0]), side, first)
 
     def _read(
         self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: StartedRead | None = None

@@ -299,15 +299,16 @@ def coarse_stream_texts(
     progress: bool = False,
 ) -> dict[str, list[TextBox]]:
     """Key -> the texts of every frame a stream reads coarse to fine, as :class:`~textinplace.stream.Stream`
-    reads it: a frame after its stream's first (the query included) whose size
+    reads it: a frame after its stream's first (the query included; with ``read_coarse_first`` the first too) whose size
     :meth:`~textinplace.config.StreamConfig.coarse_side_for` sends to a coarse pass. Read once and kept by
     image in ``cache/coarse-FINGERPRINT.json`` (written whole each time, so a stopped run resumes).
 
     ``streams``: query key -> its frames (:func:`~textinplace.datasets.layout.read_streams`); ``paths``: (side,
     key) -> image file of every frame and query; ``networks``: () -> the :class:`Extractor` to read with.
     """
-    later = {("queries", q) for q, s in streams.items() if s.frames}
-    later |= {frame for s in streams.values() for frame in s.frames[1:]}
+    first = not config.stream.read_coarse_first
+    later = {("queries", q) for q, s in streams.items() if s.frames or not first}
+    later |= {frame for s in streams.values() for frame in s.frames[first:]}
     detector_side = config.model.det_side
     wanted = {f: config.stream.coarse_side_for(image_size(paths[f]), detector_side) for f in sorted(later)}
     wanted = {frame: coarse for frame, coarse in wanted.items() if coarse}
@@ -336,8 +337,9 @@ def simulated_height(key: str, floor_height_m: float, error_m: float) -> float:
 
 def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread, heights=False):
     """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion` over
-    ``reranker`` (the map's, without the stream's left-out images); the frames after the first with
-    their texts in ``reread`` where they are there (keyed by (query key, frame key), else by frame key);
+    ``reranker`` (the map's, without the stream's left-out images); the frames after the first (with
+    ``read_coarse_first`` the first too) with their texts in ``reread`` where they are there (keyed by
+    (query key, frame key), else by frame key);
     with ``heights``, each with its :func:`simulated_height`.
 
     Returns (the query's fused ranking (K,), its single-frame re-ranked ranking (K,) under the same
@@ -352,7 +354,11 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
     vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
-    streamed = [texts[0], *(reread.get((key, k), reread.get(k, t)) for (_, k, _), t in zip(items[1:], texts[1:]))]
+    first_read = config.stream.read_coarse_first  # else the first frame's texts are the map's reading
+    streamed = [
+        reread.get((key, k), reread.get(k, t)) if position or first_read else t
+        for position, ((_, k, _), t) in enumerate(zip(items, texts))
+    ]
     retrievals = retrieve(np.stack(vectors), [leave_out] * len(items))
     posteriors, seconds = [], 0.0
     reads, starts, floor_texts = [], [], []  # what the read policy reads (a frame it leaves unread gives no text)
