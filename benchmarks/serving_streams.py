@@ -13,7 +13,9 @@ that no frame is answered with itself and the gate cannot look up the frame's ow
 and load: answers per second (frames / wall time of the whole sequence), the latency per frame (p50,
 p95), the service process's CPU per frame, the frames read, the queries' floor R@1 and the queries whose
 answer differs from reading every frame on the quiet machine. The service runs with one worker and one
-thread (``TEXTINPLACE_THREADS=1``); the busy process is ``python -c "while True: pass"``.
+thread (``TEXTINPLACE_THREADS=1``); the busy process is ``python -c "while True: pass"``. On the quiet
+machine each policy also pushes the same frames to a :class:`~textinplace.stream.Stream` in this process
+("in process (no HTTP)", since round 18): the service's own cost per frame is the difference.
 """
 
 from __future__ import annotations
@@ -36,10 +38,12 @@ from common import WORK, arguments, command, markdown_table, write
 from serving import load_average, start_service
 from streams import IE_SETS, WINDOW, ie_tower_sets
 
-from textinplace.api import build_map
+from textinplace.api import Localizer, build_map
 from textinplace.config import RUNTIMES, ModelConfig, StreamConfig
 from textinplace.datasets.layout import parse_pose, read_streams
+from textinplace.images import load_image
 from textinplace.mapstore import MapStore
+from textinplace.stream import Stream
 
 TEXTINPLACE = Path(sys.executable).with_name("textinplace")
 
@@ -90,6 +94,38 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of process ``pid`` so far (/proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def push_walks(map_dir: Path, dataset: Path, walks, stream: StreamConfig) -> dict:
+    """The same frames pushed to one :class:`~textinplace.stream.Stream` per walk in this process (no HTTP,
+    no upload to decode from memory: each frame read from its file): what the service adds shows as the
+    difference. Timings as :func:`post_walks` (CPU: this process's)."""
+    localizer = Localizer(map_dir, stream=stream)
+    localizer.localize(load_image(dataset / walks[0][1][0][0]))  # warm, as the service's first request
+    latencies, read, answers = [], 0, {}
+    cpu_before, began = time.process_time(), time.perf_counter()
+    for _, timed in walks:
+        pushed = Stream(localizer)
+        for key, timestamp in timed:
+            start_s = time.perf_counter()
+            answer = pushed.push(dataset / key, timestamp)
+            latencies.append(time.perf_counter() - start_s)
+            read += answer.seconds.get("sts", 0.0) > 0
+            if key.startswith("queries/"):
+                answers[key.split("/", 1)[1]] = answer.floor
+    wall, cpu = time.perf_counter() - began, time.process_time() - cpu_before
+    localizer.store.close()
+    frames = len(latencies)
+    ms = 1000 * np.array(latencies)
+    return {
+        "frames": frames,
+        "answers_per_s": round(frames / wall, 2),
+        "p50_ms": round(float(np.percentile(ms, 50)), 1),
+        "p95_ms": round(float(np.percentile(ms, 95)), 1),
+        "cpu_ms_per_frame": round(1000 * cpu / frames, 1),
+        "frames_read": read,
+        "answers": answers,
+    }
 
 
 def post_walks(url: str, dataset: Path, walks, pid: int) -> dict:
@@ -162,13 +198,32 @@ def main() -> None:
             process.wait(60)
             if spinner is not None:
                 spinner.kill()
-        phases.append({"policy": policy, "runtime": runtime, "busy": busy, "load_average": load, **result})
+        phases.append(
+            {"policy": policy, "runtime": runtime, "busy": busy, "where": "service", "load_average": load, **result}
+        )
         print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
+        if not busy:  # the same frames without the service: what it adds
+            stream = StreamConfig(read_policy=name, read_ahead=ahead or "off")
+            load, result = load_average(), push_walks(maps[runtime][0], dataset, walks, stream)
+            phases.append(
+                {
+                    "policy": policy,
+                    "runtime": runtime,
+                    "busy": busy,
+                    "where": "in process",
+                    "load_average": load,
+                    **result,
+                }
+            )
+            print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
     base = phases[0]
     rows = []
     for phase in phases:
         idle = next(
-            p for p in phases if (p["policy"], p["runtime"], p["busy"]) == (phase["policy"], phase["runtime"], False)
+            p
+            for p in phases
+            if (p["policy"], p["runtime"], p["where"], p["busy"])
+            == (phase["policy"], phase["runtime"], phase["where"], False)
         )
         correct = sum(phase["answers"][q] == truth[q] for q in truth)
         differ = sum(phase["answers"][q] != base["answers"][q] for q in truth)
@@ -176,7 +231,8 @@ def main() -> None:
             [
                 phase["policy"],
                 phase["runtime"],
-                "one busy process" if phase["busy"] else "quiet",
+                ("one busy process" if phase["busy"] else "quiet")
+                + (", in process (no HTTP)" if phase["where"] == "in process" else ""),
                 phase["frames"],
                 phase["answers_per_s"],
                 round(phase["answers_per_s"] / base["answers_per_s"], 2),
