@@ -10,12 +10,15 @@ The walks are IE Tower dev's 4-frame streams and their queries, one per video (a
 served map is the dev gallery without every image those walks' frames may not retrieve (each frame's
 +-5 window of its own video, the frames themselves): what a robot's map of the other places holds, so
 that no frame is answered with itself and the gate cannot look up the frame's own reading. Per policy
-and load: answers per second (frames / wall time of the whole sequence), the latency per frame (p50,
+and load: answers per second, the latency per frame (p50,
 p95), the service process's CPU per frame, the frames read, the queries' floor R@1 and the queries whose
 answer differs from reading every frame on the quiet machine. The service runs with one worker and one
 thread (``TEXTINPLACE_THREADS=1``); the busy process is ``python -c "while True: pass"``. On the quiet
-machine each policy also pushes the same frames to a :class:`~textinplace.stream.Stream` in this process
-("in process (no HTTP)", since round 18): the service's own cost per frame is the difference.
+machine each frame is also pushed, right after the service answered it, to a
+:class:`~textinplace.stream.Stream` in this process ("in process (no HTTP)", since round 18): the
+service's own cost per frame is the difference. Answers per second: the frames over the seconds they
+took (since round 18; before, over the whole sequence's wall time, which the client's own work between
+requests added to).
 """
 
 from __future__ import annotations
@@ -96,46 +99,48 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def push_walks(map_dir: Path, dataset: Path, walks, stream: StreamConfig) -> dict:
-    """The same frames pushed to one :class:`~textinplace.stream.Stream` per walk in this process (no HTTP,
-    no upload to decode from memory: each frame read from its file): what the service adds shows as the
-    difference. Timings as :func:`post_walks` (CPU: this process's)."""
-    localizer = Localizer(map_dir, stream=stream)
-    localizer.localize(load_image(dataset / walks[0][1][0][0]))  # warm, as the service's first request
-    latencies, read, answers = [], 0, {}
-    cpu_before, began = time.process_time(), time.perf_counter()
-    for _, timed in walks:
-        pushed = Stream(localizer)
-        for key, timestamp in timed:
-            start_s = time.perf_counter()
-            answer = pushed.push(dataset / key, timestamp)
-            latencies.append(time.perf_counter() - start_s)
-            read += answer.seconds.get("sts", 0.0) > 0
-            if key.startswith("queries/"):
-                answers[key.split("/", 1)[1]] = answer.floor
-    wall, cpu = time.perf_counter() - began, time.process_time() - cpu_before
-    localizer.store.close()
-    frames = len(latencies)
-    ms = 1000 * np.array(latencies)
-    return {
-        "frames": frames,
-        "answers_per_s": round(frames / wall, 2),
-        "p50_ms": round(float(np.percentile(ms, 50)), 1),
-        "p95_ms": round(float(np.percentile(ms, 95)), 1),
-        "cpu_ms_per_frame": round(1000 * cpu / frames, 1),
-        "frames_read": read,
-        "answers": answers,
-    }
+class Timing:
+    """One way of answering a sequence of frames: per frame its seconds and whether it read, and the CPU
+    seconds its process spent on them."""
+
+    def __init__(self):
+        self.latencies, self.cpu_s, self.read, self.answers = [], 0.0, 0, {}
+
+    def add(self, key: str, seconds: float, read: bool, floor: int) -> None:
+        self.latencies.append(seconds)
+        self.read += read
+        if key.startswith("queries/"):
+            self.answers[key.split("/", 1)[1]] = floor
+
+    def summary(self) -> dict:
+        """Answers per second (frames / their seconds), latency p50 / p95, CPU ms a frame, frames read, the
+        queries' answered floors."""
+        ms, frames = 1000 * np.array(self.latencies), len(self.latencies)
+        return {
+            "frames": frames,
+            "answers_per_s": round(frames / sum(self.latencies), 2),
+            "p50_ms": round(float(np.percentile(ms, 50)), 1),
+            "p95_ms": round(float(np.percentile(ms, 95)), 1),
+            "cpu_ms_per_frame": round(1000 * self.cpu_s / frames, 1),
+            "frames_read": self.read,
+            "answers": self.answers,
+        }
 
 
-def post_walks(url: str, dataset: Path, walks, pid: int) -> dict:
-    """Every walk's frames in order, one stream each, from one client: timings, reads and query answers."""
-    latencies, read, answers = [], 0, {}
+def post_walks(url: str, dataset: Path, walks, pid: int, local: Localizer | None = None) -> tuple[dict, dict | None]:
+    """Every walk's frames in order, one stream each, from one client: the service's timings (its
+    process's CPU), reads and query answers; with ``local``, each frame is also pushed, right after the
+    service answered it, to a :class:`~textinplace.stream.Stream` of ``local`` in this process (no HTTP,
+    the frame decoded from its file; since round 18): what the service adds is the difference, measured
+    frame by frame so that a drift of the machine's speed falls on both."""
+    frames = [(f"walk{n}", key, t) for n, (_, timed) in enumerate(walks) for key, t in timed]
+    images = {key: (dataset / key).read_bytes() for _, key, _ in frames}
+    served, pushed, streams = Timing(), Timing(), {}
     with httpx.Client(base_url=url, timeout=300) as session:
-        session.post("/v1/localize", files={"image": ("w.jpg", (dataset / walks[0][1][0][0]).read_bytes())})  # warm
-        frames = [(f"walk{n}", key, t) for n, (_, timed) in enumerate(walks) for key, t in timed]
-        images = {key: (dataset / key).read_bytes() for _, key, _ in frames}
-        cpu_before, began = cpu_seconds(pid), time.perf_counter()
+        session.post("/v1/localize", files={"image": ("w.jpg", images[frames[0][1]])})  # warm
+        if local is not None:
+            local.localize(load_image(dataset / frames[0][1]))
+        service_cpu_s = cpu_seconds(pid)  # the service's CPU over the whole sequence: what it does after a reply too
         for stream, key, timestamp in frames:
             start_s = time.perf_counter()
             response = session.post(
@@ -143,23 +148,18 @@ def post_walks(url: str, dataset: Path, walks, pid: int) -> dict:
                 params={"stream": stream, "timestamp": timestamp},
                 files={"image": (Path(key).name, images[key])},
             )
-            latencies.append(time.perf_counter() - start_s)
+            seconds = time.perf_counter() - start_s
             response.raise_for_status()
             answer = response.json()
-            read += answer["seconds"].get("sts", 0.0) > 0
-            if key.startswith("queries/"):
-                answers[key.split("/", 1)[1]] = answer["floor"]
-        wall, cpu = time.perf_counter() - began, cpu_seconds(pid) - cpu_before
-    ms = 1000 * np.array(latencies)
-    return {
-        "frames": len(frames),
-        "answers_per_s": round(len(frames) / wall, 2),
-        "p50_ms": round(float(np.percentile(ms, 50)), 1),
-        "p95_ms": round(float(np.percentile(ms, 95)), 1),
-        "cpu_ms_per_frame": round(1000 * cpu / len(frames), 1),
-        "frames_read": read,
-        "answers": answers,
-    }
+            served.add(key, seconds, answer["seconds"].get("sts", 0.0) > 0, answer["floor"])
+            if local is not None:
+                cpu_s, start_s = time.process_time(), time.perf_counter()
+                here = streams.setdefault(stream, Stream(local)).push(dataset / key, timestamp)
+                seconds = time.perf_counter() - start_s
+                pushed.cpu_s += time.process_time() - cpu_s
+                pushed.add(key, seconds, here.seconds.get("sts", 0.0) > 0, here.floor)
+        served.cpu_s = cpu_seconds(pid) - service_cpu_s
+    return served.summary(), pushed.summary() if local is not None else None
 
 
 def main() -> None:
@@ -190,32 +190,27 @@ def main() -> None:
         name, _, ahead = policy.partition("+")
         options = ("--read-policy", name, "--read-ahead", ahead or "off")
         process, url = start_service(maps[runtime][0], 1, out / "service.log", options)
+        local = (
+            None
+            if busy
+            else Localizer(maps[runtime][0], stream=StreamConfig(read_policy=name, read_ahead=ahead or "off"))
+        )
         try:
             load = load_average()
-            result = post_walks(url, dataset, walks, process.pid)
+            served, pushed = post_walks(url, dataset, walks, process.pid, local)
         finally:
             process.terminate()
             process.wait(60)
             if spinner is not None:
                 spinner.kill()
-        phases.append(
-            {"policy": policy, "runtime": runtime, "busy": busy, "where": "service", "load_average": load, **result}
-        )
-        print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
-        if not busy:  # the same frames without the service: what it adds
-            stream = StreamConfig(read_policy=name, read_ahead=ahead or "off")
-            load, result = load_average(), push_walks(maps[runtime][0], dataset, walks, stream)
-            phases.append(
-                {
-                    "policy": policy,
-                    "runtime": runtime,
-                    "busy": busy,
-                    "where": "in process",
-                    "load_average": load,
-                    **result,
-                }
-            )
-            print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
+            if local is not None:
+                local.store.close()
+        for where, result in (("service", served), ("in process", pushed)):
+            if result is not None:  # in process: on the quiet machine only
+                phases.append(
+                    {"policy": policy, "runtime": runtime, "busy": busy, "where": where, "load_average": load, **result}
+                )
+                print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
     base = phases[0]
     rows = []
     for phase in phases:
