@@ -225,7 +225,7 @@ def cost(
     carried: dict | None,
 ) -> dict:
     """CPU per frame (ms, mean and p95), frames read, and digit-text frames lost of one policy's run;
-    ``stages``: the policy's runtime's per-frame stages (:func:`measure`); ``digit``: key -> whether the
+    ``stages``: the policy's runtime's per-frame stages (:func:`measure_runtimes`); ``digit``: key -> whether the
     full onnxruntime read of the frame keeps a digit text; ``found``: side -> key -> whether that read
     (of the policy's runtime) does; ``carried``: with carried lines, query -> [CPU s, texts] per frame of
     its stream (:func:`measure_carried`)."""
@@ -276,8 +276,8 @@ def stage_means(stages: dict[str, dict]) -> dict[str, dict[str, float]]:
 
 
 def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carried=None) -> list[dict]:
-    """Every policy on one set, each protocol: R@1 and cost; ``stages``: runtime -> :func:`measure`'s
-    stages (the policies of a runtime not measured are left out); the carrying policies only with
+    """Every policy on one set, each protocol: R@1 and cost; ``stages``: :func:`measure_runtimes`'s
+    (the policies of a runtime not measured are left out); the carrying policies only with
     ``carried`` (:func:`measure_carried`)."""
     runs = []
     streams = read_streams(dataset)
@@ -298,12 +298,12 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
             }
         found[runtime] = {side: {k: has_digit(t) for k, t in texts[runtime, side].items()} for side in sides}
     digit = found["onnxruntime"][FULL]
-    measured = stage_means(stages)
+    means = stage_means(stages)
     for label, policy in labelled.items():
         stream, runtime = policy
         if (stream.read_carry and carried is None) or runtime not in stages:
             continue
-        coarse = {  # every frame after a stream's first as the policy reads it (None: all in full, the map's reading)
+        coarse = {  # every frame the policy reads coarse where it does (none: all in full, the map's reading)
             key: texts[runtime, side][key]
             for key, stage in stages[runtime].items()
             if (side := policy.side(stage["size"], 1)) != FULL
@@ -332,7 +332,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
                     "queries": len(correct),
                     "stream_R@1": round(100 * float(np.mean(correct)), 2),
                     "stream_correct": int(sum(correct)),
-                    "stage_ms": measured,
+                    "stage_ms": means,
                     **cost(
                         result,
                         stages[runtime],

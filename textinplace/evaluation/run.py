@@ -30,7 +30,7 @@ from textinplace.api import (
 )
 from textinplace.atomic import write_atomically
 from textinplace.config import Config, cache_dir
-from textinplace.datasets.layout import StreamFrames, load_eval_dataset, parse_pose, read_streams
+from textinplace.datasets.layout import load_eval_dataset, parse_pose, read_streams
 from textinplace.evaluation.recall import positives, precision_recall, read_exclusion_table, recall_at
 from textinplace.images import image_size, load_image
 from textinplace.mapindex import index_label
@@ -154,7 +154,8 @@ def evaluate(
     reread = stream_texts or {}
     if stream and stream_texts is None and config.stream.read_coarse_side:  # as a Stream reads them
         paths = {(side, e.key): e.path for side, side_entries in entries.items() for e in side_entries}
-        reread = coarse_stream_texts(streams, paths, config, cache, networks, progress)
+        walks = {k: [*(streams[k].frames if k in streams else ()), ("queries", k)] for k in query_keys}
+        reread = coarse_stream_texts(walks, paths, config, cache, networks, progress)
 
     stream_excluded = []
     for q, key in enumerate(query_keys):
@@ -291,7 +292,7 @@ def evaluate(
 
 
 def coarse_stream_texts(
-    streams: Mapping[str, StreamFrames],
+    walks: Mapping[str, Sequence[tuple[str, str]]],
     paths: Mapping[tuple[str, str], Path],
     config: Config,
     cache: Path,
@@ -299,19 +300,21 @@ def coarse_stream_texts(
     progress: bool = False,
 ) -> dict[str, list[TextBox]]:
     """Key -> the texts of every frame a stream reads coarse to fine, as :class:`~textinplace.stream.Stream`
-    reads it: a frame after its stream's first (the query included; with ``read_coarse_first`` the first too) whose size
-    :meth:`~textinplace.config.StreamConfig.coarse_side_for` sends to a coarse pass. Read once and kept by
-    image in ``cache/coarse-FINGERPRINT.json`` (written whole each time, so a stopped run resumes).
+    reads it: a frame whose size and place in its stream
+    :meth:`~textinplace.config.StreamConfig.coarse_side_for` sends to a coarse pass (its first frame only
+    with ``read_coarse_first``). Read once and kept by image in ``cache/coarse-FINGERPRINT.json`` (written
+    whole each time, so a stopped run resumes).
 
-    ``streams``: query key -> its frames (:func:`~textinplace.datasets.layout.read_streams`); ``paths``: (side,
-    key) -> image file of every frame and query; ``networks``: () -> the :class:`Extractor` to read with.
+    ``walks``: query key -> its stream's frames, then the query, as (side, key); ``paths``: (side, key) ->
+    image file of every frame and query; ``networks``: () -> the :class:`Extractor` to read with.
     """
-    first = not config.stream.read_coarse_first
-    later = {("queries", q) for q, s in streams.items() if s.frames or not first}
-    later |= {frame for s in streams.values() for frame in s.frames[first:]}
-    detector_side = config.model.det_side
-    wanted = {f: config.stream.coarse_side_for(image_size(paths[f]), detector_side) for f in sorted(later)}
-    wanted = {frame: coarse for frame, coarse in wanted.items() if coarse}
+    detector_side, sizes, wanted = config.model.det_side, {}, {}
+    for frames in walks.values():
+        for position, frame in enumerate(frames):
+            if frame not in sizes:
+                sizes[frame] = image_size(paths[frame])
+            if coarse := config.stream.coarse_side_for(sizes[frame], detector_side, first=position == 0):
+                wanted[frame] = coarse  # the same side wherever the frame stands in a stream
     if not wanted:
         return {}
     file = cache / f"coarse-{config.model.fingerprint()}.json"
