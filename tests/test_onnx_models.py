@@ -206,6 +206,7 @@ def test_a_cancelled_read_stops_inside_its_model_call_and_leaves_the_session_as_
     start = time.perf_counter()
     again = run_model(model, feeds)[0]
     assert np.array_equal(again, before)  # the stopped call left nothing behind
+    assert getattr(model, "copies", 1) == 1  # and OpenVINO's next call ran in the same request, not a new copy
     assert whole < time.perf_counter() - start  # it stopped before a whole call's time
     with cancellable(cancel), pytest.raises(ReadCancelled):  # once cancelled, a later call does not start
         run_model(model, feeds)

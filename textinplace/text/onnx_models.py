@@ -154,8 +154,8 @@ class OpenVINOSession:
     costs one slower first call). Threads as :func:`session`'s. A compiled model runs one call at a time
     (one stream: the call runs in the caller's thread), so calls from several threads at once each take
     the infer request of a compiled copy from a pool that grows to the most calls made at once (~0.2 s
-    and ~15 MB a copy); one thread's calls always find the first. A call under a :class:`Cancel` runs
-    asynchronously in its request, so that the cancel can stop it.
+    and ~15 MB a copy; :attr:`copies`); one thread's calls always find the first, after a stopped call too.
+    A call under a :class:`Cancel` runs asynchronously in its request, so that the cancel can stop it.
     """
 
     def __init__(self, model: str | bytes):
@@ -168,6 +168,8 @@ class OpenVINOSession:
             self._model, "CPU", {"INFERENCE_NUM_THREADS": num_threads(), "ENABLE_CPU_PINNING": False}
         )
         first = self._compile()
+        self.copies = 1  # compiled copies made so far: the most calls that ran at once
+        self._copying = threading.Lock()
         self._inputs = [SessionInput(port.get_any_name()) for port in first.inputs]
         self._outputs = len(first.outputs)
         self._precision = first.get_property("INFERENCE_PRECISION_HINT").get_type_name()
@@ -190,7 +192,9 @@ class OpenVINOSession:
         try:
             request = self._free.get_nowait()
         except queue.Empty:  # every copy is running a call of another thread
-            request = self._compile().create_infer_request()
+            with self._copying:
+                request = self._compile().create_infer_request()
+                self.copies += 1
         try:
             if cancel is None:
                 request.infer(feeds)
@@ -199,9 +203,8 @@ class OpenVINOSession:
                     request.start_async(feeds)
                     request.wait()
             return [request.get_output_tensor(i).data.copy() for i in range(self._outputs)]  # out of the request
-        finally:
-            if cancel is None or not cancel.cancelled:  # one a cancel may have stopped is not handed on
-                self._free.put(request)
+        finally:  # idle now, stopped or not, and out of its cancel's reach (Cancel.running): handed on
+            self._free.put(request)
 
 
 class SessionInput(NamedTuple):
