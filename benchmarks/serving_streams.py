@@ -18,7 +18,9 @@ machine each frame is also pushed, right after the service answered it, to a
 :class:`~textinplace.stream.Stream` in this process ("in process (no HTTP)", since round 18): the
 service's own cost per frame is the difference. Answers per second: the frames over the seconds they
 took (since round 18; before, over the whole sequence's wall time, which the client's own work between
-requests added to).
+requests added to). Since round 19 every way of answering (policy, runtime; service and in process) runs
+at once, each service waiting idle while another answers, and the walks go to each way in turn, walk by
+walk: the machine's speed drifted by more than the policies differ over a run of one way after the other.
 """
 
 from __future__ import annotations
@@ -127,23 +129,33 @@ class Timing:
         }
 
 
-def post_walks(url: str, dataset: Path, walks, pid: int, local: Localizer | None = None) -> tuple[dict, dict | None]:
-    """Every walk's frames in order, one stream each, from one client: the service's timings (its
-    process's CPU), reads and query answers; with ``local``, each frame is also pushed, right after the
-    service answered it, to a :class:`~textinplace.stream.Stream` of ``local`` in this process (no HTTP,
-    the frame decoded from its file; since round 18): what the service adds is the difference, measured
-    frame by frame so that a drift of the machine's speed falls on both."""
-    frames = [(f"walk{n}", key, t) for n, (_, timed) in enumerate(walks) for key, t in timed]
-    images = {key: (dataset / key).read_bytes() for _, key, _ in frames}
-    served, pushed, streams = Timing(), Timing(), {}
-    with httpx.Client(base_url=url, timeout=300) as session:
-        session.post("/v1/localize", files={"image": ("w.jpg", images[frames[0][1]])})  # warm
-        if local is not None:
-            local.localize(load_image(dataset / frames[0][1]))
-        service_cpu_s = cpu_seconds(pid)  # the service's CPU over the whole sequence: what it does after a reply too
-        for stream, key, timestamp in frames:
+class Way:
+    """One way of answering the walks: a service of one read policy on one runtime's map and, on the quiet
+    machine, the same policy in a :class:`~textinplace.stream.Stream` of this process (no HTTP)."""
+
+    def __init__(self, policy: str, runtime: str, map_dir: Path, log: Path, busy: bool):
+        self.policy, self.runtime = policy, runtime
+        name, _, ahead = policy.partition("+")
+        options = ("--read-policy", name, "--read-ahead", ahead or "off")
+        self.process, url = start_service(map_dir, 1, log, options)
+        self.client = httpx.Client(base_url=url, timeout=300)
+        config = StreamConfig(read_policy=name, read_ahead=ahead or "off")
+        self.local = None if busy else Localizer(map_dir, stream=config)
+        self.served, self.pushed, self.streams = Timing(), Timing(), {}
+
+    def warm(self, image: bytes, path: Path) -> None:
+        """One single query each way (models loaded, first shapes run), then the service's CPU from here on."""
+        self.client.post("/v1/localize", files={"image": ("w.jpg", image)}).raise_for_status()
+        if self.local is not None:
+            self.local.localize(load_image(path))
+        self.service_cpu_s = cpu_seconds(self.process.pid)
+
+    def walk(self, stream: str, frames: list[tuple[str, float]], images: dict[str, bytes], dataset: Path) -> None:
+        """One walk's frames in order as stream ``stream``: each posted, then pushed in process right after
+        the service answered it (so that a drift of the machine's speed falls on both)."""
+        for key, timestamp in frames:
             start_s = time.perf_counter()
-            response = session.post(
+            response = self.client.post(
                 "/v1/localize",
                 params={"stream": stream, "timestamp": timestamp},
                 files={"image": (Path(key).name, images[key])},
@@ -151,15 +163,38 @@ def post_walks(url: str, dataset: Path, walks, pid: int, local: Localizer | None
             seconds = time.perf_counter() - start_s
             response.raise_for_status()
             answer = response.json()
-            served.add(key, seconds, answer["seconds"].get("sts", 0.0) > 0, answer["floor"])
-            if local is not None:
+            self.served.add(key, seconds, answer["seconds"].get("sts", 0.0) > 0, answer["floor"])
+            if self.local is not None:
                 cpu_s, start_s = time.process_time(), time.perf_counter()
-                here = streams.setdefault(stream, Stream(local)).push(dataset / key, timestamp)
+                here = self.streams.setdefault(stream, Stream(self.local)).push(dataset / key, timestamp)
                 seconds = time.perf_counter() - start_s
-                pushed.cpu_s += time.process_time() - cpu_s
-                pushed.add(key, seconds, here.seconds.get("sts", 0.0) > 0, here.floor)
-        served.cpu_s = cpu_seconds(pid) - service_cpu_s
-    return served.summary(), pushed.summary() if local is not None else None
+                self.pushed.cpu_s += time.process_time() - cpu_s
+                self.pushed.add(key, seconds, here.seconds.get("sts", 0.0) > 0, here.floor)
+
+    def close(self) -> tuple[dict, dict | None]:
+        """The service's and the in-process timings (None on the busy machine); the service stopped. The
+        service's CPU counts from :meth:`warm` to here: what it does after a reply too (the other ways'
+        services wait idle meanwhile)."""
+        self.served.cpu_s = cpu_seconds(self.process.pid) - self.service_cpu_s
+        self.client.close()
+        self.process.terminate()
+        self.process.wait(60)
+        if self.local is not None:
+            self.local.store.close()
+        return self.served.summary(), self.pushed.summary() if self.local is not None else None
+
+
+def post_walks(ways: list[Way], dataset: Path, walks) -> None:
+    """Every walk's frames, one stream each, from one client, to every way in turn, walk by walk (walk n
+    starts with way n mod the ways, so none always follows the same other): a drift of the machine's
+    speed over the run falls on every way alike (since round 19; before, one way after the other)."""
+    images = {key: (dataset / key).read_bytes() for _, timed in walks for key, _ in timed}
+    first = walks[0][1][0][0]
+    for way in ways:
+        way.warm(images[first], dataset / first)
+    for n, (_, timed) in enumerate(walks):
+        for way in ways[n % len(ways) :] + ways[: n % len(ways)]:
+            way.walk(f"walk{n}", timed, images, dataset)
 
 
 def main() -> None:
@@ -185,32 +220,26 @@ def main() -> None:
     images = next(iter(maps.values()))[1]  # the same images in each
     truth = {query: parse_pose(query).floor for query, _ in walks}
     phases = []
-    for busy, runtime, policy in itertools.product((False, True), maps, args.policies.split(",")):
+    for busy in (False, True):
         spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
-        name, _, ahead = policy.partition("+")
-        options = ("--read-policy", name, "--read-ahead", ahead or "off")
-        process, url = start_service(maps[runtime][0], 1, out / "service.log", options)
-        local = (
-            None
-            if busy
-            else Localizer(maps[runtime][0], stream=StreamConfig(read_policy=name, read_ahead=ahead or "off"))
-        )
+        ways = []
         try:
-            load = load_average()
-            served, pushed = post_walks(url, dataset, walks, process.pid, local)
+            for runtime, policy in itertools.product(maps, args.policies.split(",")):
+                ways.append(Way(policy, runtime, maps[runtime][0], out / f"service-{len(ways)}.log", busy))
+            post_walks(ways, dataset, walks)
+            load = load_average()  # over the walks (the 1-minute figure), not the services' start
         finally:
-            process.terminate()
-            process.wait(60)
+            results = [(way, *way.close()) for way in ways]
             if spinner is not None:
                 spinner.kill()
-            if local is not None:
-                local.store.close()
-        for where, result in (("service", served), ("in process", pushed)):
-            if result is not None:  # in process: on the quiet machine only
-                phases.append(
-                    {"policy": policy, "runtime": runtime, "busy": busy, "where": where, "load_average": load, **result}
-                )
-                print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
+        for way, served, pushed in results:
+            for where, result in (("service", served), ("in process", pushed)):
+                if result is not None:  # in process: on the quiet machine only
+                    phases.append(
+                        {"policy": way.policy, "runtime": way.runtime, "busy": busy, "where": where}
+                        | {"load_average": load, **result}
+                    )
+                    print({k: v for k, v in phases[-1].items() if k != "answers"}, flush=True)
     base = phases[0]
     rows = []
     for phase in phases:
