@@ -142,6 +142,7 @@ class Way:
         config = StreamConfig(read_policy=name, read_ahead=ahead or "off")
         self.local = None if busy else Localizer(map_dir, stream=config)
         self.served, self.pushed, self.streams = Timing(), Timing(), {}
+        self.service_cpu_s = cpu_seconds(self.process.pid)  # from the warm query on (:meth:`warm`)
 
     def warm(self, image: bytes, path: Path) -> None:
         """One single query each way (models loaded, first shapes run), then the service's CPU from here on."""

@@ -9,7 +9,8 @@ VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``)
 read from a pass at each --coarse side (``StreamConfig.read_coarse_side``), and the full read with the
 detector on OpenVINO (``ModelConfig.det_runtime``), and the recogniser too (``rec_runtime``), whose policies read
 the map with them too; each frame by every runtime in turn, so that a drift of the machine's speed
-falls on all alike (round 17; before, all frames by one runtime, then by the next). Stages are cached per frame
+falls on all alike (round 17; before, all frames by one runtime, then by the next; since round 19 the runtime
+that goes first changes from frame to frame). Stages are cached per frame
 under WORK/stream_cost/ so a run resumes. Each policy (when a frame is read, and how) then answers every
 query through ``evaluate(stream=True)`` with leave-out evidence, in the split and the +-5 window
 protocol, from the same cached maps as benchmarks/streams.py (the map itself is always read in full);
@@ -152,8 +153,9 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
     at (:meth:`Policy.side`: none for a frame the detector does not enlarge, with ``upscaled``).
 
     Each frame is measured by every runtime in turn, so that a drift of the machine's speed during the run
-    falls on all of them alike (the VPR branch runs on the detector's runtime too: the ``ppocr`` backbone is
-    the detector's). Resumed from ``cache`` (onnxruntime's) and its ``-RUNTIME`` siblings.
+    falls on all of them alike, the runtime that goes first changing from frame to frame (since round 19:
+    the one measured first on a frame took some 5 ms more for the same VPR branch, EfficientNet-Lite0 in
+    onnxruntime under every runtime). Resumed from ``cache`` (onnxruntime's) and its ``-RUNTIME`` siblings.
     """
     files, stages = {}, {}
     for runtime in extractors:
@@ -171,11 +173,13 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
         return entry is None or any(str(side) not in entry["read"] for side in sides(runtime, entry["size"]))
 
     todo = [key for key in frames if any(missing(runtime, key) for runtime in extractors)]
+    runtimes = list(extractors)
     for done, key in enumerate(todo, start=1):
         image = load_image(frames[key])
-        for runtime, extractor in extractors.items():
+        for runtime in runtimes[done % len(runtimes) :] + runtimes[: done % len(runtimes)]:
             if not missing(runtime, key):
                 continue
+            extractor = extractors[runtime]
             extraction, vpr_s = cpu(extractor, image, read=False)
             size = [image.shape[1], image.shape[0]]
             entry = stages[runtime].setdefault(key, {"vpr": vpr_s, "read": {}, "size": size})
@@ -262,7 +266,7 @@ def cost(
 
 def stage_means(stages: dict[str, dict]) -> dict[str, dict[str, float]]:
     """Runtime -> stage -> mean CPU ms over the frames of ``stages`` (:func:`measure_runtimes`): the VPR
-    branch (on the runtime's detector backbone) and the read at each side measured (``in full``, ``coarse
+    branch (the same network under every runtime) and the read at each side measured (``in full``, ``coarse
     N``)."""
     means = {}
     for runtime, by_key in stages.items():
@@ -463,8 +467,8 @@ def main() -> None:
     )
     note = (
         f"\n\nOne thread, process CPU time per stage (VPR branch + the read a policy runs + fusion), each frame "
-        f"measured by every runtime in turn. Mean ms per stage over each set's frames, by runtime (the VPR branch "
-        f"runs on the detector's runtime: the ppocr backbone is the detector's): {stages}. "
+        f"measured by every runtime in turn, the first changing from frame to frame. Mean ms per stage over each "
+        f"set's frames, by runtime (the VPR branch is EfficientNet-Lite0 in onnxruntime under each): {stages}. "
         f"Load average at the end {load[0]:.1f}. `{command()}`"
     )
     payload = {"runs": runs, "load_average": load, "command": command()}
