@@ -172,16 +172,18 @@ class Way:
                 self.pushed.cpu_s += time.process_time() - cpu_s
                 self.pushed.add(key, seconds, here.seconds.get("sts", 0.0) > 0, here.floor)
 
-    def close(self) -> tuple[dict, dict | None]:
-        """The service's and the in-process timings (None on the busy machine); the service stopped. The
-        service's CPU counts from :meth:`warm` to here: what it does after a reply too (the other ways'
-        services wait idle meanwhile)."""
+    def close(self) -> None:
+        """The service stopped, its CPU counted from :meth:`warm` to here: what it does after a reply too
+        (the other ways' services wait idle meanwhile)."""
         self.served.cpu_s = cpu_seconds(self.process.pid) - self.service_cpu_s
         self.client.close()
         self.process.terminate()
         self.process.wait(60)
         if self.local is not None:
             self.local.store.close()
+
+    def results(self) -> tuple[dict, dict | None]:
+        """The service's and the in-process timings (None on the busy machine)."""
         return self.served.summary(), self.pushed.summary() if self.local is not None else None
 
 
@@ -230,10 +232,12 @@ def main() -> None:
             post_walks(ways, dataset, walks)
             load = load_average()  # over the walks (the 1-minute figure), not the services' start
         finally:
-            results = [(way, *way.close()) for way in ways]
+            for way in ways:
+                way.close()
             if spinner is not None:
                 spinner.kill()
-        for way, served, pushed in results:
+        for way in ways:
+            served, pushed = way.results()
             for where, result in (("service", served), ("in process", pushed)):
                 if result is not None:  # in process: on the quiet machine only
                     phases.append(
