@@ -89,6 +89,13 @@ def write(name: str, payload: dict, table: str) -> None:
     print(table)
 
 
+def taking_turns(items: list, turn: int) -> list:
+    """``items`` starting with the one at ``turn`` mod their number (then the rest in order): the order of
+    the ``turn``-th round when several ways are measured in turn, so that none always goes first."""
+    start = turn % len(items)
+    return items[start:] + items[:start]
+
+
 def busy_process() -> subprocess.Popen:
     """Another process that keeps one core busy (``python -c "while True: pass"``); kill it when done."""
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])

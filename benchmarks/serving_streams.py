@@ -31,15 +31,13 @@ import itertools
 import os
 import random
 import shutil
-import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import httpx
 import numpy as np
-from common import WORK, arguments, command, markdown_table, write
+from common import WORK, arguments, busy_process, command, markdown_table, taking_turns, write
 from serving import load_average, start_service
 from streams import IE_SETS, WINDOW, ie_tower_sets
 
@@ -49,8 +47,6 @@ from textinplace.datasets.layout import parse_pose, read_streams
 from textinplace.images import load_image
 from textinplace.mapstore import MapStore
 from textinplace.stream import Stream
-
-TEXTINPLACE = Path(sys.executable).with_name("textinplace")
 
 
 def sample_walks(dataset: Path, count: int) -> list[tuple[str, list[tuple[str, float]]]]:
@@ -136,10 +132,10 @@ class Way:
     def __init__(self, policy: str, runtime: str, map_dir: Path, log: Path, busy: bool):
         self.policy, self.runtime = policy, runtime
         name, _, ahead = policy.partition("+")
-        options = ("--read-policy", name, "--read-ahead", ahead or "off")
-        self.process, url = start_service(map_dir, 1, log, options)
+        ahead = ahead or "off"
+        self.process, url = start_service(map_dir, 1, log, ("--read-policy", name, "--read-ahead", ahead))
         self.client = httpx.Client(base_url=url, timeout=300)
-        config = StreamConfig(read_policy=name, read_ahead=ahead or "off")
+        config = StreamConfig(read_policy=name, read_ahead=ahead)
         self.local = None if busy else Localizer(map_dir, stream=config)
         self.served, self.pushed, self.streams = Timing(), Timing(), {}
         self.service_cpu_s = cpu_seconds(self.process.pid)  # from the warm query on (:meth:`warm`)
@@ -196,7 +192,7 @@ def post_walks(ways: list[Way], dataset: Path, walks) -> None:
     for way in ways:
         way.warm(images[first], dataset / first)
     for n, (_, timed) in enumerate(walks):
-        for way in ways[n % len(ways) :] + ways[: n % len(ways)]:
+        for way in taking_turns(ways, n):
             way.walk(f"walk{n}", timed, images, dataset)
 
 
@@ -224,7 +220,7 @@ def main() -> None:
     truth = {query: parse_pose(query).floor for query, _ in walks}
     phases = []
     for busy in (False, True):
-        spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+        spinner = busy_process() if busy else None
         ways = []
         try:
             for runtime, policy in itertools.product(maps, args.policies.split(",")):

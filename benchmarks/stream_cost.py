@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from common import WORK, arguments, command, markdown_table, write
+from common import WORK, arguments, command, markdown_table, taking_turns, write
 from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
 from textinplace.api import Extraction, Extractor, normalised_texts
@@ -173,10 +173,9 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
         return entry is None or any(str(side) not in entry["read"] for side in sides(runtime, entry["size"]))
 
     todo = [key for key in frames if any(missing(runtime, key) for runtime in extractors)]
-    runtimes = list(extractors)
     for done, key in enumerate(todo, start=1):
         image = load_image(frames[key])
-        for runtime in runtimes[done % len(runtimes) :] + runtimes[: done % len(runtimes)]:
+        for runtime in taking_turns(list(extractors), done):
             if not missing(runtime, key):
                 continue
             extractor = extractors[runtime]

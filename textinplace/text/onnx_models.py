@@ -169,7 +169,7 @@ class OpenVINOSession:
         )
         first = self._compile()
         self.copies = 1  # compiled copies made so far: the most calls that ran at once
-        self._copying = threading.Lock()
+        self._counting = threading.Lock()
         self._inputs = [SessionInput(port.get_any_name()) for port in first.inputs]
         self._outputs = len(first.outputs)
         self._precision = first.get_property("INFERENCE_PRECISION_HINT").get_type_name()
@@ -192,8 +192,8 @@ class OpenVINOSession:
         try:
             request = self._free.get_nowait()
         except queue.Empty:  # every copy is running a call of another thread
-            with self._copying:
-                request = self._compile().create_infer_request()
+            request = self._compile().create_infer_request()
+            with self._counting:
                 self.copies += 1
         try:
             if cancel is None:
