@@ -21,6 +21,8 @@ took (since round 18; before, over the whole sequence's wall time, which the cli
 requests added to). Since round 19 every way of answering (policy, runtime; service and in process) runs
 at once, each service waiting idle while another answers, and the walks go to each way in turn, walk by
 walk: the machine's speed drifted by more than the policies differ over a run of one way after the other.
+``always`` reads every frame as round 9 did, each text line padded to rapidocr's 320 (since round 20,
+when the default began reading a stream's short lines from ``StreamConfig.read_line_width``).
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from textinplace.datasets.layout import parse_pose, read_streams
 from textinplace.images import load_image
 from textinplace.mapstore import MapStore
 from textinplace.stream import Stream
+from textinplace.text.recognizer import MIN_WIDTH as PADDED
 
 
 def sample_walks(dataset: Path, count: int) -> list[tuple[str, list[tuple[str, float]]]]:
@@ -133,9 +136,11 @@ class Way:
         self.policy, self.runtime = policy, runtime
         name, _, ahead = policy.partition("+")
         ahead = ahead or "off"
-        self.process, url = start_service(map_dir, 1, log, ("--read-policy", name, "--read-ahead", ahead))
+        width = PADDED if name == "always" else StreamConfig().read_line_width  # always: as round 9 read
+        options = ("--read-policy", name, "--read-ahead", ahead, "--read-line-width", str(width))
+        self.process, url = start_service(map_dir, 1, log, options)
         self.client = httpx.Client(base_url=url, timeout=300)
-        config = StreamConfig(read_policy=name, read_ahead=ahead)
+        config = StreamConfig(read_policy=name, read_ahead=ahead, read_line_width=width)
         self.local = None if busy else Localizer(map_dir, stream=config)
         self.served, self.pushed, self.streams = Timing(), Timing(), {}
         self.service_cpu_s = cpu_seconds(self.process.pid)  # from the warm query on (:meth:`warm`)

@@ -1,12 +1,14 @@
 """Stream cost (issue 26): the CPU a stream spends per frame by read policy, beside its answers.
 
     python benchmarks/stream_cost.py [--synthetic runs/synth/demo-traj [runs/synth/demo-traj-dense]]
-        [--coarse 480,320] [--whole-walks] [--no-ie-tower] [--runtimes onnxruntime,openvino] [--policies REGEX]
+        [--coarse 480,320] [--line-widths 128] [--whole-walks] [--no-ie-tower] [--runtimes onnxruntime,openvino]
+        [--policies REGEX]
 
 Every frame the IE Tower dev 4-frame streams use (and, with --synthetic, a rendered building's walks)
 is extracted once per way of reading it, on one thread, with the process CPU time of each stage: the
 VPR branch alone (``Extractor(read=False)``), the full read (``Extractor.read``) and the coarse to fine
-read from a pass at each --coarse side (``StreamConfig.read_coarse_side``), and the full read with the
+read from a pass at each --coarse side (``StreamConfig.read_coarse_side``), each also with its short
+lines read from each of --line-widths (``StreamConfig.read_line_width``) where a row does, and the full read with the
 detector on OpenVINO (``ModelConfig.det_runtime``), and the recogniser too (``rec_runtime``), whose policies read
 the map with them too; each frame by every runtime in turn, so that a drift of the machine's speed
 falls on all alike (round 17; before, all frames by one runtime, then by the next; since round 19 the runtime
@@ -54,6 +56,7 @@ from textinplace.evaluation.run import evaluate
 from textinplace.images import image_size, load_image
 from textinplace.stream import read_carrying
 from textinplace.text.filters import digit_filter
+from textinplace.text.recognizer import MIN_WIDTH
 from textinplace.text.spotter import TextBox
 
 FULL = 0  # the read side meaning "in full"
@@ -75,20 +78,43 @@ class Policy(NamedTuple):
     stream: StreamConfig
     runtime: str = "onnxruntime"
 
-    def side(self, size: tuple[int, int], position: int) -> int:
-        """The side a frame of ``size`` (width, height) at ``position`` in its stream is read from
-        (:data:`FULL`: in full, as a stream's first frame is unless ``read_coarse_first``)."""
+    def stage(self, size: tuple[int, int], position: int) -> str:
+        """The read a frame of ``size`` (width, height) at ``position`` in its stream gets, as a stage key
+        (:func:`stage_key`): the side it is read from (:data:`FULL`: in full, as a stream's first frame is
+        unless ``read_coarse_first``) and its lines' width (``StreamConfig.read_line_width``)."""
         detector_side = RUNTIME_MODELS[self.runtime].det_side
-        return self.stream.coarse_side_for(size, detector_side, first=position == 0) or FULL
+        side = self.stream.coarse_side_for(size, detector_side, first=position == 0) or FULL
+        return stage_key(side, self.stream.read_line_width)
 
 
-def policies(coarse_sides: list[int]) -> dict[str, Policy]:
+def stage_key(side: int, line_width: int = MIN_WIDTH) -> str:
+    """A read's key in the stage cache: ``"SIDE"`` (0: in full), or ``"SIDE lines WIDTH"`` for lines read
+    from a narrower width than rapidocr's 320 (caches made before round 20 keep their keys)."""
+    return str(side) if line_width == MIN_WIDTH else f"{side} lines {line_width}"
+
+
+def stage_read(key: str) -> tuple[int, int]:
+    """(coarse side, line width) of a :func:`stage_key`."""
+    side, _, width = key.partition(" lines ")
+    return int(side), int(width or MIN_WIDTH)
+
+
+def stage_label(key: str) -> str:
+    """``read in full`` / ``read coarse N``, with ``, lines from W`` where narrower than 320."""
+    side, width = stage_read(key)
+    label = "read in full" if side == FULL else f"read coarse {side}"
+    return label if width == MIN_WIDTH else f"{label}, lines from {width}"
+
+
+def policies(coarse_sides: list[int], line_widths: list[int] = ()) -> dict[str, Policy]:
     """Label -> policy: reading every frame in full (round 9's default) first, the ``map`` gate (round 10's
     default) next, then the gate's settings around it and the other policies, each with the detector on
     onnxruntime; last reading every frame and the gate (the default) with the detector on OpenVINO, and
     the gate reading the frames the detector enlarges coarse to fine at each coarse side (after a stream's
-    first frame, round 17's default, and from its first)."""
-    base = replace(StreamConfig(), read_coarse_side=0, read_coarse_first=False)  # coarse rows: after the first
+    first frame, round 17's default, and from its first), and from its first with each of ``line_widths``
+    (``StreamConfig.read_line_width``, round 20)."""
+    # round 9's reading: in full, lines padded to 320 (coarse rows: after the first frame)
+    base = replace(StreamConfig(), read_coarse_side=0, read_coarse_first=False, read_line_width=MIN_WIDTH)
     always = replace(base, read_policy="always")
     out = {"always, in full (round 9)": Policy(always, runtime="onnxruntime")}
     out[f"map gate (top {base.read_neighbours}, every {base.read_every}; round 10's default)"] = Policy(base)
@@ -123,6 +149,9 @@ def policies(coarse_sides: list[int]) -> dict[str, Policy]:
         label = f"map gate, {OPENVINO}, coarse {side} where enlarged"
         out[f"{label} after the first frame"] = Policy(enlarged, runtime="openvino")  # round 17's default
         out[label] = Policy(replace(enlarged, read_coarse_first=True), runtime="openvino")
+        for width in line_widths:
+            narrow = replace(enlarged, read_coarse_first=True, read_line_width=width)
+            out[f"{label}, lines from {width}"] = Policy(narrow, runtime="openvino")
     default = StreamConfig(), ModelConfig()
     return {
         label + (" (the default)" if (p.stream, RUNTIME_MODELS[p.runtime]) == default else ""): p
@@ -148,9 +177,10 @@ def cpu(call, *args, **kwargs):
 
 
 def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache: Path, extractors: dict) -> dict:
-    """Runtime (:data:`RUNTIME_MODELS`) -> key -> {"vpr": CPU s, "read": {side: [CPU s, texts]}, "size":
-    [width, height]} for every frame, read in full and at each coarse side a policy of that runtime reads it
-    at (:meth:`Policy.side`: none for a frame the detector does not enlarge, with ``upscaled``).
+    """Runtime (:data:`RUNTIME_MODELS`) -> key -> {"vpr": CPU s, "read": {stage: [CPU s, texts]}, "size":
+    [width, height]} for every frame, read in full by onnxruntime (what every row is compared with) and as
+    each policy of a runtime reads it as a stream's first frame and after it (:meth:`Policy.stage`: coarse
+    only for a frame the detector enlarges, with ``upscaled``; its lines from ``read_line_width``).
 
     Each frame is measured by every runtime in turn, so that a drift of the machine's speed during the run
     falls on all of them alike, the runtime that goes first changing from frame to frame (since round 19:
@@ -165,12 +195,13 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
             if key in frames and "size" not in entry:  # a cache from before round 17
                 entry["size"] = list(image_size(frames[key]))
 
-    def sides(runtime: str, size: list[int]) -> list[int]:
-        return sorted({FULL} | {p.side(size, 1) for p in labelled.values() if p.runtime == runtime})
+    def reads(runtime: str, size: list[int]) -> list[str]:  # in full by onnxruntime: what every row is compared with
+        wanted = {p.stage(size, position) for p in labelled.values() if p.runtime == runtime for position in (0, 1)}
+        return sorted(wanted | ({stage_key(FULL)} if runtime == "onnxruntime" else set()))
 
     def missing(runtime: str, key: str) -> bool:
         entry = stages[runtime].get(key)
-        return entry is None or any(str(side) not in entry["read"] for side in sides(runtime, entry["size"]))
+        return entry is None or any(read not in entry["read"] for read in reads(runtime, entry["size"]))
 
     todo = [key for key in frames if any(missing(runtime, key) for runtime in extractors)]
     for done, key in enumerate(todo, start=1):
@@ -182,9 +213,10 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
             extraction, vpr_s = cpu(extractor, image, read=False)
             size = [image.shape[1], image.shape[0]]
             entry = stages[runtime].setdefault(key, {"vpr": vpr_s, "read": {}, "size": size})
-            for side in sides(runtime, entry["size"]):
-                read, read_s = cpu(extractor.read, image, extraction, side)
-                entry["read"][str(side)] = [read_s, [t.to_dict() for t in read.texts]]
+            for stage in reads(runtime, entry["size"]):
+                side, width = stage_read(stage)
+                read, read_s = cpu(extractor.read, image, extraction, side, line_width=width)
+                entry["read"][stage] = [read_s, [t.to_dict() for t in read.texts]]
         if done % 50 == 0 or done == len(todo):
             for runtime in extractors:
                 files[runtime].write_text(json.dumps(stages[runtime]))
@@ -238,7 +270,7 @@ def cost(
         starts = entry["stream_starts"]
         for position, (key, was_read, started) in enumerate(zip(keys, entry["stream_reads"], starts)):
             stage = stages[key]
-            used = policy.side(stage["size"], position)
+            used = policy.stage(stage["size"], position)
             ms = 1000 * stage["vpr"] + fusion_ms
             kept = found[used][key]
             if was_read and carried is not None and position > 0:  # this stream's own carried reading
@@ -246,9 +278,9 @@ def cost(
                 ms += 1000 * read_s
                 kept = has_digit([TextBox.from_dict(t) for t in texts])
             elif was_read:
-                ms += 1000 * stage["read"][str(used)][0]
+                ms += 1000 * stage["read"][used][0]
             elif started:  # started beside the VPR branch, cancelled once the frame's retrieval says no
-                ms += 1000 * min(stage["read"][str(used)][0], stage["vpr"])
+                ms += 1000 * min(stage["read"][used][0], stage["vpr"])
             per_frame.append(ms)
             read += was_read
             digits += digit[key]
@@ -265,16 +297,13 @@ def cost(
 
 def stage_means(stages: dict[str, dict]) -> dict[str, dict[str, float]]:
     """Runtime -> stage -> mean CPU ms over the frames of ``stages`` (:func:`measure_runtimes`): the VPR
-    branch (the same network under every runtime) and the read at each side measured (``in full``, ``coarse
-    N``)."""
+    branch (the same network under every runtime) and each read measured (:func:`stage_label`)."""
     means = {}
     for runtime, by_key in stages.items():
         means[runtime] = {"VPR": round(1000 * float(np.mean([s["vpr"] for s in by_key.values()])), 1)}
-        for side in sorted({int(side) for s in by_key.values() for side in s["read"]}):
-            times = [s["read"][str(side)][0] for s in by_key.values() if str(side) in s["read"]]
-            means[runtime]["read " + ("in full" if side == FULL else f"coarse {side}")] = round(
-                1000 * float(np.mean(times)), 1
-            )
+        for read in sorted({read for s in by_key.values() for read in s["read"]}, key=stage_read):
+            times = [s["read"][read][0] for s in by_key.values() if read in s["read"]]
+            means[runtime][stage_label(read)] = round(1000 * float(np.mean(times)), 1)
     return means
 
 
@@ -290,29 +319,29 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
         for position, key in enumerate([*(k for _, k in streams[q].frames), q] if q in streams else [q])
         if position > 0
     }
-    texts, found = {}, {}  # (runtime, side) -> key -> texts; runtime -> side -> key -> keeps a digit text
+    texts, found = {}, {}  # (runtime, read) -> key -> texts; runtime -> read -> key -> keeps a digit text
     for runtime, measured in stages.items():
-        sides = {int(side) for stage in measured.values() for side in stage["read"]}  # each where measured
-        for side in sides:
-            texts[runtime, side] = {
-                key: [TextBox.from_dict(t) for t in stage["read"][str(side)][1]]
+        reads = {read for stage in measured.values() for read in stage["read"]}  # each where measured
+        for read in reads:
+            texts[runtime, read] = {
+                key: [TextBox.from_dict(t) for t in stage["read"][read][1]]
                 for key, stage in measured.items()
-                if str(side) in stage["read"]
+                if read in stage["read"]
             }
-        found[runtime] = {side: {k: has_digit(t) for k, t in texts[runtime, side].items()} for side in sides}
-    digit = found["onnxruntime"][FULL]
+        found[runtime] = {read: {k: has_digit(t) for k, t in texts[runtime, read].items()} for read in reads}
+    digit = found["onnxruntime"][stage_key(FULL)]
     means = stage_means(stages)
     for label, policy in labelled.items():
         stream, runtime = policy
         if (stream.read_carry and carried is None) or runtime not in stages:
             continue
-        coarse = {  # every frame the policy reads coarse where it does (none: all in full, the map's reading)
-            key: texts[runtime, side][key]
+        otherwise = {  # every frame the policy reads otherwise than the map (none: all as the map is read)
+            key: texts[runtime, read][key]
             for key, stage in stages[runtime].items()
-            if (side := policy.side(stage["size"], 1)) != FULL
+            if (read := policy.stage(stage["size"], 1)) != stage_key(FULL)
         }
         for protocol, exclude in protocols:
-            reread = carried_texts if stream.read_carry else coarse or None
+            reread = carried_texts if stream.read_carry else otherwise or None
             result = evaluate(
                 dataset,
                 Config(model=RUNTIME_MODELS[runtime], stream=stream),
@@ -398,6 +427,9 @@ def main() -> None:
     parser.add_argument(
         "--policies", default="", help="a regular expression: only the rows whose label it finds (and the first)"
     )
+    parser.add_argument(
+        "--line-widths", default="128", help="narrowest recogniser widths to compare (StreamConfig.read_line_width)"
+    )
     parser.add_argument("--name", default="stream_cost")
     args = arguments(parser, coarse="320", queries=3, whole_walks=True)
     os.environ.setdefault("TEXTINPLACE_THREADS", "1")
@@ -405,7 +437,7 @@ def main() -> None:
     runtimes = [r.strip() for r in args.runtimes.split(",") if r.strip()]
     if set(runtimes) - set(RUNTIME_MODELS) or "onnxruntime" not in runtimes:
         raise SystemExit(f"--runtimes {args.runtimes}: choose among {', '.join(RUNTIME_MODELS)}, onnxruntime included")
-    every = policies(sides)
+    every = policies(sides, [int(w) for w in args.line_widths.split(",") if w.strip()])
     first = next(iter(every))  # reading every frame in full: what every row is compared with
     labelled = {
         label: p

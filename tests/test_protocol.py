@@ -65,8 +65,9 @@ def write_exclusions(root: Path, pairs: list[tuple[str, str]]) -> Path:
 
 
 def run(root: Path, exclude: Path | None = None, stream: bool = False, rerank: RerankConfig | None = None) -> dict:
-    # the crafted files hold no pixels, so the streams take the maps' texts: no frame read coarse to fine
-    config = Config(rerank=rerank or RerankConfig(top_k=10), stream=StreamConfig(read_coarse_side=0))
+    # the crafted files hold no pixels, so the streams take the maps' texts: no frame read otherwise
+    as_the_map = StreamConfig(read_coarse_side=0, read_line_width=320)
+    config = Config(rerank=rerank or RerankConfig(top_k=10), stream=as_the_map)
     return evaluate(root, config, recall_values=(1, 5), exclude=exclude, progress=False, stream=stream)
 
 

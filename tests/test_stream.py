@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from dataclasses import replace
 
@@ -124,6 +125,8 @@ def test_the_coarse_pass_is_for_the_frames_the_detector_enlarges():
     assert config.coarse_side_for((1280, 720), 960, first=True) == 0
     with pytest.raises(ValueError, match="read_coarse_frames 'some'"):
         StreamConfig(read_coarse_frames="some")
+    with pytest.raises(ValueError, match="read_line_width"):
+        StreamConfig(read_line_width=0)
 
 
 def test_a_long_gap_forgets_the_floor_and_a_climb_moves_it():
@@ -418,6 +421,20 @@ def test_a_stream_reads_the_frames_the_detector_enlarges_coarse_to_fine(localize
     assert sides[5:] == [320, 0]  # the first frame coarse too; a frame the detector reduces still in full
 
 
+def test_a_stream_reads_its_lines_from_the_width_it_is_told(localizer, monkeypatch):
+    from textinplace.text.spotter import TextSpotter
+
+    widths = []
+    read_lines = TextSpotter.read_lines
+    monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *a: widths.append(a[5]) or read_lines(self, *a))
+    narrow = Stream(localizer, StreamConfig(read_policy="always"))  # 128: the default since round 20
+    answers = [narrow.push(draw_place(0, 2, jitter=6), float(t)) for t in range(2)]
+    assert widths == [128, 128] and all("201" in a.query_texts and a.floor == 2 for a in answers)
+    padded = Stream(localizer, StreamConfig(read_policy="always", read_line_width=320))
+    assert "201" in padded.push(draw_place(0, 2, jitter=6), 0.0).query_texts
+    assert widths[2:] == [320]  # rapidocr's padding, as the map is read
+
+
 def test_a_carrying_stream_reads_a_plate_once_and_a_still_view_not_at_all(localizer, monkeypatch):
     import textinplace.text.spotter as spotter_module
     from textinplace.text.spotter import PPOCRDetector
@@ -592,14 +609,15 @@ def test_eval_stream_reads_coarse_to_fine_where_a_stream_would_and_keeps_what_it
 
     write_plate_streams(stream_dataset)
     model = ModelConfig(backbone="effnet")
-    in_full = Config(model, stream=StreamConfig(read_coarse_side=0))
+    padded = StreamConfig(read_line_width=320)  # lines as the map reads them: only the coarse frames differ
+    in_full = Config(model, stream=replace(padded, read_coarse_side=0))
     in_full = evaluate(stream_dataset, in_full, recall_values=(1,), progress=False, stream=True)  # and the maps
     for read in (stream_dataset / ".textinplace").glob("coarse-*.json"):  # left by the tests before, which read so
         read.unlink()
     sides = []
     read_lines = TextSpotter.read_lines
     monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *args: sides.append(args[3]) or read_lines(self, *args))
-    config = Config(model, stream=StreamConfig(read_coarse_side=320, read_coarse_first=False))
+    config = Config(model, stream=replace(padded, read_coarse_side=320, read_coarse_first=False))
     first = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
     assert sides == [320] * first["num_queries"]  # each query, its stream's second frame; not the first frames
     again = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
@@ -616,6 +634,28 @@ def test_eval_stream_reads_coarse_to_fine_where_a_stream_would_and_keeps_what_it
     assert len(sides) == 2 * first["num_queries"]  # now each stream's first frame too, the queries kept
     assert all(q["stream_floor_texts"][0][0] for q in first_too["per_query"])  # its plate read coarse to fine
     assert [q["rerank_top1"] for q in first_too["per_query"]] == [q["rerank_top1"] for q in in_full["per_query"]]
+
+
+def test_eval_stream_reads_every_stream_frame_from_a_narrower_width_when_told(stream_dataset, monkeypatch):
+    from textinplace.text.spotter import TextSpotter
+
+    write_plate_streams(stream_dataset)
+    model = ModelConfig(backbone="effnet")
+    padded = Config(model, stream=StreamConfig(read_coarse_side=0, read_line_width=320))
+    padded = evaluate(stream_dataset, padded, recall_values=(1,), progress=False, stream=True)  # and the maps
+    for read in (stream_dataset / ".textinplace").glob("coarse-*.json"):  # left by the tests before
+        read.unlink()
+    widths = []
+    read_lines = TextSpotter.read_lines
+    monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *a: widths.append(a[5]) or read_lines(self, *a))
+    config = Config(model, stream=StreamConfig(read_coarse_side=0, read_line_width=128))
+    narrow = evaluate(stream_dataset, config, recall_values=(1,), progress=False, stream=True)
+    frames = {f for q in narrow["per_query"] for f in [*q["stream_frames"], q["query"]]}
+    assert widths == [128] * len(frames) and len(frames) == 2 * narrow["num_queries"]  # each frame once, narrow
+    cached = json.loads(next((stream_dataset / ".textinplace").glob("coarse-*.json")).read_text())
+    assert sum(name.startswith("lines128/0/") for name in cached) == len(frames)
+    assert [q["rerank_top1"] for q in narrow["per_query"]] == [q["rerank_top1"] for q in padded["per_query"]]
+    assert narrow["results"]["all"]["stream"]["R@1"] == padded["results"]["all"]["stream"]["R@1"] == 100.0
 
 
 def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):

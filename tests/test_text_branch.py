@@ -166,6 +166,24 @@ def test_batched_reading_equals_one_crop_at_a_time():
     assert texts[:2] == ("Room 402", "EXIT") and texts[3] == "Stairs to 3F"
 
 
+def test_a_short_line_is_read_from_a_narrower_width():
+    """A door plate (70 x 40: 84 columns at the network's 48 rows) is read from ``min_width`` columns, not
+    padded to 320; a line wider than both is read as before."""
+    crops = [word_image("402", (70, 40)), word_image("B1", (60, 40)), word_image("Stairs to 3F", (330, 40))]
+    widths = []
+
+    def counted(batch, indices, sizes):
+        widths.append(batch.shape[3])
+        return rec.shipped_probabilities(batch, indices, sizes)
+
+    padded, _, _ = rec.read_crops(crops, whole_quads(crops), True, counted)
+    assert widths == [320, 396]  # both plates in one batch at rapidocr's 320
+    narrow, _, words = rec.read_crops(crops, whole_quads(crops), True, counted, min_width=128)
+    assert widths[2:] == [128, 396]
+    assert narrow == padded and narrow[:2] == ("402", "B1")
+    assert words[0][0][0] == "402"
+
+
 def test_homography_maps_the_unit_square_to_the_quad():
     quad = torch.tensor([[[10.0, 5.0], [50.0, 8.0], [48.0, 30.0], [12.0, 25.0]]])
     h = homographies(quad)[0].double()

@@ -35,6 +35,7 @@ from textinplace.text.filters import IdfFilter, LLMFilter, TextFilter, compose, 
 from textinplace.text.floors import FloorEvidence, bare_number
 from textinplace.text.normalize import normalize_text
 from textinplace.text.onnx_models import Cancel, cancellable
+from textinplace.text.recognizer import MIN_WIDTH
 from textinplace.text.scores import get_score
 from textinplace.text.spotter import PPOCRDetector, ReadLine, TextBox, TextSpotter, line_words
 
@@ -93,7 +94,12 @@ class Extractor:
         return self.backbone.descriptor_dim
 
     def __call__(
-        self, image: np.ndarray, known: Extraction | None = None, read: bool = True, coarse_side: int = 0
+        self,
+        image: np.ndarray,
+        known: Extraction | None = None,
+        read: bool = True,
+        coarse_side: int = 0,
+        line_width: int = MIN_WIDTH,
     ) -> Extraction:
         """RGB uint8 (H, W, 3) -> :class:`Extraction`; ``seconds`` has ``extraction`` (M1 + VPR branch) and
         ``sts`` (the text branch, which may have run beside it).
@@ -101,36 +107,42 @@ class Extractor:
         ``known``: this image's extraction by a configuration with the same :meth:`ModelConfig.text_settings`;
         its texts and text-stage time are taken over and only the VPR branch runs. ``read`` False: only
         the VPR branch runs and no text is read (:meth:`read` reads it later). ``coarse_side``: read coarse
-        to fine from a first pass at this side (0: as the model is set).
+        to fine from a first pass at this side (0: as the model is set); ``line_width``: the narrowest
+        recogniser input a text line is read at (``StreamConfig.read_line_width``; 320: rapidocr's).
         """
         if not read:
             known = Extraction(np.empty(0), [], {"sts": 0.0})
         start = time.perf_counter()
         beside = self._text_threads if known is None else None  # where the text branch runs, if not after
         own = not self.backbone.shares_text or coarse_side  # the text branch runs from the image
-        reading = beside.submit(self._read, image, None, coarse_side) if beside and own else None  # nothing cancels it
+        reading = beside.submit(self._read, image, None, coarse_side, (), line_width) if beside and own else None
         shared = self.backbone.shared(image)
         if beside and not own:
-            reading = beside.submit(self._read, image, shared)
+            reading = beside.submit(self._read, image, shared, 0, (), line_width)
         descriptor = self.backbone.describe(shared)
         seconds = {"extraction": time.perf_counter() - start}
         if known is not None:
             return Extraction(descriptor, known.texts, {**seconds, "sts": known.seconds["sts"]})
-        lines, seconds["sts"] = reading.result() if reading is not None else self._read(image, shared, coarse_side)
+        lines, seconds["sts"] = (
+            reading.result() if reading is not None else self._read(image, shared, coarse_side, (), line_width)
+        )
         return Extraction(descriptor, line_words(lines), seconds, tuple(lines))
 
-    def start_read(self, image: np.ndarray, coarse_side: int = 0) -> StartedRead | None:
+    def start_read(self, image: np.ndarray, coarse_side: int = 0, line_width: int = MIN_WIDTH) -> StartedRead | None:
         """``image``'s text branch started in the side-by-side thread (None without one): :meth:`read`
         with ``started`` takes its result; a read nobody wants is given up with :meth:`StartedRead.cancel`
         (its model call stops, and its CPU with it)."""
         if self._text_threads is None:
             return None
         cancel = Cancel()
-        return StartedRead(self._text_threads.submit(self._read_cancellable, cancel, image, coarse_side), cancel)
+        reading = self._text_threads.submit(self._read_cancellable, cancel, image, coarse_side, line_width)
+        return StartedRead(reading, cancel)
 
-    def _read_cancellable(self, cancel: Cancel, image: np.ndarray, coarse_side: int) -> tuple[list[ReadLine], float]:
+    def _read_cancellable(
+        self, cancel: Cancel, image: np.ndarray, coarse_side: int, line_width: int
+    ) -> tuple[list[ReadLine], float]:
         with cancellable(cancel):
-            return self._read(image, None, coarse_side)
+            return self._read(image, None, coarse_side, (), line_width)
 
     def read(
         self,
@@ -139,12 +151,17 @@ class Extractor:
         coarse_side: int = 0,
         carried: Sequence[ReadLine] = (),
         started: StartedRead | None = None,
+        line_width: int = MIN_WIDTH,
     ) -> Extraction:
         """``extraction`` of ``image`` (made with ``read=False``) with the image's texts read; with
         ``coarse_side``, coarse to fine (a pass at that side finds the regions the detector's side reads);
         ``carried``: lines of an earlier frame moved into this one, taken over where detected again;
-        ``started``: :meth:`start_read`'s read of ``image`` at ``coarse_side``, whose result is taken."""
-        lines, seconds = started.result() if started is not None else self._read(image, None, coarse_side, carried)
+        ``started``: :meth:`start_read`'s read of ``image`` (at ``coarse_side`` and ``line_width``), whose
+        result is taken; ``line_width``: as :meth:`__call__`'s."""
+        if started is not None:
+            lines, seconds = started.result()
+        else:
+            lines, seconds = self._read(image, None, coarse_side, carried, line_width)
         return Extraction(
             extraction.descriptor, line_words(lines), {**extraction.seconds, "sts": seconds}, tuple(lines)
         )
@@ -155,12 +172,13 @@ class Extractor:
         shared: list[torch.Tensor] | None,
         coarse_side: int = 0,
         carried: Sequence[ReadLine] = (),
+        line_width: int = MIN_WIDTH,
     ) -> tuple[list[ReadLine], float]:
         """The text branch on ``image`` (from M1's ``shared`` maps when the detector shares them): lines, seconds."""
         start = time.perf_counter()
         probability = self.backbone.text_probability(shared) if shared is not None and not coarse_side else None
         stages = [s.numpy() for s in shared] if probability is not None else None  # the shared ppocr backbone
-        lines = self.spotter.read_lines(image, probability, stages, coarse_side, carried)
+        lines = self.spotter.read_lines(image, probability, stages, coarse_side, carried, line_width)
         return lines, time.perf_counter() - start
 
 

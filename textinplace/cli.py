@@ -62,6 +62,13 @@ ReadInterval = Annotated[
 ReadCarry = Annotated[
     bool, typer.Option(help="streams: take over the last read frame's lines where seen again (optical flow)")
 ]
+ReadLineWidth = Annotated[
+    int,
+    typer.Option(
+        help="streams: the narrowest recogniser input a text line is read at (320: padded as rapidocr and the map "
+        "read it; less: a door plate at about its own width, in about half the recogniser's time)"
+    ),
+]
 ReadAhead = Annotated[
     str,
     typer.Option(
@@ -127,11 +134,15 @@ def _rerank(k: int, filters: str, score: str, fix_confusions: bool) -> RerankCon
     return RerankConfig(top_k=k, filters=_filters(filters), score=score, fix_confusions=fix_confusions)
 
 
-def _stream(read_policy: str, read_interval: float, read_carry: bool, read_ahead: str) -> StreamConfig:
-    """``--read-policy``, ``--read-interval``, ``--read-carry``, ``--read-ahead``: the stream settings (bad
-    values: a clear error)."""
+def _stream(read_policy: str, read_interval: float, read_carry: bool, read_ahead: str, line_width: int) -> StreamConfig:
+    """``--read-policy``, ``--read-interval``, ``--read-carry``, ``--read-ahead``, ``--read-line-width``: the
+    stream settings (bad values: a clear error)."""
     return StreamConfig(
-        read_policy=read_policy, read_interval_s=read_interval, read_carry=read_carry, read_ahead=read_ahead
+        read_policy=read_policy,
+        read_interval_s=read_interval,
+        read_carry=read_carry,
+        read_ahead=read_ahead,
+        read_line_width=line_width,
     )
 
 
@@ -358,6 +369,7 @@ def localize(
     read_interval: ReadInterval = STREAM.read_interval_s,
     read_carry: ReadCarry = STREAM.read_carry,
     read_ahead: ReadAhead = STREAM.read_ahead,
+    read_line_width: ReadLineWidth = STREAM.read_line_width,
 ) -> None:
     """Where was each IMAGE taken? The top answers from MAP_DIR with poses, floors and matched texts.
 
@@ -371,7 +383,7 @@ def localize(
         Localizer,
         map_dir,
         _rerank(k, filters, score, fix_confusions),
-        _run(_stream, read_policy, read_interval, read_carry, read_ahead),
+        _run(_stream, read_policy, read_interval, read_carry, read_ahead, read_line_width),
     )
     if stream and len(images) == 1 and is_bag(images[0]):
         truth = pose_topic or tf
@@ -980,6 +992,7 @@ def serve(
     read_interval: ReadInterval = STREAM.read_interval_s,
     read_carry: ReadCarry = STREAM.read_carry,
     read_ahead: ReadAhead = STREAM.read_ahead,
+    read_line_width: ReadLineWidth = STREAM.read_line_width,
 ) -> None:
     """Serve MAPS over HTTP: POST /v1/localize, POST and DELETE /v1/images, GET /v1/map, /metrics, a page at /;
     with several maps, GET /v1/maps and /v1/maps/{name}/... (the plain routes use the first)."""
@@ -992,7 +1005,10 @@ def serve(
         workers=workers,
         queue=queue,
         max_upload_mb=max_upload_mb,
-        stream=replace(_run(_stream, read_policy, read_interval, read_carry, read_ahead), floor_height_m=floor_height),
+        stream=replace(
+            _run(_stream, read_policy, read_interval, read_carry, read_ahead, read_line_width),
+            floor_height_m=floor_height,
+        ),
     )
     _run(check_binding, config.host, token)  # before the networks are imported
 

@@ -332,6 +332,12 @@ class StreamConfig:
         read_coarse_first: a stream's first frame is read coarse to fine too (where ``read_coarse_frames``
             sends its size; round 18); off, it is read in full, so that a stream's first answer is exactly the
             single frame's.
+        read_line_width: the narrowest recogniser input (pixels wide at its 48-pixel height) a stream
+            frame's text line is read at: 320 pads a short line with zeros to rapidocr's 48 x 320, as the
+            map and single frames are always read; 128 (since round 20) reads a short line (a door plate:
+            ~100-150 pixels) at about its own width, in about half the recogniser's time, with the same
+            stream answers on the IE Tower tune floors and the held-out render where it was chosen
+            (``benchmarks/stream_cost.py``; RESULTS.md, round 20).
         read_carry: a read frame takes over the lines of the stream's last read frame that it shows again
             (tracked by optical flow, :mod:`textinplace.text.carry`) instead of reading them again, and a
             frame whose whole view has not moved is not read at all: its lines are the last read frame's.
@@ -374,6 +380,7 @@ class StreamConfig:
     read_coarse_side: int = 320
     read_coarse_frames: ReadCoarseFramesName = "upscaled"
     read_coarse_first: bool = True
+    read_line_width: int = 128
     read_carry: bool = False
     read_interval_s: float = 0.0
     read_ahead: ReadAheadName = "off"
@@ -404,6 +411,8 @@ class StreamConfig:
             raise ValueError(
                 f"stream read_coarse_side must be 0 (off) or a side in pixels, got {self.read_coarse_side}"
             )
+        if self.read_line_width < 8:
+            raise ValueError(f"stream read_line_width must be at least 8 pixels, got {self.read_line_width}")
         if self.read_coarse_frames not in get_args(ReadCoarseFramesName):
             choices = ", ".join(get_args(ReadCoarseFramesName))
             raise ValueError(f"stream read_coarse_frames {self.read_coarse_frames!r}: choose one of {choices}")

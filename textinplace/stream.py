@@ -28,7 +28,8 @@ they are read at the detector's side; with ``read_coarse_frames="upscaled"`` onl
 enlarges); with
 ``read_carry`` a read frame takes over the lines of the last read frame that it shows again instead of
 reading them (:mod:`textinplace.text.carry`); ``read_interval_s`` reads no frame within that many
-seconds of the last read one, whatever the camera's frame rate.
+seconds of the last read one, whatever the camera's frame rate; ``read_line_width`` under 320 reads a
+short text line (a door plate) at about its own width instead of padded to rapidocr's 320.
 
 :class:`StreamFusion` is the state without networks (evaluation feeds it retrievals); :class:`Stream`
 adds extraction and retrieval through a :class:`~textinplace.api.Localizer`.
@@ -60,6 +61,7 @@ from textinplace.fusion import climb, predict, similarity_weights
 from textinplace.images import ImageLoadError, load_image
 from textinplace.rerank import Reranked, answer_first, rerank
 from textinplace.text.carry import CarriedView, follow, thumbnail
+from textinplace.text.recognizer import MIN_WIDTH
 from textinplace.text.spotter import TextBox, line_words
 
 
@@ -351,13 +353,13 @@ class Stream:
             read, deferred = self.fusion.wants_text(None, timestamp), False  # decided: both branches side by side
         try:
             image = None if isinstance(frame, Extraction) else _image(frame)
-            coarse = self._coarse_side(image)
+            coarse, width = self._coarse_side(image), config.read_line_width
             if deferred and self.fusion.starts_read(timestamp):
-                started = self.localizer.extractor.start_read(image, coarse)  # beside the VPR branch
+                started = self.localizer.extractor.start_read(image, coarse, width)  # beside the VPR branch
             extraction = (
                 frame
                 if image is None
-                else self.localizer.extractor(image, read=read and not deferred, coarse_side=coarse)
+                else self.localizer.extractor(image, read=read and not deferred, coarse_side=coarse, line_width=width)
             )
         except (ImageLoadError, ValueError) as error:
             if started is not None:  # a frame skipped: its read is not wanted either
@@ -369,7 +371,7 @@ class Stream:
             searched = self._search(extraction.descriptor, exclude)
             read = self.fusion.wants_text(searched[1], timestamp)
             if read:
-                extraction = self._read(image, extraction, coarse, started)
+                extraction = self._read(image, extraction, coarse, width, started)
             elif started is not None:  # started beside the VPR branch, not wanted: given up
                 started.cancel()
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
@@ -401,14 +403,19 @@ class Stream:
         return self.fusion.config.coarse_side_for((image.shape[1], image.shape[0]), side, first)
 
     def _read(
-        self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: StartedRead | None = None
+        self,
+        image: np.ndarray,
+        extraction: Extraction,
+        coarse_side: int,
+        line_width: int,
+        started: StartedRead | None = None,
     ) -> Extraction:
         """``extraction`` with ``image``'s texts read (``started``: a read already under way, taken over);
         with ``read_carry``, as :func:`read_carrying` reads."""
         if not self.fusion.config.read_carry:
-            return self.localizer.extractor.read(image, extraction, coarse_side, started=started)
+            return self.localizer.extractor.read(image, extraction, coarse_side, started=started, line_width=line_width)
         extraction, self.last_read = read_carrying(
-            self.localizer.extractor, image, extraction, coarse_side, self.last_read
+            self.localizer.extractor, image, extraction, coarse_side, self.last_read, line_width
         )
         return extraction
 
@@ -432,6 +439,7 @@ def read_carrying(
     extraction: Extraction,
     coarse_side: int = 0,
     last_read: CarriedView | None = None,
+    line_width: int = MIN_WIDTH,
 ) -> tuple[Extraction, CarriedView]:
     """Read ``image`` (RGB uint8 (H, W, 3); ``extraction`` made with ``read=False``) taking over the lines of
     ``last_read`` (a stream's last read frame) that it shows again, moved by optical flow
@@ -446,7 +454,7 @@ def read_carrying(
         extraction = Extraction(extraction.descriptor, line_words(carried), seconds, tuple(carried))
     else:
         followed = time.perf_counter() - start
-        extraction = extractor.read(image, extraction, coarse_side, carried)
+        extraction = extractor.read(image, extraction, coarse_side, carried, line_width=line_width)
         extraction.seconds["sts"] += followed
     return extraction, CarriedView(gray, scale, extraction.lines)
 

@@ -36,6 +36,7 @@ from textinplace.images import image_size, load_image
 from textinplace.mapindex import index_label
 from textinplace.mapstore import DB_FILE, MapStore, indexed_copy
 from textinplace.stream import StreamFusion
+from textinplace.text.recognizer import MIN_WIDTH
 from textinplace.text.spotter import TextBox
 
 
@@ -72,12 +73,12 @@ def evaluate(
     and each frame's own rows of the ``exclude`` CSV.
 
     ``stream_texts``: key -> the texts of a stream's frames after its first (the query included) as a
-    stream reads them when not as the map was read (coarse to fine, ``StreamConfig.read_coarse_side``);
+    stream reads them when not as the map was read (coarse to fine, ``StreamConfig.read_coarse_side``; its
+    short lines at their own width, ``read_line_width``);
     a key (query key, frame key) gives that query's stream its own reading of the frame (carried lines,
     which depend on the frames before it, ``StreamConfig.read_carry``);
-    the stream rows use them, the single-frame rows keep the cached texts. None, with
-    ``read_coarse_side``: the frames a stream reads coarse to fine are read so here
-    (:func:`coarse_stream_texts`, cached).
+    the stream rows use them, the single-frame rows keep the cached texts. None: the frames a stream reads
+    otherwise than the map are read so here (:func:`stream_read_texts`, cached).
 
     ``stream_heights``: every frame of a stream (the query included) gives the camera's height, as a
     robot with an odometry height or a barometer knows it, made from the frame's true floor:
@@ -152,10 +153,11 @@ def evaluate(
         return descriptors[side][row], records[side][row].texts
 
     reread = stream_texts or {}
-    if stream and stream_texts is None and config.stream.read_coarse_side:  # as a Stream reads them
+    read_otherwise = config.stream.read_coarse_side or config.stream.read_line_width != MIN_WIDTH
+    if stream and stream_texts is None and read_otherwise:  # as a Stream reads them
         paths = {(side, e.key): e.path for side, side_entries in entries.items() for e in side_entries}
         walks = {k: [*(streams[k].frames if k in streams else ()), ("queries", k)] for k in query_keys}
-        reread = coarse_stream_texts(walks, paths, config, cache, networks, progress)
+        reread = stream_read_texts(walks, paths, config, cache, networks, progress)
 
     stream_excluded = []
     for q, key in enumerate(query_keys):
@@ -291,7 +293,7 @@ def evaluate(
     }
 
 
-def coarse_stream_texts(
+def stream_read_texts(
     walks: Mapping[str, Sequence[tuple[str, str]]],
     paths: Mapping[tuple[str, str], Path],
     config: Config,
@@ -299,31 +301,35 @@ def coarse_stream_texts(
     networks,
     progress: bool = False,
 ) -> dict[str, list[TextBox]]:
-    """Key -> the texts of every frame a stream reads coarse to fine, as :class:`~textinplace.stream.Stream`
-    reads it: a frame whose size and place in its stream
+    """Key -> the texts of every frame a stream reads otherwise than the map is read, as
+    :class:`~textinplace.stream.Stream` reads it: a frame whose size and place in its stream
     :meth:`~textinplace.config.StreamConfig.coarse_side_for` sends to a coarse pass (its first frame only
-    with ``read_coarse_first``). Read once and kept by image in ``cache/coarse-FINGERPRINT.json`` (written
+    with ``read_coarse_first``), and with ``read_line_width`` under 320 every frame (its short lines at
+    about their own width). Read once and kept by image in ``cache/coarse-FINGERPRINT.json`` (written
     whole each time, so a stopped run resumes).
 
     ``walks``: query key -> its stream's frames, then the query, as (side, key); ``paths``: (side, key) ->
     image file of every frame and query; ``networks``: () -> the :class:`Extractor` to read with.
     """
-    detector_side, sizes, wanted = config.model.det_side, {}, {}
+    detector_side, width, sizes, wanted = config.model.det_side, config.stream.read_line_width, {}, {}
     for frames in walks.values():
         for position, frame in enumerate(frames):
             if frame not in sizes:
                 sizes[frame] = image_size(paths[frame])
-            if coarse := config.stream.coarse_side_for(sizes[frame], detector_side, first=position == 0):
+            coarse = config.stream.coarse_side_for(sizes[frame], detector_side, first=position == 0)
+            if coarse or width != MIN_WIDTH:
                 wanted[frame] = coarse  # the same side wherever the frame stands in a stream
     if not wanted:
         return {}
     file = cache / f"coarse-{config.model.fingerprint()}.json"
     done = json.loads(file.read_text()) if file.is_file() else {}
-    name = {frame: f"{coarse}/{frame[0]}/{frame[1]}" for frame, coarse in wanted.items()}
+    narrow = "" if width == MIN_WIDTH else f"lines{width}/"  # caches made before read_line_width keep their names
+    name = {frame: f"{narrow}{coarse}/{frame[0]}/{frame[1]}" for frame, coarse in wanted.items()}
     todo = [frame for frame in wanted if name[frame] not in done]
-    for count, frame in enumerate(tqdm(todo, desc="reading stream frames coarse", disable=not progress), start=1):
+    for count, frame in enumerate(tqdm(todo, desc="reading stream frames", disable=not progress), start=1):
         blank = Extraction(np.empty(0), [], {"sts": 0.0})
-        done[name[frame]] = [t.to_dict() for t in networks().read(load_image(paths[frame]), blank, wanted[frame]).texts]
+        read = networks().read(load_image(paths[frame]), blank, wanted[frame], line_width=width)
+        done[name[frame]] = [t.to_dict() for t in read.texts]
         if count % 100 == 0 or count == len(todo):
             write_atomically(file, lambda tmp: Path(tmp).write_text(json.dumps(done)))
     return {key: [TextBox.from_dict(t) for t in done[name[side, key]]] for side, key in wanted}

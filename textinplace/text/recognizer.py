@@ -90,10 +90,11 @@ def resize_width(crop_shape: tuple[int, ...], width: int) -> int:
     return min(width, int(math.ceil(HEIGHT * w / float(h))))
 
 
-def input_width(crop_shape: tuple[int, ...]) -> int:
-    """The network input width of a crop of (h, w, ...) read alone: int(48 * w / h), at least 320."""
+def input_width(crop_shape: tuple[int, ...], min_width: int = MIN_WIDTH) -> int:
+    """The network input width of a crop of (h, w, ...) read alone: int(48 * w / h), at least ``min_width``
+    (rapidocr's 320)."""
     h, w = crop_shape[:2]
-    return int(HEIGHT * max(MIN_WIDTH / HEIGHT, w / float(h)))
+    return int(HEIGHT * max(min_width / HEIGHT, w / float(h)))
 
 
 def prepare(crops: list[np.ndarray], width: int | None = None) -> tuple[np.ndarray, list[int]]:
@@ -202,12 +203,20 @@ def _decoder():
     return CTCLabelDecode(character=list(characters()[1:-1]))  # it adds the blank and the space back
 
 
-def read_crops(crops: list[np.ndarray], quads: np.ndarray, split_words: bool, probabilities: ProbabilityFn):
+def read_crops(
+    crops: list[np.ndarray],
+    quads: np.ndarray,
+    split_words: bool,
+    probabilities: ProbabilityFn,
+    min_width: int = MIN_WIDTH,
+):
     """Read BGR line crops with the probabilities from ``probabilities``, batched over crops of one width.
 
     Each crop is read exactly as it would be alone (rapidocr with one crop: :func:`input_width`, zeros to
     the right up to 320); crops of the same input width (every crop up to 320/48 wide) share one batch
     of up to :data:`MAX_BATCH`. Decoding and word boxes are rapidocr's (``CTCLabelDecode``, ``CalRecBoxes``).
+    ``min_width``: a short crop is padded to this width instead (a door plate, ~100-150 wide at the
+    network's height, is then read at about its own width: ``StreamConfig.read_line_width``).
 
     Returns:
         (texts, scores, word_results): per crop its line text and confidence, and, with ``split_words``,
@@ -216,7 +225,7 @@ def read_crops(crops: list[np.ndarray], quads: np.ndarray, split_words: bool, pr
     from rapidocr.cal_rec_boxes import CalRecBoxes
     from rapidocr.ch_ppocr_rec import TextRecOutput
 
-    input_widths = [input_width(c.shape) for c in crops]
+    input_widths = [input_width(c.shape, min_width) for c in crops]
     results: list = [None] * len(crops)
     for width in sorted(set(input_widths)):
         members = [i for i, w in enumerate(input_widths) if w == width]
@@ -226,7 +235,7 @@ def read_crops(crops: list[np.ndarray], quads: np.ndarray, split_words: bool, pr
             probs = probabilities(batch, indices, widths)
             for row, index in enumerate(indices):
                 ratio = crops[index].shape[1] / float(crops[index].shape[0])
-                alone = max(MIN_WIDTH / HEIGHT, ratio)  # rapidocr's max_wh_ratio for this crop alone
+                alone = max(min_width / HEIGHT, ratio)  # rapidocr's max_wh_ratio for this crop alone
                 lines, words = _decoder()(probs[row : row + 1], split_words, wh_ratio_list=[ratio], max_wh_ratio=alone)
                 results[index] = (lines[0], words[0] if split_words else None)
     texts = tuple(str(r[0][0]) for r in results)

@@ -23,7 +23,7 @@ from textinplace.config import ModelConfig, checked_runtime
 from textinplace.images import resize_long_side
 from textinplace.text.normalize import trim_edge_punctuation
 from textinplace.text.onnx_models import DETECTOR_FILE, DIRECTION_FILE, run_model, session, shipped_model
-from textinplace.text.recognizer import ProbabilityFn, read_crops, shipped_probabilities
+from textinplace.text.recognizer import MIN_WIDTH, ProbabilityFn, read_crops, shipped_probabilities
 from textinplace.text.recognizer import prepare as prepare_crops
 
 STAGE_OUTPUTS = ("Add.33", "Add.65", "Add.121", "Add.153")
@@ -402,12 +402,14 @@ class TextSpotter:
         stages: list[np.ndarray] | None = None,
         coarse_side: int = 0,
         carried: Sequence[ReadLine] = (),
+        line_width: int = MIN_WIDTH,
     ) -> list[ReadLine]:
         """Every detected line with the words :meth:`spot` keeps of it (none for a line read with less
         confidence than ``min_score``: carried all the same, so it is not read again while it stays as
         small). ``carried``: lines read in an earlier frame and moved into this one
         (:func:`textinplace.text.carry.follow`); a detected line that one of them covers
-        (:func:`carried_line`) takes its words without being read again."""
+        (:func:`carried_line`) takes its words without being read again. ``line_width``: the narrowest
+        recogniser input a line is read at (:func:`~textinplace.text.recognizer.read_crops`'s ``min_width``)."""
         needs_stages = self.branch is not None and self.branch.bridge is not None
         if probability is None and (coarse_side or self.detector.coarse_side) and not needs_stages:
             probability = self.detector.regional_probability(image, coarse_side)
@@ -431,7 +433,7 @@ class TextSpotter:
         else:
             probabilities = self._branch_probabilities(quads, stages, (image.shape[1], image.shape[0]))
         clean = trim_edge_punctuation if self.trim_punctuation else str.strip
-        read = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities), quads)
+        read = _text_boxes(*read_crops(crops, quads, self.split_words, probabilities, line_width), quads)
         for quad, (line_score, words) in zip(quads, read):  # a line read below min_score is kept without words
             kept = [TextBox(text, box.score, box.quad) for box in words if (text := clean(box.text))]
             words = tuple(kept) if line_score >= self.min_score else ()
