@@ -36,7 +36,7 @@ SWEEP's settings (floor change rate, text memory, text half-life, how much one f
 may say), one at a time around the chosen point, on the tune floors' whole walks against the all-floor
 gallery (``--sweep-set tune-all``, since round 13; ``tune``: against the tune floors only, as before);
 both on the tune floors only. --floor-signs, --bare-number-min-score, --floor-numbering, --read-policy,
---read-coarse-side and --read-coarse-first set the rows' re-ranking and reading.
+--read-coarse-side, --read-coarse-first and --read-line-width set the rows' re-ranking and reading.
 """
 
 from __future__ import annotations
@@ -307,6 +307,9 @@ def main() -> None:
         default=int(StreamConfig().read_coarse_first),
         help="StreamConfig.read_coarse_first (0: off, 1: on)",
     )
+    parser.add_argument(
+        "--read-line-width", type=int, default=StreamConfig().read_line_width, help="StreamConfig.read_line_width"
+    )
     parser.add_argument("--floor-signs", type=float, default=RerankConfig().floor_signs, help="0: off")
     parser.add_argument(
         "--bare-number-min-score", type=float, default=RerankConfig().bare_number_min_score, help="0: as any text"
@@ -338,6 +341,7 @@ def main() -> None:
         read_ahead=args.read_ahead,
         read_coarse_side=args.read_coarse_side,
         read_coarse_first=bool(args.read_coarse_first),
+        read_line_width=args.read_line_width,
     )
     rerank = RerankConfig(
         floor_numbering=args.floor_numbering,

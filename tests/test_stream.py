@@ -427,12 +427,12 @@ def test_a_stream_reads_its_lines_from_the_width_it_is_told(localizer, monkeypat
     widths = []
     read_lines = TextSpotter.read_lines
     monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *a: widths.append(a[5]) or read_lines(self, *a))
-    narrow = Stream(localizer, StreamConfig(read_policy="always"))  # 128: the default since round 20
+    narrow = Stream(localizer, StreamConfig(read_policy="always", read_line_width=128))
     answers = [narrow.push(draw_place(0, 2, jitter=6), float(t)) for t in range(2)]
     assert widths == [128, 128] and all("201" in a.query_texts and a.floor == 2 for a in answers)
-    padded = Stream(localizer, StreamConfig(read_policy="always", read_line_width=320))
+    padded = Stream(localizer, StreamConfig(read_policy="always"))
     assert "201" in padded.push(draw_place(0, 2, jitter=6), 0.0).query_texts
-    assert widths[2:] == [320]  # rapidocr's padding, as the map is read
+    assert widths[2:] == [320]  # rapidocr's padding: the default, as the map is read
 
 
 def test_a_carrying_stream_reads_a_plate_once_and_a_still_view_not_at_all(localizer, monkeypatch):

@@ -334,10 +334,10 @@ class StreamConfig:
             single frame's.
         read_line_width: the narrowest recogniser input (pixels wide at its 48-pixel height) a stream
             frame's text line is read at: 320 pads a short line with zeros to rapidocr's 48 x 320, as the
-            map and single frames are always read; 128 (since round 20) reads a short line (a door plate:
-            ~100-150 pixels) at about its own width, in about half the recogniser's time, with the same
-            stream answers on the IE Tower tune floors and the held-out render where it was chosen
-            (``benchmarks/stream_cost.py``; RESULTS.md, round 20).
+            map and single frames are always read; less reads a short line (a door plate: ~100-150
+            pixels) at about its own width, in less time, but reads differently: at 128 a rendered
+            frame's coarse-to-fine read takes 0.69x the time and the streams lose 1-3 queries on IE Tower
+            and the rendered walks (``benchmarks/stream_cost.py``; RESULTS.md, round 20), so 320 stays.
         read_carry: a read frame takes over the lines of the stream's last read frame that it shows again
             (tracked by optical flow, :mod:`textinplace.text.carry`) instead of reading them again, and a
             frame whose whole view has not moved is not read at all: its lines are the last read frame's.
@@ -380,7 +380,7 @@ class StreamConfig:
     read_coarse_side: int = 320
     read_coarse_frames: ReadCoarseFramesName = "upscaled"
     read_coarse_first: bool = True
-    read_line_width: int = 128
+    read_line_width: int = 320
     read_carry: bool = False
     read_interval_s: float = 0.0
     read_ahead: ReadAheadName = "off"
