@@ -66,7 +66,8 @@ ReadLineWidth = Annotated[
     int,
     typer.Option(
         help="streams: the narrowest recogniser input a text line is read at (320: padded as rapidocr and the map "
-        "read it; less: a door plate at about its own width, in about half the recogniser's time)"
+        "read it; less: a door plate at about its own width, cheaper but it reads differently: at 128 the "
+        "measured streams lost 1-3 answers)"
     ),
 ]
 ReadAhead = Annotated[
