@@ -656,6 +656,10 @@ def test_eval_stream_reads_every_stream_frame_from_a_narrower_width_when_told(st
     assert sum(name.startswith("lines128/0/") for name in cached) == len(frames)
     assert [q["rerank_top1"] for q in narrow["per_query"]] == [q["rerank_top1"] for q in padded["per_query"]]
     assert narrow["results"]["all"]["stream"]["R@1"] == padded["results"]["all"]["stream"]["R@1"] == 100.0
+    monkeypatch.setattr(TextSpotter, "read_lines", lambda self, *a: [] if a[5] == 64 else read_lines(self, *a))
+    blind = Config(model, stream=StreamConfig(read_coarse_side=0, read_line_width=64, read_coarse_first=False))
+    blind = evaluate(stream_dataset, blind, recall_values=(1,), progress=False, stream=True)
+    assert not any(q["stream_floor_texts"][0][0] for q in blind["per_query"])  # the first frame read so too
 
 
 def test_eval_stream_never_answers_a_query_with_its_own_stream(stream_dataset):

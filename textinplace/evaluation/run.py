@@ -347,7 +347,8 @@ def simulated_height(key: str, floor_height_m: float, error_m: float) -> float:
 def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, config, reread, heights=False):
     """Feed one query's stream frames, then the query, through a fresh :class:`StreamFusion` over
     ``reranker`` (the map's, without the stream's left-out images); the frames after the first (with
-    ``read_coarse_first`` the first too) with their texts in ``reread`` where they are there (keyed by
+    ``read_coarse_first`` or a ``read_line_width`` under 320 the first too) with their texts in ``reread``
+    where they are there (keyed by
     (query key, frame key), else by frame key);
     with ``heights``, each with its :func:`simulated_height`.
 
@@ -363,7 +364,8 @@ def _run_stream(key, frames, leave_out, describe, retrieve, reranker, view, conf
     items = [(side, k, -seconds) for (side, k), seconds in zip(frames.frames, frames.seconds)] if frames else []
     items.append(("queries", key, 0.0))
     vectors, texts = zip(*(describe(side, k) for side, k, _ in items))
-    first_read = config.stream.read_coarse_first  # else the first frame's texts are the map's reading
+    # a stream's first frame is read otherwise than the map when coarse (read_coarse_first) or narrow
+    first_read = config.stream.read_coarse_first or config.stream.read_line_width != MIN_WIDTH
     streamed = [
         reread.get((key, k), reread.get(k, t)) if position or first_read else t
         for position, ((_, k, _), t) in enumerate(zip(items, texts))
