@@ -21,8 +21,8 @@ took (since round 18; before, over the whole sequence's wall time, which the cli
 requests added to). Since round 19 every way of answering (policy, runtime; service and in process) runs
 at once, each service waiting idle while another answers, and the walks go to each way in turn, walk by
 walk: the machine's speed drifted by more than the policies differ over a run of one way after the other.
-``always`` reads every frame as round 9 did, each text line padded to rapidocr's 320 (since round 20,
-when the default began reading a stream's short lines from ``StreamConfig.read_line_width``).
+``always`` reads every frame as round 9 did, each text line padded to rapidocr's 320, whatever
+``StreamConfig.read_line_width``'s default (round 20); the other policies read with the default.
 """
 
 from __future__ import annotations

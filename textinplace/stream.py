@@ -371,7 +371,7 @@ class Stream:
             searched = self._search(extraction.descriptor, exclude)
             read = self.fusion.wants_text(searched[1], timestamp)
             if read:
-                extraction = self._read(image, extraction, coarse, width, started)
+                extraction = self._read(image, extraction, coarse, started)
             elif started is not None:  # started beside the VPR branch, not wanted: given up
                 started.cancel()
         with self.localizer.lock:  # one view of the map from the search to the answer, even while it grows
@@ -403,19 +403,15 @@ class Stream:
         return self.fusion.config.coarse_side_for((image.shape[1], image.shape[0]), side, first)
 
     def _read(
-        self,
-        image: np.ndarray,
-        extraction: Extraction,
-        coarse_side: int,
-        line_width: int,
-        started: StartedRead | None = None,
+        self, image: np.ndarray, extraction: Extraction, coarse_side: int, started: StartedRead | None = None
     ) -> Extraction:
-        """``extraction`` with ``image``'s texts read (``started``: a read already under way, taken over);
-        with ``read_carry``, as :func:`read_carrying` reads."""
-        if not self.fusion.config.read_carry:
-            return self.localizer.extractor.read(image, extraction, coarse_side, started=started, line_width=line_width)
+        """``extraction`` with ``image``'s texts read (``started``: a read already under way, taken over),
+        its lines from ``read_line_width``; with ``read_carry``, as :func:`read_carrying` reads."""
+        config, extractor = self.fusion.config, self.localizer.extractor
+        if not config.read_carry:
+            return extractor.read(image, extraction, coarse_side, started=started, line_width=config.read_line_width)
         extraction, self.last_read = read_carrying(
-            self.localizer.extractor, image, extraction, coarse_side, self.last_read, line_width
+            extractor, image, extraction, coarse_side, self.last_read, config.read_line_width
         )
         return extraction
 
