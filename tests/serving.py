@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -63,6 +64,14 @@ class Service:
     def client(self, token: str | None = None, timeout: float = 120.0) -> httpx.Client:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         return httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+
+    def stacks(self, tail: int = 20000) -> str:
+        """The end of the service's log after it printed every thread's stack (SIGUSR1): for the message
+        of a test whose requests got no answer."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGUSR1)
+            time.sleep(2)
+        return self.log.read_text(errors="replace")[-tail:]
 
 
 def serve_command(map_dir: Path, *options: str) -> list[str]:

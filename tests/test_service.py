@@ -262,6 +262,12 @@ def test_metrics_count_requests_stages_and_the_map(client):
     assert "textinplace_map_images " in text and 'textinplace_pool_pending{pool="workers"}' in text
 
 
+def test_sigusr1_prints_the_threads_stacks_and_the_service_goes_on(service, client):
+    stacks = service.stacks()
+    assert "Thread 0x" in stacks and "most recent call first" in stacks
+    assert client.get("/healthz").status_code == 200
+
+
 def test_cors_is_off(client):
     preflight = client.options(
         "/v1/localize", headers={"Origin": "http://example.com", "Access-Control-Request-Method": "POST"}

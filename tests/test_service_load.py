@@ -54,8 +54,15 @@ def test_mixed_load_loses_no_write_and_leaves_a_clean_map(service):
         start = client.get("/v1/map").json()["images"]
     queries = [encode(draw_place(place, floor, jitter=6)) for place in range(3) for floor in (1, 2)]
     results: list[tuple[str, int, dict]] = []
+    failures: list[str] = []
 
     def run_client(number: int) -> None:
+        try:
+            send_requests(number)
+        except httpx.HTTPError as error:
+            failures.append(f"client {number}: {error!r}")
+
+    def send_requests(number: int) -> None:
         with service.client() as client:
             for request in range(REQUESTS):
                 if request % 3 == 2:
@@ -74,7 +81,8 @@ def test_mixed_load_loses_no_write_and_leaves_a_clean_map(service):
         thread.start()
     for thread in threads:
         thread.join(timeout=600)
-    assert time.monotonic() - began < 600 and len(results) == CLIENTS * REQUESTS
+    done = time.monotonic() - began < 600 and len(results) == CLIENTS * REQUESTS
+    assert done, f"{len(results)} answers, {failures}; the service's threads:\n{service.stacks()}"
     assert {code for kind, code, _ in results if kind == "localize"} == {200}
     assert {code for kind, code, _ in results if kind == "add"} == {201}
     added = [body["key"] for kind, _, body in results if kind == "add"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import faulthandler
+import signal
 from collections.abc import Sequence
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -80,13 +82,16 @@ async def busy_handler(request: Request, error: Busy) -> JSONResponse:
 def serve(
     maps: str | Path | Sequence[str | Path], config: ServiceConfig | None = None, token: str | None = None
 ) -> None:
-    """Run the service until interrupted (uvicorn; the access log shows paths, never headers).
+    """Run the service until interrupted (uvicorn; the access log shows paths, never headers). SIGUSR1
+    prints every thread's stack to stderr (where a request that does not answer is waiting), and the
+    service goes on.
 
     Raises:
         ValueError: a non-loopback host without a token, or no usable map.
     """
     import uvicorn
 
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     config = config or ServiceConfig()
     check_binding(config.host, token)
     app = create_app(maps, config, token)
