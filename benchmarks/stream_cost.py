@@ -19,10 +19,12 @@ protocol, from the same cached maps as benchmarks/streams.py (the map itself is 
 the IE Tower tune floors' walks too (their frames are dev's), where the ``map`` gate's settings were
 chosen; with --whole-walks also every query's walk so far (a robot's stream: IE Tower's 17 frames on
 average), where a stream's first frame (read in full but with ``read_coarse_first``) weighs less.
-Every frame read with carried lines (``StreamConfig.read_carry``: a plate seen in the last read frame is
-taken over, not read again)
-depends on the frames before it in its stream, so that policy reads each stream in order (cached per
-query; 4-frame streams and rendered walks, not whole walks). Per policy: stream R@1, the
+A frame read with carried lines (``StreamConfig.read_carry``: a plate seen in the last read frame is
+taken over, not read again) depends on the frames read before it in its stream, so a carrying policy
+reads each stream in order, the frames it reads (a gate's choice: those of the same policy without
+carried lines, evaluated first; its choice does not depend on what is read, and the run checks that the
+carrying policy read the same frames) each as the policy reads it (cached per query, per protocol's
+frames read, per runtime). Per policy: stream R@1, the
 share of frames read, the frames whose full read keeps a digit text that the policy skipped or read
 without one, and the CPU per frame: the VPR branch plus the read it ran (and the fusion; a read started
 ahead that the frame's own gate does not want is cancelled once its retrieval decides, so it costs its
@@ -42,6 +44,7 @@ import random
 import re
 import time
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
@@ -50,6 +53,7 @@ from common import WORK, arguments, command, markdown_table, taking_turns, write
 from streams import IE_SETS, WINDOW, ie_tower_sets, walk_set
 
 from textinplace.api import Extraction, Extractor, normalised_texts
+from textinplace.atomic import write_atomically
 from textinplace.config import Config, ModelConfig, RerankConfig, StreamConfig
 from textinplace.datasets.layout import read_streams
 from textinplace.evaluation.run import evaluate
@@ -60,7 +64,7 @@ from textinplace.text.recognizer import MIN_WIDTH
 from textinplace.text.spotter import TextBox
 
 FULL = 0  # the read side meaning "in full"
-CARRY = "carried lines"  # every frame read, a stream's earlier lines carried (read per stream, in order)
+CARRY = "carried lines"  # a stream's lines of its last read frame carried (read per stream, in order)
 OPENVINO = "OpenVINO detector"  # the detector on OpenVINO at its own precision (bfloat16 on AMX / AVX-512 BF16)
 OPENVINO_REC = "OpenVINO detector and recogniser"
 RUNTIME_MODELS = {  # what a policy's ``runtime`` names: the networks a frame (and the map) is read with
@@ -152,6 +156,8 @@ def policies(coarse_sides: list[int], line_widths: list[int] = ()) -> dict[str, 
         for width in line_widths:
             narrow = replace(enlarged, read_coarse_first=True, read_line_width=width)
             out[f"{label}, lines from {width}"] = Policy(narrow, runtime="openvino")
+        carrying = replace(enlarged, read_coarse_first=True, read_carry=True)
+        out[f"{label}, {CARRY}"] = Policy(carrying, runtime="openvino")  # round 21
     default = StreamConfig(), ModelConfig()
     return {
         label + (" (the default)" if (p.stream, RUNTIME_MODELS[p.runtime]) == default else ""): p
@@ -224,26 +230,42 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
     return {runtime: {key: stages[runtime][key] for key in frames} for runtime in extractors}
 
 
-def measure_carried(dataset: Path, queries: list[str], cache: Path, extractor: Extractor) -> dict[str, list]:
-    """Query -> [CPU s, texts] of each frame of its stream and the query as a stream that reads every frame
-    with carried lines reads them (:func:`~textinplace.stream.read_carrying`, the first frame in full),
-    resumed from ``cache``."""
+def measure_carried(
+    dataset: Path, reads: dict[str, list[bool] | None], cache: Path, extractor: Extractor, policy: Policy, sizes: dict
+) -> dict[str, list]:
+    """Query -> [CPU s, texts] of each frame of its stream and the query as a stream with carried lines
+    reads them (:func:`~textinplace.stream.read_carrying`): the frames ``reads[query]`` marks (None: every
+    one; a frame left unread gets [0, []]), each as :meth:`Policy.stage` reads it at its place (``sizes``:
+    key -> (width, height)), carrying the lines of the last frame read. Resumed from ``cache``, keyed by
+    query and the reads."""
     done = json.loads(cache.read_text()) if cache.is_file() else {}
     streams = read_streams(dataset)
-    todo = [q for q in queries if q not in done]
+    frames = {q: [*(streams[q].frames if q in streams else ()), ("queries", q)] for q in reads}
+    planned = {  # query -> the stage each frame is read at (None: not read)
+        q: [
+            policy.stage(sizes[key], position) if reads[q] is None or reads[q][position] else None
+            for position, (_, key) in enumerate(frames[q])
+        ]
+        for q in reads
+    }
+    names = {q: f"{q}|{','.join(stage or '-' for stage in plan)}" for q, plan in planned.items()}
+    todo = [q for q in reads if names[q] not in done]
     for count, query in enumerate(todo, start=1):
-        paths = [dataset / side / key for side, key in streams[query].frames] if query in streams else []
-        last_read, reads = None, []
-        for path in [*paths, dataset / "queries" / query]:
-            image = load_image(path)
+        last_read, out = None, []
+        for (side, key), stage in zip(frames[query], planned[query]):
+            if stage is None:
+                out.append([0.0, []])
+                continue
             blank = Extraction(np.empty(0), [], {"sts": 0.0})
-            (read, last_read), read_s = cpu(read_carrying, extractor, image, blank, 0, last_read)
-            reads.append([read_s, [t.to_dict() for t in read.texts]])
-        done[query] = reads
+            coarse, width = stage_read(stage)
+            image = load_image(dataset / side / key)
+            (read, last_read), read_s = cpu(read_carrying, extractor, image, blank, coarse, last_read, width)
+            out.append([read_s, [t.to_dict() for t in read.texts]])
+        done[names[query]] = out
         if count % 25 == 0 or count == len(todo):
-            cache.write_text(json.dumps(done))
+            write_atomically(cache, lambda tmp: Path(tmp).write_text(json.dumps(done)))
             print(f"{cache.name}: {count}/{len(todo)} streams read with carried lines", flush=True)
-    return {q: done[q] for q in queries}
+    return {q: done[names[q]] for q in reads}
 
 
 def has_digit(texts: list[TextBox]) -> bool:
@@ -263,7 +285,7 @@ def cost(
     ``stages``: the policy's runtime's per-frame stages (:func:`measure_runtimes`); ``digit``: key -> whether the
     full onnxruntime read of the frame keeps a digit text; ``found``: side -> key -> whether that read
     (of the policy's runtime) does; ``carried``: with carried lines, query -> [CPU s, texts] per frame of
-    its stream (:func:`measure_carried`)."""
+    its stream and the query (:func:`measure_carried`)."""
     per_frame, read, lost, digits = [], 0, 0, 0
     for entry in result["per_query"]:
         keys = [*entry["stream_frames"], entry["query"]]
@@ -273,7 +295,7 @@ def cost(
             used = policy.stage(stage["size"], position)
             ms = 1000 * stage["vpr"] + fusion_ms
             kept = found[used][key]
-            if was_read and carried is not None and position > 0:  # this stream's own carried reading
+            if was_read and carried is not None:  # this stream's own carried reading
                 read_s, texts = carried[entry["query"]][position]
                 ms += 1000 * read_s
                 kept = has_digit([TextBox.from_dict(t) for t in texts])
@@ -307,18 +329,34 @@ def stage_means(stages: dict[str, dict]) -> dict[str, dict[str, float]]:
     return means
 
 
-def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carried=None) -> list[dict]:
+def carrier(dataset: Path, stages: dict, extractors: dict, out: Path):
+    """:func:`run_set`'s ``carry`` for ``dataset``: :func:`measure_carried` by the policy's runtime, cached
+    in ``out/DATASET-carried-RUNTIME.json``."""
+
+    def carry(policy: Policy, reads: dict[str, list[bool] | None]) -> dict[str, list]:
+        sizes = {key: stage["size"] for key, stage in stages[policy.runtime].items()}
+        cache = out / f"{dataset.name}-carried-{policy.runtime}.json"
+        return measure_carried(dataset, reads, cache, extractors[policy.runtime], policy, sizes)
+
+    return carry
+
+
+def carried_texts(carried: dict[str, list], streams: dict) -> dict[tuple[str, str], list[TextBox]]:
+    """(query, frame key) -> what the query's carrying stream read in that frame (:func:`measure_carried`)."""
+    return {
+        (q, key): [TextBox.from_dict(t) for t in reads[position][1]]
+        for q, reads in carried.items()
+        for position, key in enumerate([*(k for _, k in streams[q].frames), q] if q in streams else [q])
+    }
+
+
+def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carry=None) -> list[dict]:
     """Every policy on one set, each protocol: R@1 and cost; ``stages``: :func:`measure_runtimes`'s
-    (the policies of a runtime not measured are left out); the carrying policies only with
-    ``carried`` (:func:`measure_carried`)."""
+    (the policies of a runtime not measured are left out); ``queries``: the sample reported (None: all);
+    the carrying policies only with ``carry`` (:func:`carrier`)."""
     runs = []
     streams = read_streams(dataset)
-    carried_texts = {
-        (q, key): [TextBox.from_dict(t) for t in reads[position][1]]
-        for q, reads in (carried or {}).items()
-        for position, key in enumerate([*(k for _, k in streams[q].frames), q] if q in streams else [q])
-        if position > 0
-    }
+    reported = queries or sorted(p.name for p in (dataset / "queries").iterdir())
     texts, found = {}, {}  # (runtime, read) -> key -> texts; runtime -> read -> key -> keeps a digit text
     for runtime, measured in stages.items():
         reads = {read for stage in measured.values() for read in stage["read"]}  # each where measured
@@ -333,24 +371,31 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
     means = stage_means(stages)
     for label, policy in labelled.items():
         stream, runtime = policy
-        if (stream.read_carry and carried is None) or runtime not in stages:
+        if (stream.read_carry and carry is None) or runtime not in stages:
             continue
         otherwise = {  # every frame the policy reads otherwise than the map (none: all as the map is read)
             key: texts[runtime, read][key]
             for key, stage in stages[runtime].items()
             if (read := policy.stage(stage["size"], 1)) != stage_key(FULL)
         }
+        model = RUNTIME_MODELS[runtime]
         for protocol, exclude in protocols:
-            reread = carried_texts if stream.read_carry else otherwise or None
-            result = evaluate(
-                dataset,
-                Config(model=RUNTIME_MODELS[runtime], stream=stream),
-                exclude=exclude,
-                cache_dir=cache_dir,
-                progress=False,
-                stream=True,
-                stream_texts=reread,  # None, in full: the map's own reading
-            )
+            # stream_texts None: the map's own reading
+            evaluated = partial(evaluate, dataset, exclude=exclude, cache_dir=cache_dir, progress=False, stream=True)
+            carried = None
+            if not stream.read_carry:
+                result = evaluated(Config(model=model, stream=stream), stream_texts=otherwise or None)
+            else:  # the frames read: every one, or those the policy reads without carried lines
+                chosen = dict.fromkeys(reported)
+                if stream.read_policy != "always":
+                    without = Config(model=model, stream=replace(stream, read_carry=False))
+                    plain = evaluated(without, stream_texts=otherwise or None)
+                    chosen = {p["query"]: p["stream_reads"] for p in plain["per_query"] if p["query"] in chosen}
+                carried = carry(policy, chosen)
+                reread = carried_texts(carried, streams)
+                result = evaluated(Config(model=model, stream=stream), stream_texts=reread)
+                if any(p["stream_reads"] != chosen[p["query"]] for p in result["per_query"] if chosen.get(p["query"])):
+                    raise SystemExit(f"{name}, {label}: carrying lines, the policy read other frames than without")
             if queries:
                 kept = set(queries)
                 result["per_query"] = [p for p in result["per_query"] if p["query"] in kept]
@@ -372,7 +417,7 @@ def run_set(name, dataset, protocols, cache_dir, stages, labelled, queries, carr
                         result["latency_ms"]["fusion"],
                         digit,
                         found[runtime],
-                        carried if stream.read_carry else None,
+                        carried,
                     ),
                 }
             )
@@ -384,33 +429,28 @@ def ie_tower_runs(args, labelled: dict[str, Policy], extractors: dict, out: Path
     """Every policy on IE Tower dev's 4-frame streams (and the tune floors', and with --whole-walks the whole
     walks), both protocols."""
     runs = []
-    extractor = extractors["onnxruntime"]
     dataset = ie_tower_sets(4)[IE_SETS["dev"]]
     queries = sorted(p.name for p in (dataset / "queries").iterdir())
     if args.queries:
         queries = sorted(random.Random(0).sample(queries, min(args.queries, len(queries))))
     stages = measure_runtimes(stream_frames(dataset, queries), labelled, out / f"{dataset.name}.json", extractors)
-    carries = any(p.stream.read_carry for p in labelled.values())  # streams read in order, when a row needs them
-    carried = measure_carried(dataset, queries, out / f"{dataset.name}-carried.json", extractor) if carries else {}
     protocols = [("split", None), (f"+-{WINDOW} window", dataset / f"exclude_window{WINDOW}.csv")]
     cache = WORK / "ie-tower" / ".textinplace"  # the maps of benchmarks/ie_tower.py and streams.py
     if not args.queries:  # the gate's settings are chosen on the tune floors (their frames are dev's)
         tune = ie_tower_sets(4)[IE_SETS["tune"]]
         tune_protocols = [("split", None), (f"+-{WINDOW} window", tune / f"exclude_window{WINDOW}.csv")]
-        tune_carried = {q: carried[q] for q in sorted(p.name for p in (tune / "queries").iterdir()) if q in carried}
-        runs += run_set(
-            f"IE Tower {IE_SETS['tune']}", tune, tune_protocols, cache, stages, labelled, None, tune_carried
-        )
-    runs += run_set(
-        "IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, args.queries and queries, carried
-    )
+        tune_name, carry = f"IE Tower {IE_SETS['tune']}", carrier(tune, stages, extractors, out)
+        runs += run_set(tune_name, tune, tune_protocols, cache, stages, labelled, None, carry)
+    sample, carry = args.queries and queries, carrier(dataset, stages, extractors, out)
+    runs += run_set("IE Tower dev, all 11 floors", dataset, protocols, cache, stages, labelled, sample, carry)
     if args.whole_walks:  # a robot's stream: every earlier frame of the walk (17 on average)
         whole = ie_tower_sets(None)[IE_SETS["dev"]]
         frames = stream_frames(whole, queries)
         stages = measure_runtimes(frames, labelled, out / f"{dataset.name}.json", extractors)  # 4 frames' cache
         window = (f"+-{WINDOW} window", whole / f"exclude_window{WINDOW}.csv")
         name = "IE Tower dev, all 11 floors, whole walks"
-        runs += run_set(name, whole, [("split", None), window], cache, stages, labelled, args.queries and queries)
+        carry = carrier(whole, stages, extractors, out)
+        runs += run_set(name, whole, [("split", None), window], cache, stages, labelled, sample, carry)
     return runs
 
 
@@ -445,7 +485,6 @@ def main() -> None:
         if p.runtime in runtimes and (label == first or re.search(args.policies, label))
     }
     extractors = {runtime: Extractor(RUNTIME_MODELS[runtime], side_by_side=False) for runtime in runtimes}  # one thread
-    extractor = extractors["onnxruntime"]
     out = WORK / "stream_cost"
     out.mkdir(parents=True, exist_ok=True)
     runs = []
@@ -459,13 +498,8 @@ def main() -> None:
         for name, walked in sets:
             frames = stream_frames(walked, walks)
             stages = measure_runtimes(frames, labelled, out / f"{building.name}.json", extractors)
-            carried = (
-                None
-                if walked != building or not any(p.stream.read_carry for p in labelled.values())
-                else measure_carried(walked, walks, out / f"{building.name}-carried.json", extractor)
-            )
-            trajectories = [("trajectories", None)]
-            runs += run_set(name, walked, trajectories, building / ".textinplace", stages, labelled, None, carried)
+            trajectories, carry = [("trajectories", None)], carrier(walked, stages, extractors, out)
+            runs += run_set(name, walked, trajectories, building / ".textinplace", stages, labelled, None, carry)
     always = {(r["set"], r["protocol"]): r for r in runs if r["policy"] == next(iter(labelled))}
     rows = []
     for r in runs:
