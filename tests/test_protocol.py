@@ -87,6 +87,12 @@ def twin_floors(tmp_path):
     return crafted_dataset(tmp_path, {"database": database, "queries": queries})
 
 
+def test_streams_with_carried_lines_need_their_own_readings(twin_floors):
+    carrying = Config(stream=StreamConfig(read_carry=True))
+    with pytest.raises(ValueError, match="read_carry"):
+        evaluate(twin_floors, carrying, progress=False, stream=True)
+
+
 def test_the_window_removes_the_querys_neighbours(twin_floors):
     exclusions = write_exclusions(twin_floors, [("queries", "query", "next4"), ("queries", "query", "here4")])
     result = run(twin_floors, exclusions)

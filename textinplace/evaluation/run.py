@@ -91,11 +91,20 @@ def evaluate(
     stream) may not retrieve (:meth:`~textinplace.api.Reranker.without`), so that a text seen only in
     excluded frames cannot vote for the right floor.
 
+    Raises:
+        ValueError: ``stream`` with ``read_carry`` and no ``stream_texts``.
+
     Returns the dictionary written by ``textinplace eval --json`` (recalls in percent, latency in ms
     per query), with a ``per_query`` list for reports and ``calibration`` (precision and recall of the
     answers by confidence).
     """
     config = config or Config()
+    if stream and config.stream.read_carry and stream_texts is None:
+        raise ValueError(
+            "evaluate does not read a stream with carried lines (StreamConfig.read_carry) itself, and the "
+            "stream rows would then be of another reading: pass each query's own readings as stream_texts "
+            "(benchmarks/stream_cost.py's measure_carried), or evaluate with read_carry off"
+        )
     dataset_dir = Path(dataset_dir)
     dataset = load_eval_dataset(dataset_dir)
     streams = read_streams(dataset_dir) if stream else {}
