@@ -230,6 +230,11 @@ def measure_runtimes(frames: dict[str, Path], labelled: dict[str, Policy], cache
     return {runtime: {key: stages[runtime][key] for key in frames} for runtime in extractors}
 
 
+def walk(streams: dict, query: str) -> list[tuple[str, str]]:
+    """(side, key) of each frame of ``query``'s stream (:func:`read_streams`), then of the query itself."""
+    return [*(streams[query].frames if query in streams else ()), ("queries", query)]
+
+
 def measure_carried(
     dataset: Path, reads: dict[str, list[bool] | None], cache: Path, extractor: Extractor, policy: Policy, sizes: dict
 ) -> dict[str, list]:
@@ -240,7 +245,7 @@ def measure_carried(
     query and the reads."""
     done = json.loads(cache.read_text()) if cache.is_file() else {}
     streams = read_streams(dataset)
-    frames = {q: [*(streams[q].frames if q in streams else ()), ("queries", q)] for q in reads}
+    frames = {q: walk(streams, q) for q in reads}
     planned = {  # query -> the stage each frame is read at (None: not read)
         q: [
             policy.stage(sizes[key], position) if reads[q] is None or reads[q][position] else None
@@ -346,7 +351,7 @@ def carried_texts(carried: dict[str, list], streams: dict) -> dict[tuple[str, st
     return {
         (q, key): [TextBox.from_dict(t) for t in reads[position][1]]
         for q, reads in carried.items()
-        for position, key in enumerate([*(k for _, k in streams[q].frames), q] if q in streams else [q])
+        for position, (_, key) in enumerate(walk(streams, q))
     }
 
 
